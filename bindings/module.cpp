@@ -5,6 +5,8 @@
 namespace rote::bindings {
 void bind_neighbors(py::module_& m);
 void bind_ppscore(py::module_& m);
+void bind_boxes(py::module_& m);
+void bind_eval(py::module_& m);
 }  // namespace rote::bindings
 
 PYBIND11_MODULE(_core, m) {
@@ -12,4 +14,6 @@ PYBIND11_MODULE(_core, m) {
   rote::bindings::register_exceptions(m);
   rote::bindings::bind_neighbors(m);
   rote::bindings::bind_ppscore(m);
+  rote::bindings::bind_boxes(m);
+  rote::bindings::bind_eval(m);
 }
