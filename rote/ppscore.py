@@ -79,8 +79,14 @@ def entropy_score(counts) -> np.ndarray:
     c = np.asarray(counts)
     if c.ndim != 2 or c.shape[1] < 2:
         raise ValueError(f"counts must be (N, T) with T >= 2, got shape {c.shape}")
-    if (c < 0).any():
+    if not (np.issubdtype(c.dtype, np.integer) or np.issubdtype(c.dtype, np.floating)):
+        raise ValueError(f"counts must be integers, got dtype {c.dtype}")
+    if c.size and (not np.isfinite(c).all() or (c != np.round(c)).any()):
+        raise ValueError("counts must be whole numbers")
+    if c.size and (c < 0).any():
         raise ValueError("counts must be non-negative")
+    if c.size and c.max() > np.iinfo(np.int32).max:
+        raise ValueError(f"counts above {np.iinfo(np.int32).max} are not supported")
     return _core.entropy_score(np.ascontiguousarray(c, dtype=np.int32))
 
 

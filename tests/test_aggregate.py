@@ -382,3 +382,10 @@ def test_bad_num_threads(nt):
     frames, poses, ref = _ok()
     with pytest.raises(ValueError, match="num_threads"):
         rote.aggregate_traversal(frames, poses, ref, num_threads=nt)
+
+
+def test_reflection_pose_is_rejected():
+    frames = [np.zeros((3, 3), np.float32)]
+    mirror = np.diag([1.0, 1.0, -1.0, 1.0])
+    with pytest.raises(ValueError, match="reflection"):
+        rote.aggregate_traversal(frames, mirror[None], np.eye(4))

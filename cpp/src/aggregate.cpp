@@ -25,6 +25,9 @@ std::array<double, 16> invert_rigid(const double* m) {
       }
     }
   }
+  const double det = m[0] * (m[5] * m[10] - m[6] * m[9]) - m[1] * (m[4] * m[10] - m[6] * m[8]) +
+                     m[2] * (m[4] * m[9] - m[5] * m[8]);
+  if (det < 0.0) throw InvalidArgument("pose rotation is a reflection (determinant -1), not a rigid motion");
   std::array<double, 16> inv{};
   for (int i = 0; i < 3; ++i) {
     for (int j = 0; j < 3; ++j) inv[4 * i + j] = m[4 * j + i];  // R^T
@@ -103,7 +106,7 @@ std::vector<float> voxel_downsample(const PointView& points, double voxel_size) 
   }
   if (points.n == 0) return {};
   std::array<double, 3> lo, hi;
-  GridFrame::bounds(points, lo, hi);
+  GridFrame::bounds({points}, lo, hi);
   const double inv = 1.0 / voxel_size;
   for (int a = 0; a < 3; ++a) {
     if (!((hi[a] - lo[a]) * inv + 2.0 < static_cast<double>(GridFrame::kCellsPerAxis))) {

@@ -1,133 +1,156 @@
 #include "rote/radius_grid.hpp"
 
 #include <algorithm>
-#include <cmath>
 #include <limits>
+#include <memory>
+#include <numeric>
 #include <omp.h>
 
 namespace rote {
 
 namespace {
-// The cell edge exceeds the radius by this relative margin, so that rounding
-// in the cell computation can never put two points closer than the radius
-// more than one cell apart.
-constexpr double kCellMargin = 1e-6;
+// Cells are 2r (1 + margin): rounding in the cell computation can then never
+// move a neighbour outside the 2 x 2 x 2 cells a query looks at.
+constexpr double kCellMargin = 1e-5;
+// Tiles of 16^3 cells are the unit of the parallel build.
+constexpr int kTileBits = 4;
+constexpr int kTileCells = 1 << (3 * kTileBits);  // 4096
+constexpr std::int64_t kTileMask = (1 << kTileBits) - 1;
 }  // namespace
 
-GridFrame::GridFrame(double radius, const std::array<double, 3>& lo, const std::array<double, 3>& hi)
-    : radius_(radius) {
-  if (!(radius > 0.0) || !std::isfinite(radius)) {
-    throw InvalidArgument("radius must be a positive finite number, got " + std::to_string(radius));
-  }
-  cell_ = radius * (1.0 + kCellMargin);
-  inv_cell_ = 1.0 / cell_;
+// ---------------------------------------------------------------- GridFrame
+
+GridFrame::GridFrame(double edge, const std::array<double, 3>& lo, const std::array<double, 3>& hi)
+    : edge_(edge), inv_edge_(1.0 / edge), hi_(hi) {
+  for (int a = 0; a < 3; ++a) origin_[a] = lo[a] - edge;
+  check_span();
+}
+
+GridFrame GridFrame::halved() const {
+  GridFrame f = *this;
+  f.edge_ = edge_ / 2.0;
+  f.inv_edge_ = 1.0 / f.edge_;
+  f.check_span();
+  return f;
+}
+
+void GridFrame::check_span() const {
   for (int a = 0; a < 3; ++a) {
-    // One empty cell of margin below the lowest point: every query within the
-    // radius of a point then maps to a cell inside the frame.
-    origin_[a] = lo[a] - cell_;
-    const double span = (hi[a] - origin_[a]) * inv_cell_ + 2.0;
+    const double span = (hi_[a] - origin_[a]) * inv_edge_ + 2.0;
     if (!(span < static_cast<double>(kCellsPerAxis))) {
-      throw InvalidArgument("the cloud spans " + std::to_string(hi[a] - lo[a]) +
-                            " m along one axis, more than 2^21 cells of the radius " +
-                            std::to_string(radius) + " m; use a larger radius, crop the cloud or use KDTree");
+      throw InvalidArgument("the cloud spans " + std::to_string(hi_[a] - origin_[a]) +
+                            " m along one axis, more than 2^21 grid cells of " + std::to_string(edge_) +
+                            " m; use a larger radius, split the cloud, or use KDTree");
     }
   }
 }
 
-double GridFrame::min_dist2(const float* p, const std::array<std::int64_t, 3>& c) const {
+double GridFrame::min_dist2(const float* p, const Cell& c) const {
   double d2 = 0.0;
   for (int a = 0; a < 3; ++a) {
-    const double lo = origin_[a] + static_cast<double>(c[a]) * cell_;
-    const double hi = lo + cell_;
+    const double lo = origin_[a] + static_cast<double>(c[a]) * edge_;
+    const double hi = lo + edge_;
     const double x = p[a];
     const double d = x < lo ? lo - x : (x > hi ? x - hi : 0.0);
     d2 += d * d;
   }
-  // Shrink: a cell is skipped only if it is clearly beyond the radius.
-  return d2 * (1.0 - 1e-9) - 1e-12 * cell_ * cell_;
+  return d2 * (1.0 - 1e-9) - 1e-12 * edge_ * edge_;
 }
 
-void GridFrame::bounds(const PointView& points, std::array<double, 3>& lo, std::array<double, 3>& hi) {
+void GridFrame::bounds(const std::vector<PointView>& clouds, std::array<double, 3>& lo,
+                       std::array<double, 3>& hi) {
   float l[3] = {std::numeric_limits<float>::infinity(), std::numeric_limits<float>::infinity(),
                 std::numeric_limits<float>::infinity()};
   float h[3] = {-l[0], -l[1], -l[2]};
+  bool any = false;
+  for (const PointView& points : clouds) {
+    if (points.n == 0) continue;
+    any = true;
 #pragma omp parallel for reduction(min : l[:3]) reduction(max : h[:3]) schedule(static)
-  for (std::int64_t i = 0; i < points.n; ++i) {
-    const float* p = points[i];
-    for (int a = 0; a < 3; ++a) {
-      l[a] = std::min(l[a], p[a]);
-      h[a] = std::max(h[a], p[a]);
+    for (std::int64_t i = 0; i < points.n; ++i) {
+      const float* p = points[i];
+      for (int a = 0; a < 3; ++a) {
+        l[a] = std::min(l[a], p[a]);
+        h[a] = std::max(h[a], p[a]);
+      }
     }
   }
   for (int a = 0; a < 3; ++a) {
-    lo[a] = points.n ? l[a] : 0.0;
-    hi[a] = points.n ? h[a] : 0.0;
+    lo[a] = any ? l[a] : 0.0;
+    hi[a] = any ? h[a] : 0.0;
   }
 }
 
 // ---------------------------------------------------------------- CellTable
 
-void CellTable::reserve(std::size_t expected_cells) {
+void CellTable::reserve(std::size_t expected) {
   std::size_t cap = 16;
-  while (cap < 2 * expected_cells) cap <<= 1;
-  keys_.assign(cap, kEmpty);
-  ids_.assign(cap, -1);
+  while (cap < 2 * expected) cap <<= 1;
+  slots_.assign(cap, Slot{kEmpty, -1, 0});
   mask_ = cap - 1;
   size_ = 0;
 }
 
 void CellTable::grow() {
-  std::vector<std::uint64_t> old_keys;
-  std::vector<std::int32_t> old_ids;
-  old_keys.swap(keys_);
-  old_ids.swap(ids_);
-  const std::size_t cap = old_keys.size() * 2;
-  keys_.assign(cap, kEmpty);
-  ids_.assign(cap, -1);
+  std::vector<Slot> old;
+  old.swap(slots_);
+  const std::size_t cap = old.size() * 2;
+  slots_.assign(cap, Slot{kEmpty, -1, 0});
   mask_ = cap - 1;
-  for (std::size_t s = 0; s < old_keys.size(); ++s) {
-    if (old_keys[s] == kEmpty) continue;
-    std::size_t slot = hash(old_keys[s]) & mask_;
-    while (keys_[slot] != kEmpty) slot = (slot + 1) & mask_;
-    keys_[slot] = old_keys[s];
-    ids_[slot] = old_ids[s];
+  for (const Slot& o : old) {
+    if (o.key == kEmpty) continue;
+    std::size_t s = hash(o.key) & mask_;
+    while (slots_[s].key != kEmpty) s = (s + 1) & mask_;
+    slots_[s] = o;
   }
 }
 
 std::int32_t CellTable::insert(std::uint64_t key) {
-  if (keys_.empty()) reserve(16);
-  std::size_t slot = hash(key) & mask_;
+  if (slots_.empty()) reserve(16);
+  std::size_t s = hash(key) & mask_;
   while (true) {
-    const std::uint64_t k = keys_[slot];
-    if (k == key) return ids_[slot];
-    if (k == kEmpty) break;
-    slot = (slot + 1) & mask_;
+    if (slots_[s].key == key) return slots_[s].id;
+    if (slots_[s].key == kEmpty) break;
+    s = (s + 1) & mask_;
   }
-  if (2 * (size_ + 1) > keys_.size()) {
+  if (2 * (size_ + 1) > slots_.size()) {
     grow();
     return insert(key);
   }
-  keys_[slot] = key;
-  ids_[slot] = static_cast<std::int32_t>(size_);
+  slots_[s] = Slot{key, static_cast<std::int32_t>(size_), 0};
   return static_cast<std::int32_t>(size_++);
+}
+
+void CellTable::insert_unique_concurrent(std::uint64_t key, std::int32_t id) {
+  std::size_t s = hash(key) & mask_;
+  while (true) {
+    std::uint64_t expected = kEmpty;
+    if (__atomic_compare_exchange_n(&slots_[s].key, &expected, key, false, __ATOMIC_RELAXED, __ATOMIC_RELAXED)) {
+      slots_[s].id = id;
+      return;
+    }
+    s = (s + 1) & mask_;
+  }
 }
 
 // ---------------------------------------------------------------- grouping
 
-namespace {
-
-// Cell ids of all points (first-seen order) and the table that maps cells to
-// them; -1 for points outside the frame. Sequential hashing is fast because
-// consecutive LiDAR points usually share a cell (last-key shortcut).
-std::vector<std::int32_t> assign_cells(const PointView& points, const GridFrame& frame, CellTable& table,
-                                       std::vector<std::array<std::int64_t, 3>>* cells_out,
-                                       std::size_t expected_cells) {
-  table.reserve(expected_cells);
-  std::vector<std::int32_t> cell_of(static_cast<std::size_t>(points.n));
+QueryGroups group_queries(const PointView& queries, const GridFrame& frame) {
+  QueryGroups groups;
+  if (queries.n == 0) {
+    groups.runs.push_back(0);
+    return groups;
+  }
+  // Hash queries to their cell (sequential: queries are few compared with
+  // the indexed points), then counting-sort them by cell.
+  CellTable table;
+  table.reserve(static_cast<std::size_t>(queries.n / 4 + 16));
+  std::vector<std::int32_t> cell_of(static_cast<std::size_t>(queries.n));
+  std::vector<std::uint64_t> keys;
   std::uint64_t last_key = CellTable::kEmpty;
   std::int32_t last_id = -1;
-  for (std::int64_t i = 0; i < points.n; ++i) {
-    const auto c = frame.cell_of(points[i]);
+  for (std::int64_t i = 0; i < queries.n; ++i) {
+    const Cell c = frame.cell_of(queries[i]);
     if (!GridFrame::inside(c)) {
       cell_of[i] = -1;
       continue;
@@ -137,169 +160,309 @@ std::vector<std::int32_t> assign_cells(const PointView& points, const GridFrame&
       const std::size_t before = table.size();
       last_id = table.insert(key);
       last_key = key;
-      if (cells_out && table.size() != before) cells_out->push_back(c);
+      if (table.size() != before) keys.push_back(key);
     }
     cell_of[i] = last_id;
   }
-  return cell_of;
+  // Spatial order of the groups: by key.
+  const std::size_t ngroups = keys.size();
+  std::vector<std::int32_t> by_key(ngroups);
+  std::iota(by_key.begin(), by_key.end(), 0);
+  std::sort(by_key.begin(), by_key.end(), [&](std::int32_t a, std::int32_t b) { return keys[a] < keys[b]; });
+  std::vector<std::int32_t> rank(ngroups);
+  for (std::size_t g = 0; g < ngroups; ++g) rank[by_key[g]] = static_cast<std::int32_t>(g);
+  groups.runs.assign(ngroups + 1, 0);
+  groups.cells.resize(ngroups);
+  for (std::size_t g = 0; g < ngroups; ++g) groups.cells[g] = GridFrame::unpack(keys[by_key[g]]);
+  for (std::int64_t i = 0; i < queries.n; ++i) {
+    if (cell_of[i] >= 0) ++groups.runs[rank[cell_of[i]] + 1];
+  }
+  for (std::size_t g = 0; g < ngroups; ++g) groups.runs[g + 1] += groups.runs[g];
+  std::vector<std::int64_t> cursor(groups.runs.begin(), groups.runs.end() - 1);
+  groups.order.resize(static_cast<std::size_t>(groups.runs[ngroups]));
+  for (std::int64_t i = 0; i < queries.n; ++i) {
+    if (cell_of[i] >= 0) groups.order[cursor[rank[cell_of[i]]]++] = i;
+  }
+  return groups;
 }
+
+// ---------------------------------------------------------------- CellIndex
+
+CellIndex::CellIndex(const std::vector<PointView>& sets, double radius, bool keep_indices, int num_threads)
+    : radius_(radius), r2_(radius * radius), num_sets_(static_cast<int>(sets.size())) {
+  if (!(radius > 0.0) || !std::isfinite(radius)) {
+    throw InvalidArgument("radius must be a positive finite number, got " + std::to_string(radius));
+  }
+  if (sets.empty()) throw InvalidArgument("a CellIndex needs at least one point set");
+  std::int64_t total = 0;
+  for (const PointView& s : sets) total += s.n;
+  if (total >= std::numeric_limits<std::int32_t>::max()) {
+    throw InvalidArgument("an index holds fewer than 2^31 points, got " + std::to_string(total));
+  }
+  std::array<double, 3> lo, hi;
+  GridFrame::bounds(sets, lo, hi);
+  frame_ = GridFrame(2.0 * radius * (1.0 + kCellMargin), lo, hi);
+  groups_ = frame_.halved();
+  build(sets, keep_indices, num_threads);
+}
+
+namespace {
+
+// Uninitialised storage for the build's large scratch arrays (std::vector
+// would zero hundreds of megabytes only to overwrite them).
+template <typename T>
+std::unique_ptr<T[]> scratch(std::size_t n) {
+  return std::unique_ptr<T[]>(new T[n]);
+}
+
+// Tile ids: a dense box of tiles when it is small (the usual case: a city
+// block or a route), else a hash table filled by a sequential pre-pass.
+// Ids follow tile-key order either way, so the layout is deterministic.
+class TileMap {
+ public:
+  static constexpr std::int64_t kMaxDense = std::int64_t(1) << 18;
+
+  TileMap(const Cell& lo, const Cell& hi) : lo_(lo) {
+    for (int a = 0; a < 3; ++a) dims_[a] = hi[a] - lo[a] + 1;
+    dense_ = dims_[0] * dims_[1] * dims_[2] <= kMaxDense;
+  }
+  bool dense() const { return dense_; }
+  std::int64_t size() const { return dense_ ? dims_[0] * dims_[1] * dims_[2] : static_cast<std::int64_t>(keys_.size()); }
+  // Sparse mode: registers every tile (call for each point, then finish()).
+  void add(const Cell& tile) {
+    const std::uint64_t key = GridFrame::pack(tile);
+    if (key != last_) {
+      last_ = key;
+      const std::size_t before = table_.size();
+      table_.insert(key);
+      if (table_.size() != before) keys_.push_back(key);
+    }
+  }
+  void finish() {
+    std::sort(keys_.begin(), keys_.end());
+    table_.reserve(keys_.size());
+    for (std::uint64_t k : keys_) table_.insert(k);
+  }
+  std::int32_t id(const Cell& tile) const {
+    if (dense_) {
+      return static_cast<std::int32_t>(((tile[0] - lo_[0]) * dims_[1] + (tile[1] - lo_[1])) * dims_[2] +
+                                       (tile[2] - lo_[2]));
+    }
+    return table_.find(GridFrame::pack(tile));
+  }
+  Cell tile(std::int64_t id) const {
+    if (!dense_) return GridFrame::unpack(keys_[id]);
+    return Cell{lo_[0] + id / (dims_[1] * dims_[2]), lo_[1] + (id / dims_[2]) % dims_[1], lo_[2] + id % dims_[2]};
+  }
+
+ private:
+  Cell lo_;
+  std::array<std::int64_t, 3> dims_;
+  bool dense_;
+  CellTable table_;
+  std::vector<std::uint64_t> keys_;
+  std::uint64_t last_ = CellTable::kEmpty;
+};
 
 }  // namespace
 
-QueryBlocks group_queries(const PointView& queries, const GridFrame& frame, int /*num_threads*/) {
-  QueryBlocks blocks;
-  CellTable table;
-  const std::vector<std::int32_t> cell_of =
-      assign_cells(queries, frame, table, &blocks.cells, static_cast<std::size_t>(queries.n / 4 + 16));
-  const std::size_t ncells = table.size();
-  std::vector<std::int64_t> start(ncells + 1, 0);
-  for (std::int64_t i = 0; i < queries.n; ++i) {
-    if (cell_of[i] >= 0) ++start[cell_of[i] + 1];
+void CellIndex::build(const std::vector<PointView>& sets, bool keep_indices, int num_threads) {
+  const int S = num_sets_;
+  std::vector<std::int64_t> set_offset(S + 1, 0);
+  for (int s = 0; s < S; ++s) set_offset[s + 1] = set_offset[s] + sets[s].n;
+  const std::int64_t total = set_offset[S];
+  const int threads = std::max<int>(1, std::min<std::int64_t>(resolve_threads(num_threads), total / 65536 + 1));
+
+  // Global point g (0 <= g < total) is row g - set_offset[s] of set s; `s`
+  // is a cursor that only moves forward within a chunk.
+  auto point_at = [&](std::int64_t g, int& s) -> const float* {
+    while (g >= set_offset[s + 1]) ++s;
+    return sets[s][g - set_offset[s]];
+  };
+  auto tile_of = [](const Cell& c) { return Cell{c[0] >> kTileBits, c[1] >> kTileBits, c[2] >> kTileBits}; };
+  auto cell_in_tile = [](const Cell& c) {
+    return static_cast<std::uint16_t>(((c[0] & kTileMask) << (2 * kTileBits)) | ((c[1] & kTileMask) << kTileBits) |
+                                      (c[2] & kTileMask));
+  };
+
+  Cell lo_tile{0, 0, 0}, hi_tile{0, 0, 0};
+  {
+    std::array<double, 3> lo, hi;
+    GridFrame::bounds(sets, lo, hi);
+    const float flo[3] = {float(lo[0]), float(lo[1]), float(lo[2])};
+    const float fhi[3] = {float(hi[0]), float(hi[1]), float(hi[2])};
+    lo_tile = tile_of(frame_.cell_of(flo));
+    hi_tile = tile_of(frame_.cell_of(fhi));
   }
-  for (std::size_t c = 0; c < ncells; ++c) start[c + 1] += start[c];
-  blocks.runs = start;
-  blocks.order.resize(static_cast<std::size_t>(start[ncells]));
-  for (std::int64_t i = 0; i < queries.n; ++i) {
-    if (cell_of[i] >= 0) blocks.order[start[cell_of[i]]++] = i;
+  TileMap tiles(lo_tile, hi_tile);
+  if (!tiles.dense()) {
+    int s = 0;
+    for (std::int64_t g = 0; g < total; ++g) tiles.add(tile_of(frame_.cell_of(point_at(g, s))));
+    tiles.finish();
   }
-  return blocks;
+  const std::int64_t ntiles = tiles.size();
+
+  // Pass 1: per-chunk tile histograms. (One loop iteration per chunk, so the
+  // layout never depends on how many threads OpenMP actually grants.)
+  std::vector<std::int64_t> chunk(threads + 1);
+  for (int t = 0; t <= threads; ++t) chunk[t] = total * t / threads;
+  std::vector<std::vector<std::int64_t>> cursor(threads);
+#pragma omp parallel for schedule(static, 1) num_threads(threads)
+  for (int t = 0; t < threads; ++t) {
+    std::vector<std::int64_t>& count = cursor[t];
+    count.assign(static_cast<std::size_t>(ntiles), 0);
+    int s = 0;
+    for (std::int64_t g = chunk[t]; g < chunk[t + 1]; ++g) ++count[tiles.id(tile_of(frame_.cell_of(point_at(g, s))))];
+  }
+  // Write cursors per (chunk, tile): chunks in order within each tile keep
+  // the scatter stable (set order, then row order).
+  std::vector<std::int64_t> tile_start(static_cast<std::size_t>(ntiles) + 1, 0);
+  for (std::int64_t k = 0; k < ntiles; ++k) {
+    std::int64_t at = tile_start[k];
+    for (int t = 0; t < threads; ++t) {
+      const std::int64_t n = cursor[t][k];
+      cursor[t][k] = at;
+      at += n;
+    }
+    tile_start[k + 1] = at;
+  }
+
+  // Pass 2: scatter one 16-byte record per point to tile order.
+  struct Staged {
+    float xyz[3];
+    std::uint16_t cell;  // cell within the tile
+    std::uint16_t set;
+  };
+  auto staged = scratch<Staged>(static_cast<std::size_t>(total));
+  auto staged_row = scratch<std::int32_t>(keep_indices ? static_cast<std::size_t>(total) : 0);
+#pragma omp parallel for schedule(static, 1) num_threads(threads)
+  for (int t = 0; t < threads; ++t) {
+    std::vector<std::int64_t>& cur = cursor[t];
+    int s = 0;
+    for (std::int64_t g = chunk[t]; g < chunk[t + 1]; ++g) {
+      const float* p = point_at(g, s);
+      const Cell c = frame_.cell_of(p);
+      const std::int64_t at = cur[tiles.id(tile_of(c))]++;
+      staged[at] = Staged{{p[0], p[1], p[2]}, cell_in_tile(c), static_cast<std::uint16_t>(s)};
+      if (keep_indices) staged_row[at] = static_cast<std::int32_t>(g - set_offset[s]);
+    }
+  }
+  cursor.clear();
+
+  // Pass 3: within each tile (a cache-sized problem), a stable counting sort
+  // by cell; record each non-empty cell and where each set starts in it.
+  x_.resize(static_cast<std::size_t>(total));
+  y_.resize(static_cast<std::size_t>(total));
+  z_.resize(static_cast<std::size_t>(total));
+  if (keep_indices) original_.resize(static_cast<std::size_t>(total));
+  std::vector<std::vector<std::uint64_t>> cell_keys(static_cast<std::size_t>(ntiles));
+  std::vector<std::vector<std::int32_t>> cell_sets(static_cast<std::size_t>(ntiles));
+#pragma omp parallel num_threads(threads)
+  {
+    std::vector<std::int32_t> count(kTileCells + 1);
+    std::vector<std::int32_t> rank_of_cell(kTileCells);
+    std::vector<std::int32_t> set_count;
+#pragma omp for schedule(dynamic, 4)
+    for (std::int64_t k = 0; k < ntiles; ++k) {
+      const std::int64_t b = tile_start[k], e = tile_start[k + 1];
+      if (b == e) continue;
+      std::fill(count.begin(), count.end(), 0);
+      for (std::int64_t i = b; i < e; ++i) ++count[staged[i].cell + 1];
+      const Cell tile = tiles.tile(k);
+      std::vector<std::uint64_t>& keys = cell_keys[k];
+      std::int32_t ranked = 0;
+      for (int c = 0; c < kTileCells; ++c) {
+        rank_of_cell[c] = count[c + 1] ? ranked++ : -1;
+        if (count[c + 1]) {
+          keys.push_back(GridFrame::pack(Cell{(tile[0] << kTileBits) | (c >> (2 * kTileBits)),
+                                              (tile[1] << kTileBits) | ((c >> kTileBits) & kTileMask),
+                                              (tile[2] << kTileBits) | (c & kTileMask)}));
+        }
+        count[c + 1] += count[c];
+      }
+      set_count.assign(keys.size() * S, 0);
+      for (std::int64_t i = b; i < e; ++i) {
+        const Staged& st = staged[i];
+        const std::int64_t at = b + count[st.cell]++;
+        x_[at] = st.xyz[0];
+        y_[at] = st.xyz[1];
+        z_[at] = st.xyz[2];
+        if (keep_indices) original_[at] = staged_row[i];
+        ++set_count[static_cast<std::size_t>(rank_of_cell[st.cell]) * S + st.set];
+      }
+      std::vector<std::int32_t>& starts = cell_sets[k];
+      starts.resize(set_count.size());
+      std::int32_t at = static_cast<std::int32_t>(b);
+      for (std::size_t j = 0; j < set_count.size(); ++j) {
+        starts[j] = at;
+        at += set_count[j];
+      }
+    }
+  }
+  staged.reset();
+  staged_row.reset();
+
+  // Pass 4: global cell ids (tile order), set starts and the hash table.
+  std::vector<std::int64_t> first_cell(static_cast<std::size_t>(ntiles) + 1, 0);
+  for (std::int64_t k = 0; k < ntiles; ++k) first_cell[k + 1] = first_cell[k] + cell_keys[k].size();
+  const std::int64_t ncells = first_cell[ntiles];
+  set_start_.resize(static_cast<std::size_t>(ncells) * S + 1);
+  set_start_[static_cast<std::size_t>(ncells) * S] = static_cast<std::int32_t>(total);
+  table_.reserve(static_cast<std::size_t>(ncells));
+#pragma omp parallel for schedule(dynamic, 4) num_threads(threads)
+  for (std::int64_t k = 0; k < ntiles; ++k) {
+    std::copy(cell_sets[k].begin(), cell_sets[k].end(), set_start_.begin() + first_cell[k] * S);
+    for (std::size_t j = 0; j < cell_keys[k].size(); ++j) {
+      table_.insert_unique_concurrent(cell_keys[k][j], static_cast<std::int32_t>(first_cell[k] + j));
+    }
+  }
+  table_.set_size(static_cast<std::size_t>(ncells));
+}
+
+void CellIndex::collect_in(const float* q, std::int32_t id, int s, std::vector<std::int64_t>& out) const {
+  const std::int32_t begin = set_start_[static_cast<std::size_t>(id) * num_sets_ + s];
+  const std::int32_t end = set_start_[static_cast<std::size_t>(id) * num_sets_ + s + 1];
+  for (std::int32_t j = begin; j < end; ++j) {
+    const double dx = static_cast<double>(x_[j]) - q[0];
+    const double dy = static_cast<double>(y_[j]) - q[1];
+    const double dz = static_cast<double>(z_[j]) - q[2];
+    if (dx * dx + dy * dy + dz * dz < r2_) out.push_back(original_[j]);
+  }
+}
+
+std::size_t CellIndex::memory_bytes() const {
+  return (x_.capacity() + y_.capacity() + z_.capacity()) * sizeof(float) + original_.capacity() * sizeof(std::int32_t) +
+         set_start_.capacity() * sizeof(std::int32_t) + table_.memory_bytes();
 }
 
 // ---------------------------------------------------------------- RadiusGrid
 
-RadiusGrid::RadiusGrid(const PointView& points, double radius, bool keep_indices, int num_threads) {
-  if (!(radius > 0.0) || !std::isfinite(radius)) {
-    throw InvalidArgument("radius must be a positive finite number, got " + std::to_string(radius));
-  }
-  std::array<double, 3> lo, hi;
-  {
-    const int threads = resolve_threads(num_threads);
-    (void)threads;
-    GridFrame::bounds(points, lo, hi);
-  }
-  frame_ = GridFrame(radius, lo, hi);
-  build(points, keep_indices);
-}
-
-RadiusGrid::RadiusGrid(const PointView& points, const GridFrame& frame, bool keep_indices, int /*num_threads*/)
-    : frame_(frame) {
-  build(points, keep_indices);
-}
-
-void RadiusGrid::build(const PointView& points, bool keep_indices) {
-  if (points.n > std::numeric_limits<std::int32_t>::max()) {
-    throw InvalidArgument("a RadiusGrid holds at most 2^31 - 1 points, got " + std::to_string(points.n));
-  }
-  const std::vector<std::int32_t> cell_of =
-      assign_cells(points, frame_, table_, nullptr, static_cast<std::size_t>(points.n / 8 + 16));
-  const std::size_t ncells = table_.size();
-  cell_start_.assign(ncells + 1, 0);
-  for (std::int64_t i = 0; i < points.n; ++i) {
-    if (cell_of[i] < 0) {
-      throw InvalidArgument("point outside the grid frame at row " + std::to_string(i));
-    }
-    ++cell_start_[cell_of[i] + 1];
-  }
-  for (std::size_t c = 0; c < ncells; ++c) cell_start_[c + 1] += cell_start_[c];
-  std::vector<std::int32_t> cursor(cell_start_.begin(), cell_start_.end() - 1);
-  xyz_.resize(static_cast<std::size_t>(points.n) * 3);
-  if (keep_indices) original_.resize(static_cast<std::size_t>(points.n));
-  for (std::int64_t i = 0; i < points.n; ++i) {
-    const std::int32_t slot = cursor[cell_of[i]]++;
-    const float* p = points[i];
-    float* dst = &xyz_[static_cast<std::size_t>(slot) * 3];
-    dst[0] = p[0];
-    dst[1] = p[1];
-    dst[2] = p[2];
-    if (keep_indices) original_[slot] = static_cast<std::int32_t>(i);
-  }
-}
-
-void RadiusGrid::neighbor_cells(const std::array<std::int64_t, 3>& cell, std::vector<CellRange>& out) const {
-  if (table_.size() == 0) return;
-  for (std::int64_t dx = -1; dx <= 1; ++dx) {
-    for (std::int64_t dy = -1; dy <= 1; ++dy) {
-      for (std::int64_t dz = -1; dz <= 1; ++dz) {
-        const std::array<std::int64_t, 3> c{cell[0] + dx, cell[1] + dy, cell[2] + dz};
-        if (!GridFrame::inside(c)) continue;
-        const std::int32_t id = table_.find(GridFrame::pack(c));
-        if (id < 0) continue;
-        out.push_back(CellRange{cell_start_[id], cell_start_[id + 1], c});
-      }
-    }
-  }
-}
-
-std::int32_t RadiusGrid::count_in(const float* q, const std::vector<CellRange>& cells) const {
-  const double r2 = frame_.radius() * frame_.radius();
-  const double qx = q[0], qy = q[1], qz = q[2];
-  std::int32_t n = 0;
-  for (const CellRange& range : cells) {
-    if (frame_.min_dist2(q, range.cell) >= r2) continue;
-    const float* p = &xyz_[static_cast<std::size_t>(range.begin) * 3];
-    for (std::int32_t j = range.begin; j < range.end; ++j, p += 3) {
-      const double dx = static_cast<double>(p[0]) - qx;
-      const double dy = static_cast<double>(p[1]) - qy;
-      const double dz = static_cast<double>(p[2]) - qz;
-      n += (dx * dx + dy * dy + dz * dz) < r2;
-    }
-  }
-  return n;
-}
+RadiusGrid::RadiusGrid(const PointView& points, double radius, bool keep_indices, int num_threads)
+    : index_(std::vector<PointView>{points}, radius, keep_indices, num_threads), keep_indices_(keep_indices) {}
 
 void RadiusGrid::count(const PointView& queries, std::int32_t* out, int num_threads) const {
   std::fill(out, out + queries.n, 0);
-  const QueryBlocks blocks = group_queries(queries, frame_, num_threads);
-  const std::int64_t nruns = static_cast<std::int64_t>(blocks.cells.size());
-#pragma omp parallel num_threads(resolve_threads(num_threads))
-  {
-    std::vector<CellRange> cells;
-#pragma omp for schedule(dynamic, 64)
-    for (std::int64_t r = 0; r < nruns; ++r) {
-      cells.clear();
-      neighbor_cells(blocks.cells[r], cells);
-      for (std::int64_t k = blocks.runs[r]; k < blocks.runs[r + 1]; ++k) {
-        const std::int64_t i = blocks.order[k];
-        out[i] = count_in(queries[i], cells);
-      }
+  index_.for_each_query(queries, num_threads, [&](std::int64_t row, const float* q, const std::vector<FoundCell>& cells) {
+    std::int32_t n = 0;
+    for (const FoundCell& c : cells) {
+      if (index_.may_reach(q, c.cell)) n += index_.count_in(q, c.id, 0);
     }
-  }
+    out[row] = n;
+  });
 }
 
 NeighborLists RadiusGrid::search(const PointView& queries, int num_threads) const {
-  if (original_.empty() && size() > 0) {
+  if (!keep_indices_) {
     throw InvalidArgument("this RadiusGrid was built without indices; rebuild with keep_indices=true");
   }
-  const double r2 = frame_.radius() * frame_.radius();
-  const QueryBlocks blocks = group_queries(queries, frame_, num_threads);
-  const std::int64_t nruns = static_cast<std::int64_t>(blocks.cells.size());
-  // Per-query lists first, then one CSR copy in the caller's order.
   std::vector<std::vector<std::int64_t>> found(static_cast<std::size_t>(queries.n));
-#pragma omp parallel num_threads(resolve_threads(num_threads))
-  {
-    std::vector<CellRange> cells;
-#pragma omp for schedule(dynamic, 64)
-    for (std::int64_t r = 0; r < nruns; ++r) {
-      cells.clear();
-      neighbor_cells(blocks.cells[r], cells);
-      for (std::int64_t k = blocks.runs[r]; k < blocks.runs[r + 1]; ++k) {
-        const std::int64_t i = blocks.order[k];
-        const float* q = queries[i];
-        std::vector<std::int64_t>& list = found[i];
-        for (const CellRange& range : cells) {
-          if (frame_.min_dist2(q, range.cell) >= r2) continue;
-          for (std::int32_t j = range.begin; j < range.end; ++j) {
-            const float* p = &xyz_[static_cast<std::size_t>(j) * 3];
-            const double dx = static_cast<double>(p[0]) - q[0];
-            const double dy = static_cast<double>(p[1]) - q[1];
-            const double dz = static_cast<double>(p[2]) - q[2];
-            if (dx * dx + dy * dy + dz * dz < r2) list.push_back(original_[j]);
-          }
-        }
-        std::sort(list.begin(), list.end());
-      }
+  index_.for_each_query(queries, num_threads, [&](std::int64_t row, const float* q, const std::vector<FoundCell>& cells) {
+    std::vector<std::int64_t>& list = found[row];
+    for (const FoundCell& c : cells) {
+      if (index_.may_reach(q, c.cell)) index_.collect_in(q, c.id, 0, list);
     }
-  }
+    std::sort(list.begin(), list.end());
+  });
   NeighborLists result;
   result.offsets.resize(static_cast<std::size_t>(queries.n) + 1, 0);
   for (std::int64_t i = 0; i < queries.n; ++i) {
@@ -311,11 +474,6 @@ NeighborLists RadiusGrid::search(const PointView& queries, int num_threads) cons
     std::copy(found[i].begin(), found[i].end(), result.indices.begin() + result.offsets[i]);
   }
   return result;
-}
-
-std::size_t RadiusGrid::memory_bytes() const {
-  return xyz_.capacity() * sizeof(float) + original_.capacity() * sizeof(std::int32_t) +
-         cell_start_.capacity() * sizeof(std::int32_t) + table_.memory_bytes();
 }
 
 }  // namespace rote

@@ -34,7 +34,7 @@ std::vector<float> aggregate_traversal(const std::vector<PointView>& frames, con
 std::vector<float> voxel_downsample(const PointView& points, double voxel_size);
 
 // Inverse of a rigid 4x4 transform [R t; 0 1] (row-major). Throws if the
-// matrix is not rigid (last row not 0 0 0 1 or R not orthonormal).
+// matrix is not rigid (last row not 0 0 0 1, R not orthonormal, or a reflection).
 std::array<double, 16> invert_rigid(const double* m);
 
 }  // namespace rote

@@ -1,10 +1,10 @@
 // Persistency prior (PP-score, SPEC section 2) of query points against T
 // repeated traversals of the same place.
 //
-// One RadiusGrid per traversal, all on one shared lattice, so that a block of
-// queries in one cell looks up its 27 neighbour cells once per traversal. The
-// per-traversal counts of a query are reduced to its entropy score in the
-// same pass, without materialising the (N, T) count matrix.
+// The T traversals share one CellIndex (points stored cell by cell, traversal
+// by traversal within a cell), so a query's 8 candidate cells are looked up
+// once for all traversals, and its per-traversal counts are reduced to the
+// entropy score in the same pass.
 #pragma once
 
 #include <cstdint>
@@ -23,10 +23,10 @@ class TraversalIndex {
   // Traversals may be empty (their counts are 0); there must be at least two.
   TraversalIndex(const std::vector<PointView>& traversals, double radius, int num_threads = 0);
 
-  int num_traversals() const { return static_cast<int>(grids_.size()); }
-  double radius() const { return frame_.radius(); }
-  std::size_t memory_bytes() const;
-  std::int64_t num_points() const;
+  int num_traversals() const { return index_.num_sets(); }
+  double radius() const { return index_.radius(); }
+  std::size_t memory_bytes() const { return index_.memory_bytes(); }
+  std::int64_t num_points() const { return index_.num_points(); }
 
   // Row-major (n, T): neighbours of each query strictly within the radius.
   void counts(const PointView& queries, std::int32_t* out, int num_threads = 0) const;
@@ -34,11 +34,12 @@ class TraversalIndex {
   void ppscore(const PointView& queries, float* out, int num_threads = 0) const;
 
  private:
+  static const std::vector<PointView>& checked(const std::vector<PointView>& traversals);
+  // Calls emit(row, counts) with the T counts of every query in the lattice.
   template <typename Emit>
-  void for_each_query(const PointView& queries, int num_threads, Emit&& emit) const;
+  void for_each_count(const PointView& queries, int num_threads, Emit&& emit) const;
 
-  GridFrame frame_;
-  std::vector<RadiusGrid> grids_;
+  CellIndex index_;
 };
 
 }  // namespace rote

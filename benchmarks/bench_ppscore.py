@@ -1,0 +1,137 @@
+"""PP-scores: rote vs. the alternatives a user would otherwise use.
+
+Workload (fixed seed): 5 traversals of about 1.5 M points each over a
+160 m x 160 m street grid, a 120,000-point scan, r = 0.3 m. Times index
+build and query for
+
+* rote.compute_ppscore (voxel-hash grid, OpenMP),
+* scipy.spatial.cKDTree, one tree per traversal, query_ball_point with
+  return_length=True (what the authors' code does), workers=1 and -1,
+* Open3D's open3d.core.nns.NearestNeighborSearch fixed-radius search,
+
+checks that every method gives the same counts (SciPy counts distance <= r,
+so it gets np.nextafter(r, 0)), and prints seconds, ratios and memory.
+
+    python benchmarks/bench_ppscore.py [--points 1500000] [--scan 120000] [--threads N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _workloads import street_traversals  # noqa: E402
+
+import rote  # noqa: E402
+
+
+def timed(fn):
+    t0 = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t0
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def run_rote(travs, scan, r, threads):
+    index, t_build = timed(lambda: rote.TraversalIndex(travs, r, num_threads=threads))
+    counts, t_query = timed(lambda: index.counts(scan, num_threads=threads))
+    tau, t_score = timed(lambda: index.ppscore(scan, num_threads=threads))
+    _, t_total = timed(lambda: rote.compute_ppscore(scan, travs, r, num_threads=threads))
+    return counts, tau, t_build, t_query, t_score, t_total, index.memory_bytes
+
+
+def run_scipy(travs, scan, r, workers):
+    from scipy.spatial import cKDTree
+
+    r_incl = np.nextafter(np.float64(r), 0)  # cKDTree counts <= r; rote counts < r
+    t_build = t_query = 0.0
+    cols = []
+    for t in travs:
+        tree, dt = timed(lambda: cKDTree(t))
+        t_build += dt
+        c, dt = timed(lambda: tree.query_ball_point(scan, r_incl, return_length=True, workers=workers))
+        t_query += dt
+        cols.append(c)
+        del tree
+    return np.stack(cols, axis=1), t_build, t_query
+
+
+def run_open3d(travs, scan, r):
+    import open3d.core as o3c
+
+    q = o3c.Tensor(scan)
+    t_build = t_query = 0.0
+    cols = []
+    for t in travs:
+        nns = o3c.nns.NearestNeighborSearch(o3c.Tensor(t))
+        _, dt = timed(lambda: nns.fixed_radius_index(r))
+        t_build += dt
+        (idx, dist, splits), dt = timed(lambda: nns.fixed_radius_search(q, r, sort=False))
+        t_query += dt
+        splits = splits.numpy()
+        d2 = dist.numpy()
+        counts = np.diff(splits)
+        # Drop any neighbour at or beyond r in float32 so that counts compare.
+        far = d2 >= np.float32(r) * np.float32(r)
+        if far.any():
+            counts = counts - np.add.reduceat(far.astype(np.int64), splits[:-1]) * (counts > 0)
+        cols.append(counts)
+    return np.stack(cols, axis=1), t_build, t_query
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--points", type=int, default=1_500_000, help="points per traversal")
+    ap.add_argument("--scan", type=int, default=120_000, help="points in the scan")
+    ap.add_argument("--traversals", type=int, default=5)
+    ap.add_argument("--radius", type=float, default=0.3)
+    ap.add_argument("--threads", type=int, default=None, help="rote threads (default: all cores)")
+    ap.add_argument("--skip-open3d", action="store_true")
+    args = ap.parse_args()
+
+    print(f"workload: {args.traversals} traversals x {args.points:,} points, scan {args.scan:,} points, "
+          f"r = {args.radius} m, {os.cpu_count()} cores")
+    (travs, scan), dt = timed(lambda: street_traversals(args.traversals, args.points, scan_points=args.scan))
+    n_ref = sum(len(t) for t in travs)
+    input_bytes = sum(t.nbytes for t in travs)
+    print(f"  generated in {dt:.1f} s; peak RSS after generation {peak_rss_mb():.0f} MB")
+
+    rc, tau, rb, rq, rs, rt, mem = run_rote(travs, scan, args.radius, args.threads)
+    rows = [("rote (grid, OpenMP)", rb, rq, rt)]
+    print(f"  rote: counts in {rq:.3f} s, counts + PP-score in {rs:.3f} s; compute_ppscore end to end {rt:.3f} s")
+    print(f"  rote index memory: {mem / 1e6:.1f} MB = {mem / n_ref:.2f} bytes per reference point "
+          f"(input: {input_bytes / n_ref:.0f} bytes per point, not counted)")
+
+    results = {}
+    for workers in (1, -1):
+        c, b, q = run_scipy(travs, scan, args.radius, workers)
+        results[f"scipy cKDTree workers={workers}"] = c
+        rows.append((f"scipy cKDTree workers={workers}", b, q, b + q))
+    if not args.skip_open3d:
+        c, b, q = run_open3d(travs, scan, args.radius)
+        results["open3d NearestNeighborSearch"] = c
+        rows.append(("open3d NearestNeighborSearch", b, q, b + q))
+
+    for name, c in results.items():
+        same = np.array_equal(c, rc)
+        print(f"  counts identical to rote: {name}: {'yes' if same else 'NO (%d of %d differ)' % ((c != rc).sum(), c.size)}")
+
+    print()
+    print(f"{'method':32s} {'build s':>9s} {'query s':>9s} {'total s':>9s} {'total / rote':>13s}")
+    for name, b, q, t in rows:
+        print(f"{name:32s} {b:9.3f} {q:9.3f} {t:9.3f} {t / rt:13.1f}x")
+    print(f"\n(rote total = compute_ppscore end to end: index build + counts + score.) "
+          f"Peak RSS of this process: {peak_rss_mb():.0f} MB")
+
+
+if __name__ == "__main__":
+    main()
