@@ -49,7 +49,8 @@ def _ap_from_matches(matched: np.ndarray, scores: np.ndarray, npos: int) -> floa
     prec_grid = np.interp(_RECALL_GRID, rec, prec, right=0)
     p = prec_grid[round(100 * _MIN_RECALL) + 1:] - _MIN_PRECISION
     p[p < 0] = 0
-    return float(np.mean(p)) / (1.0 - _MIN_PRECISION)
+    # mean(0.9) / 0.9 can round to 1 + 4e-16: keep the documented [0, 1].
+    return min(1.0, float(np.mean(p)) / (1.0 - _MIN_PRECISION))
 
 
 def _as_thresholds(thresholds):
