@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+import time
 
 import numpy as np
 
@@ -118,12 +118,14 @@ class _Inputs:
     """Validated, concatenated annotations and their overlap matrices."""
 
     def __init__(self, gt_annos, dt_annos, gt_fields, dt_fields, metrics, num_threads):
+        t0 = time.perf_counter()
         check_pair(gt_annos, dt_annos)
         self.gt: Batch = collect(gt_annos, "gt_annos", gt_fields)
         self.dt: Batch = collect(dt_annos, "dt_annos", dt_fields)
         self.threads = as_threads(num_threads)
         self.overlaps = {}
         gc, dc = self.gt.counts, self.dt.counts
+        t1 = time.perf_counter()
         if "bbox" in metrics or "aos" in metrics:
             iou, over = _core.eval_image_box_overlaps(self.gt["bbox"], self.dt["bbox"], gc, dc, self.threads)
             self.overlaps["bbox"] = iou
@@ -139,12 +141,15 @@ class _Inputs:
             if want_3d:
                 self.overlaps["3d"] = d3
         self._cache = {}
+        # Seconds spent per stage (reported by benchmarks/bench_eval.py).
+        self.timings = {"validate": t1 - t0, "overlaps": time.perf_counter() - t1, "matching": 0.0}
 
     def curve(self, metric: str, gt_status, dt_status, min_overlap: float, key) -> dict:
         """AP data for one metric and status assignment, cached by ``key``."""
         base = "bbox" if metric == "aos" else metric  # AOS comes with the 2D matching
         full_key = (base, min_overlap) + tuple(key)
         if full_key not in self._cache:
+            t0 = time.perf_counter()
             kwargs = {}
             if base == "bbox":
                 kwargs = dict(gt_alpha=self.gt["alpha"], dt_alpha=self.dt["alpha"]) if "alpha" in self.gt.fields else {}
@@ -153,6 +158,7 @@ class _Inputs:
                 self.overlaps[base], self.gt.counts, self.dt.counts, gt_status, dt_status, self.dt["score"],
                 float(min_overlap), num_sample_pts=_NUM_SAMPLE_PTS, num_threads=self.threads, **kwargs)
             self._cache[full_key] = _curve_to_ap(raw)
+            self.timings["matching"] += time.perf_counter() - t0
         return self._cache[full_key]
 
 
@@ -451,7 +457,9 @@ def evaluate(gt_annos, dt_annos, classes=("Car", "Pedestrian", "Cyclist"), *, me
                 for ov in ("strict", "loose"):
                     data[(m, c, d, ov)] = inp.curve(m, gs, ds, OVERLAPS[ov][m][c], ("difficulty", c, d))
     title = "KITTI-metric AP (%), easy / moderate / hard"
-    return KittiResult(cls_keys, list(DIFFICULTIES), ms, data, title)
+    result = KittiResult(cls_keys, list(DIFFICULTIES), ms, data, title)
+    result.timings = inp.timings
+    return result
 
 
 def evaluate_by_range(gt_annos, dt_annos, classes=("Car", "Pedestrian", "Cyclist"),
@@ -482,4 +490,6 @@ def evaluate_by_range(gt_annos, dt_annos, classes=("Car", "Pedestrian", "Cyclist
                 for ov in ("strict", "loose"):
                     data[(m, c, _range_label(r), ov)] = inp.curve(m, gs, ds, OVERLAPS[ov][m][c], ("range", c, r))
     title = f"KITTI-metric AP (%) by depth range (m), convention '{convention}'"
-    return RangeResult(cls_keys, rs, ms, data, title, convention)
+    result = RangeResult(cls_keys, rs, ms, data, title, convention)
+    result.timings = inp.timings
+    return result
