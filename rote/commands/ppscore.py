@@ -7,21 +7,114 @@ from pathlib import Path
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("ppscore", help="compute PP-scores (persistency priors)",
-                              description="Compute PP-scores of scans against repeated traversals.")
+    p = subparsers.add_parser(
+        "ppscore", help="compute PP-scores (persistency priors)",
+        description="Compute the PP-score of every point of every scan of DATASET (KITTI layout with poses/ and "
+                    "traversals.json, e.g. from `rote simulate`) against the other traversals of the same place; "
+                    "writes DATASET/ppscore/NNNNNN.npy. Resumable: finished scans are skipped. With point_labels/ "
+                    "it reports the AUROC of 1 - PP-score for mobile objects vs. background.")
+    p.add_argument("dataset", nargs="?", help="dataset folder (KITTI layout)")
+    p.add_argument("--mode", choices=("map", "reference"), default="map",
+                   help="map: one index per traversal over the whole route, built once (default, fast); "
+                        "reference: the authors' Lyft rule, frames 0-70 m ahead re-aggregated for each scan")
+    p.add_argument("--split", default=None, help="only the scans of ImageSets/SPLIT.txt (default: every scan)")
+    p.add_argument("--output", default="ppscore", help="folder name inside the dataset (default ppscore)")
+    p.add_argument("--match-distance", type=float, default=3.0,
+                   help="a traversal counts for a scan if one of its poses is this close, metres (default 3)")
+    p.add_argument("--horizon", type=float, default=70.0, help="reference mode: metres ahead (default 70)")
+    p.add_argument("--step", type=float, default=2.0, help="reference mode: one frame every STEP metres (default 2)")
+    p.add_argument("--workers", type=int, default=None, help="reference mode: worker processes (default: CPU count)")
+    p.add_argument("--plot", metavar="DIR", default=None,
+                   help="write a bird's-eye PNG of one scan coloured by PP-score next to its ground truth into DIR")
+    p.add_argument("--plot-frame", default=None, help="frame id to plot (default: a busy scan of the first traversal)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--example", action="store_true",
                    help="run on a small synthetic street made on the fly (3 traversals, cars in one)")
     p.add_argument("--out", default="rote-out", help="output folder for the example's picture (default: rote-out)")
     p.add_argument("--radius", type=float, default=0.3, help="neighbourhood radius in metres (default 0.3)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--num-threads", type=int, default=None)
+    p.add_argument("--num-threads", type=int, default=None, help="threads of the C++ core (default: every core)")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    if not args.example:
-        raise ValueError("give --example (dataset mode arrives with the built-in world)")
-    return run_example(args)
+    if args.example:
+        if args.dataset:
+            raise ValueError("give either DATASET or --example, not both")
+        return run_example(args)
+    if not args.dataset:
+        raise ValueError("give a DATASET folder (or --example for a synthetic street)")
+    return run_dataset(args)
+
+
+def run_dataset(args) -> int:
+    from ..jobs.ppscore import format_report, run_ppscore_job
+
+    res = run_ppscore_job(args.dataset, mode=args.mode, radius=args.radius, split=args.split, output=args.output,
+                          match_distance=args.match_distance, horizon=args.horizon, step=args.step,
+                          workers=args.workers, num_threads=args.num_threads, progress=not args.no_progress)
+    done = len(res.scored) - len(res.computed)
+    print(f"ppscore ({res.mode} mode, r = {args.radius} m): {len(res.scored)} scans scored"
+          f"{f' ({done} already done)' if done else ''} in {res.seconds:.1f} s -> {res.output}")
+    if res.timings:
+        print("  " + ", ".join(f"{k.replace('_s', '')} {v:.1f} s" for k, v in res.timings.items()))
+    if res.dropped:
+        print(f"  {len(res.dropped)} scan(s) dropped: fewer than 2 other traversals within "
+              f"{args.match_distance} m (first: {res.dropped[0]})")
+    if res.report is not None:
+        print(format_report(res.report))
+    if args.plot:
+        png = plot_scan(args.dataset, res, args.plot, args.plot_frame, args.output)
+        print(f"  wrote {png}")
+    return 0
+
+
+def plot_scan(root, res, out_dir, frame_id=None, output="ppscore") -> Path:
+    """Bird's-eye PNG of one scored scan: PP-score next to the mobile-object ground truth."""
+    import numpy as np
+
+    from ..data import KittiDataset
+    from ..jobs.ppscore import _instance_groups
+    from ..metrics import auroc
+    from ..plots import save_bev_ppscore
+
+    ds = KittiDataset(root)
+    if not res.scored:
+        raise ValueError("no scan was scored, nothing to plot")
+    if frame_id is None:
+        frame_id = _busy_scan(ds, res.scored)
+    if frame_id not in res.scored:
+        raise ValueError(f"frame {frame_id} has no PP-scores (scored: {res.scored[0]} ... {res.scored[-1]})")
+    pts = ds.points(frame_id)
+    tau = ds.ppscore(frame_id, output)
+    truth = None
+    title = f"PP-score, scan {frame_id}"
+    if ds.has("point_labels"):
+        cls, inst = ds.point_labels(frame_id)
+        truth = (cls >= 10) & ~np.isin(inst, list(_instance_groups(ds)["persistent"]))
+        bg = (cls > 0) & (cls < 10)
+        sel = truth | bg
+        if truth.any() and bg.any():
+            title += f" (AUROC {auroc(1 - tau[sel], truth[sel]):.3f})"
+    boxes = ds.boxes(frame_id)[0] if ds.path("label_2", frame_id).is_file() else None
+    near = np.hypot(pts[:, 0], pts[:, 1]) < 50
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    return save_bev_ppscore(out / f"ppscore_{frame_id}.png", pts[near], tau[near], boxes=boxes,
+                            truth=None if truth is None else truth[near], title=title)
+
+
+def _busy_scan(ds, scored) -> str:
+    """Among some scans of the first traversal, the one with the most object points."""
+    import numpy as np
+
+    travs = ds.traversals
+    first = [f for f in travs[0].frames if f in set(scored)] if travs is not None else []
+    cands = first or list(scored)
+    cands = cands[len(cands) // 4: max(len(cands) // 4 + 1, 3 * len(cands) // 4)][::3] or cands[:1]
+    if not ds.has("point_labels"):
+        return cands[len(cands) // 2]
+    return max(cands, key=lambda f: int((ds.point_labels(f)[0] >= 10).sum()))
 
 
 def run_example(args) -> int:
@@ -29,8 +122,8 @@ def run_example(args) -> int:
 
     from ..example_scene import make_example_scene
     from ..metrics import auroc
-    from ..ppscore import TraversalIndex
     from ..plots import save_bev_ppscore
+    from ..ppscore import TraversalIndex
 
     scene = make_example_scene(seed=args.seed)
     t0 = time.perf_counter()

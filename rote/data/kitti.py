@@ -1,0 +1,328 @@
+"""Readers and writers of the KITTI object layout's files, plus rote's extras.
+
+KITTI (Geiger et al., 2012) conventions:
+
+* ``velodyne/NNNNNN.bin``: float32 ``x y z intensity`` per point, LiDAR frame
+  (x forward, y left, z up).
+* ``calib/NNNNNN.txt``: ``P0..P3`` (3x4 camera projections, rectified),
+  ``R0_rect`` (3x3), ``Tr_velo_to_cam`` (3x4), ``Tr_imu_to_velo`` (3x4).
+  A LiDAR point p maps to rectified camera coordinates ``R0_rect @ Tr_velo_to_cam @ [p, 1]``
+  and to the left colour image with ``P2``.
+* ``label_2/NNNNNN.txt``: one object per line,
+  ``type truncated occluded alpha x1 y1 x2 y2 h w l x y z rotation_y [score]``,
+  rectified camera frame (x right, y down, z forward), ``(x, y, z)`` the
+  bottom centre of the box, ``rotation_y`` about the camera's y axis.
+
+rote's additions (same frame numbering):
+
+* ``poses/NNNNNN.txt``: the 4x4 sensor-to-world pose of the scan.
+* ``point_labels/NNNNNN.bin``: one uint32 per point of the scan, in its point
+  order: the class id (:data:`POINT_CLASSES`) in the low 16 bits and the
+  instance id (0 = none) in the high 16 bits, as SemanticKITTI stores them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..batch import atomic_write_bytes, atomic_write_text
+
+# Class ids of point_labels (the low 16 bits). Background classes first,
+# then the three object classes of the KITTI benchmark.
+POINT_CLASSES = {
+    0: "unlabeled",
+    1: "road",
+    2: "sidewalk",
+    3: "building",
+    4: "wall",
+    5: "pole",
+    6: "vegetation",
+    7: "terrain",
+    10: "Car",
+    11: "Pedestrian",
+    12: "Cyclist",
+}
+POINT_CLASS_IDS = {name: cid for cid, name in POINT_CLASSES.items()}
+OBJECT_POINT_CLASSES = (10, 11, 12)  # Car, Pedestrian, Cyclist
+
+
+def _require(path: Path, what: str) -> Path:
+    if not path.is_file():
+        raise FileNotFoundError(f"missing {what}: {path}")
+    return path
+
+
+# --------------------------------------------------------------------------- velodyne
+
+
+def read_velodyne(path) -> np.ndarray:
+    """float32 (N, 4): x y z intensity, LiDAR frame."""
+    path = _require(Path(path), "velodyne scan")
+    raw = np.fromfile(path, dtype="<f4")
+    if raw.size % 4:
+        raise ValueError(f"{path}: size {raw.size * 4} bytes is not a multiple of 16 (float32 x y z intensity)")
+    return raw.reshape(-1, 4).astype(np.float32, copy=False)
+
+
+def write_velodyne(path, points) -> Path:
+    pts = np.asarray(points, dtype=np.float32)
+    if pts.ndim != 2 or pts.shape[1] != 4:
+        raise ValueError(f"velodyne points must be (N, 4) x y z intensity, got shape {pts.shape}")
+    if not np.isfinite(pts).all():
+        raise ValueError("velodyne points contain NaN or inf")
+    return atomic_write_bytes(path, pts.astype("<f4").tobytes())
+
+
+# --------------------------------------------------------------------------- calibration
+
+
+def _fmt_matrix(m) -> str:
+    return " ".join(f"{v:.12e}" for v in np.asarray(m, dtype=np.float64).ravel())
+
+
+@dataclass
+class Calibration:
+    """KITTI calibration of one frame. ``extra`` keeps the other matrices of
+    the file (P0, P1, P3, Tr_imu_to_velo) so that a file round-trips."""
+
+    P2: np.ndarray  # (3, 4)
+    R0_rect: np.ndarray  # (3, 3)
+    Tr_velo_to_cam: np.ndarray  # (3, 4)
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        for name, shape in (("P2", (3, 4)), ("R0_rect", (3, 3)), ("Tr_velo_to_cam", (3, 4))):
+            m = np.asarray(getattr(self, name), dtype=np.float64)
+            if m.shape != shape:
+                raise ValueError(f"calibration {name} must be {shape[0]}x{shape[1]}, got shape {m.shape}")
+            if not np.isfinite(m).all():
+                raise ValueError(f"calibration {name} has non-finite values")
+            setattr(self, name, m)
+
+    # LiDAR -> rectified camera as one 4x4 matrix.
+    @property
+    def velo_to_rect(self) -> np.ndarray:
+        m = np.eye(4)
+        m[:3, :4] = self.R0_rect @ self.Tr_velo_to_cam
+        return m
+
+    def lidar_to_rect(self, points) -> np.ndarray:
+        p = np.asarray(points, dtype=np.float64)[:, :3]
+        m = self.velo_to_rect
+        return p @ m[:3, :3].T + m[:3, 3]
+
+    def rect_to_lidar(self, points) -> np.ndarray:
+        p = np.asarray(points, dtype=np.float64)[:, :3]
+        inv = np.linalg.inv(self.velo_to_rect)
+        return p @ inv[:3, :3].T + inv[:3, 3]
+
+    def rect_to_image(self, points) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel coordinates (N, 2) in image 2 and depth (N,) of rectified points."""
+        p = np.asarray(points, dtype=np.float64)[:, :3]
+        uvw = p @ self.P2[:, :3].T + self.P2[:, 3]
+        depth = uvw[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = uvw[:, :2] / depth[:, None]
+        return uv, depth
+
+    def boxes_lidar_to_camera(self, boxes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """LiDAR boxes (K, 7: x y z dx dy dz heading, z = centre) to KITTI
+        ``location`` (bottom centre, rectified camera), ``dimensions``
+        (h w l) and ``rotation_y``."""
+        b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+        bottom = b[:, :3].copy()
+        bottom[:, 2] -= b[:, 5] / 2
+        loc = self.lidar_to_rect(bottom)
+        dims = b[:, [5, 4, 3]]
+        # The heading direction in the camera frame; rotation_y turns the
+        # camera x axis onto it about y: direction = (cos ry, 0, -sin ry).
+        rot = self.velo_to_rect[:3, :3]
+        d = np.column_stack([np.cos(b[:, 6]), np.sin(b[:, 6]), np.zeros(len(b))]) @ rot.T
+        ry = _wrap_angle(np.arctan2(-d[:, 2], d[:, 0]))
+        return loc, dims, ry
+
+    def boxes_camera_to_lidar(self, location, dimensions, rotation_y) -> np.ndarray:
+        """Inverse of :meth:`boxes_lidar_to_camera`: (K, 7) LiDAR boxes."""
+        loc = np.asarray(location, dtype=np.float64).reshape(-1, 3)
+        hwl = np.asarray(dimensions, dtype=np.float64).reshape(-1, 3)
+        ry = np.asarray(rotation_y, dtype=np.float64).reshape(-1)
+        bottom = self.rect_to_lidar(loc)
+        rot = self.velo_to_rect[:3, :3]
+        d = np.column_stack([np.cos(ry), np.zeros(len(ry)), -np.sin(ry)]) @ np.linalg.inv(rot).T
+        heading = _wrap_angle(np.arctan2(d[:, 1], d[:, 0]))
+        centre = bottom.copy()
+        centre[:, 2] += hwl[:, 0] / 2
+        return np.column_stack([centre, hwl[:, 2], hwl[:, 1], hwl[:, 0], heading])
+
+
+def _wrap_angle(a):
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def read_calib(path) -> Calibration:
+    path = _require(Path(path), "calibration file")
+    mats = {}
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.strip()
+        if not line:
+            continue
+        key, sep, rest = line.partition(":")
+        if not sep:
+            raise ValueError(f"{path}:{lineno}: expected 'NAME: values', got {line[:60]!r}")
+        try:
+            mats[key.strip()] = np.array([float(v) for v in rest.split()], dtype=np.float64)
+        except ValueError:
+            raise ValueError(f"{path}:{lineno}: non-numeric value in {key.strip()}") from None
+    # Some converted sets name the matrices R_rect / Tr_velo_cam.
+    aliases = {"R0_rect": ("R0_rect", "R_rect"), "Tr_velo_to_cam": ("Tr_velo_to_cam", "Tr_velo_cam")}
+    found = {}
+    for name, shape in (("P2", (3, 4)), ("R0_rect", (3, 3)), ("Tr_velo_to_cam", (3, 4))):
+        key = next((k for k in aliases.get(name, (name,)) if k in mats), None)
+        if key is None:
+            raise ValueError(f"{path}: no {name} in the calibration file (has: {', '.join(mats) or 'nothing'})")
+        if mats[key].size != shape[0] * shape[1]:
+            raise ValueError(f"{path}: {key} has {mats[key].size} values, expected {shape[0] * shape[1]}")
+        found[name] = mats.pop(key).reshape(shape)
+    return Calibration(found["P2"], found["R0_rect"], found["Tr_velo_to_cam"], extra=mats)
+
+
+def write_calib(path, calib: Calibration) -> Path:
+    extra = dict(calib.extra)
+    p = {k: extra.pop(k, calib.P2) for k in ("P0", "P1")}
+    p3 = extra.pop("P3", calib.P2)
+    imu = extra.pop("Tr_imu_to_velo", np.hstack([np.eye(3), np.zeros((3, 1))]))
+    lines = [f"P0: {_fmt_matrix(p['P0'])}", f"P1: {_fmt_matrix(p['P1'])}", f"P2: {_fmt_matrix(calib.P2)}",
+             f"P3: {_fmt_matrix(p3)}", f"R0_rect: {_fmt_matrix(calib.R0_rect)}",
+             f"Tr_velo_to_cam: {_fmt_matrix(calib.Tr_velo_to_cam)}", f"Tr_imu_to_velo: {_fmt_matrix(imu)}"]
+    lines += [f"{k}: {_fmt_matrix(v)}" for k, v in extra.items()]
+    return atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+# --------------------------------------------------------------------------- labels
+
+
+@dataclass
+class Labels:
+    """The objects of one KITTI label file, as arrays (one row per object)."""
+
+    names: np.ndarray  # (K,) str
+    truncated: np.ndarray  # (K,) float
+    occluded: np.ndarray  # (K,) int: 0 visible, 1 partly, 2 largely occluded, 3 unknown
+    alpha: np.ndarray  # (K,)
+    bbox: np.ndarray  # (K, 4) x1 y1 x2 y2, pixels
+    dimensions: np.ndarray  # (K, 3) h w l
+    location: np.ndarray  # (K, 3) bottom centre, rectified camera frame
+    rotation_y: np.ndarray  # (K,)
+    score: np.ndarray | None = None  # (K,) for detections
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    @classmethod
+    def empty(cls) -> Labels:
+        return cls(np.zeros(0, dtype="<U16"), np.zeros(0), np.zeros(0, int), np.zeros(0), np.zeros((0, 4)),
+                   np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
+
+    def select(self, mask) -> Labels:
+        m = np.asarray(mask)
+        return Labels(self.names[m], self.truncated[m], self.occluded[m], self.alpha[m], self.bbox[m],
+                      self.dimensions[m], self.location[m], self.rotation_y[m],
+                      None if self.score is None else self.score[m])
+
+    def boxes_lidar(self, calib: Calibration) -> np.ndarray:
+        """(K, 7) LiDAR-frame boxes (x y z dx dy dz heading, z = centre)."""
+        if not len(self):
+            return np.zeros((0, 7))
+        return calib.boxes_camera_to_lidar(self.location, self.dimensions, self.rotation_y)
+
+
+def read_labels(path) -> Labels:
+    path = _require(Path(path), "label file")
+    rows = []
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        parts = line.split()
+        if not parts:
+            continue
+        if len(parts) not in (15, 16):
+            raise ValueError(f"{path}:{lineno}: a KITTI label line has 15 fields (16 with a score), got {len(parts)}")
+        try:
+            rows.append((parts[0], [float(v) for v in parts[1:]]))
+        except ValueError:
+            raise ValueError(f"{path}:{lineno}: non-numeric field in {line[:60]!r}") from None
+    if not rows:
+        return Labels.empty()
+    if len({len(v) for _, v in rows}) != 1:
+        raise ValueError(f"{path}: some lines have a score and some do not")
+    names = np.array([n for n, _ in rows])
+    v = np.array([r for _, r in rows], dtype=np.float64)
+    return Labels(names, v[:, 0], v[:, 1].astype(int), v[:, 2], v[:, 3:7], v[:, 7:10], v[:, 10:13], v[:, 13],
+                  v[:, 14] if v.shape[1] == 15 else None)
+
+
+def format_labels(labels: Labels) -> str:
+    lines = []
+    for i in range(len(labels)):
+        f = [labels.names[i], f"{labels.truncated[i]:.2f}", str(int(labels.occluded[i])), f"{labels.alpha[i]:.2f}"]
+        f += [f"{v:.2f}" for v in labels.bbox[i]]
+        f += [f"{v:.2f}" for v in labels.dimensions[i]]
+        f += [f"{v:.2f}" for v in labels.location[i]]
+        f.append(f"{labels.rotation_y[i]:.2f}")
+        if labels.score is not None:
+            f.append(f"{labels.score[i]:.4f}")
+        lines.append(" ".join(f))
+    return "".join(line + "\n" for line in lines)
+
+
+def write_labels(path, labels: Labels) -> Path:
+    # "-0.00" and "0.00" differ as bytes: normalise negative zeros first.
+    return atomic_write_text(path, format_labels(labels).replace(" -0.00", " 0.00"))
+
+
+# --------------------------------------------------------------------------- poses
+
+
+def read_pose(path) -> np.ndarray:
+    """(4, 4) float64 sensor-to-world pose (rows of the file: 4 x 4, or 3 x 4)."""
+    path = _require(Path(path), "pose file")
+    try:
+        v = np.array(path.read_text().split(), dtype=np.float64)
+    except ValueError:
+        raise ValueError(f"{path}: non-numeric value in the pose") from None
+    if v.size not in (12, 16):
+        raise ValueError(f"{path}: a pose has 16 values (4x4) or 12 (3x4), got {v.size}")
+    pose = np.eye(4)
+    pose[: v.size // 4] = v.reshape(-1, 4)
+    if not np.isfinite(pose).all():
+        raise ValueError(f"{path}: the pose has non-finite values")
+    return pose
+
+
+def write_pose(path, pose) -> Path:
+    p = np.asarray(pose, dtype=np.float64)
+    if p.shape != (4, 4):
+        raise ValueError(f"a pose must be 4x4, got shape {p.shape}")
+    return atomic_write_text(path, "".join(" ".join(f"{v:.12e}" for v in row) + "\n" for row in p))
+
+
+# --------------------------------------------------------------------------- point labels
+
+
+def read_point_labels(path) -> tuple[np.ndarray, np.ndarray]:
+    """(class_id uint16 (N,), instance_id uint16 (N,)) of every point."""
+    path = _require(Path(path), "point-label file")
+    raw = np.fromfile(path, dtype="<u4")
+    return (raw & 0xFFFF).astype(np.uint16), (raw >> 16).astype(np.uint16)
+
+
+def write_point_labels(path, class_id, instance_id) -> Path:
+    c = np.asarray(class_id)
+    i = np.asarray(instance_id)
+    if c.shape != i.shape or c.ndim != 1:
+        raise ValueError(f"class and instance ids must be two (N,) arrays, got {c.shape} and {i.shape}")
+    if c.size and (c.min() < 0 or c.max() > 0xFFFF or i.min() < 0 or i.max() > 0xFFFF):
+        raise ValueError("class and instance ids must fit in 16 bits (0..65535)")
+    packed = c.astype(np.uint32) | (i.astype(np.uint32) << 16)
+    return atomic_write_bytes(path, packed.astype("<u4").tobytes())

@@ -1,0 +1,376 @@
+"""The PP-score job: a PP-score for every point of every scan of a dataset,
+computed against the *other* traversals of the same place (SPEC sections 1-2).
+
+Two modes:
+
+* ``reference`` -- the rule of the authors' Lyft code: for each scan, every
+  other traversal whose nearest pose lies within `match_distance` (3 m, 2-D)
+  contributes its frames from that nearest pose onwards, one every `step`
+  (2 m) of travel over `horizon` (70 m) ahead, full 360 degrees, brought into
+  the scan's frame; a neighbour index is built per scan.
+* ``map`` (default) -- each traversal's frames are brought into world
+  coordinates once, over the whole route, into one :class:`rote.TraversalIndex`
+  (one column per traversal); every scan is moved into world coordinates and
+  queried against it. The scan's own traversal's column is left out, as are
+  traversals that never pass within `match_distance` of the scan. Much
+  faster; it differs from the reference in which frames are counted: all of
+  each traversal's frames (also those behind the scan and farther than the
+  horizon), not the 0-70 m ahead, so the counts are larger and far or
+  backward-facing places are covered better.
+
+Scans with fewer than 2 usable other traversals get no score (they are
+listed as dropped), as in the reference code. Outputs:
+``<root>/<output>/NNNNNN.npy`` (float32, the scan's point order),
+``params.json`` (settings; a rerun with other settings is refused) and,
+where ``point_labels`` exist, ``report.json`` with AUROCs of 1 - tau.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .. import ppscore as pp
+from ..batch import Task, atomic_save_npy, atomic_write_text, run_batch
+from ..data import KittiDataset
+from ..data.kitti import POINT_CLASS_IDS
+from ..metrics import auroc
+
+MODES = ("map", "reference")
+
+
+@dataclass
+class ScanPlan:
+    frame_id: str
+    traversal: int
+    others: list  # usable other traversals
+    anchors: dict  # traversal -> index of its pose nearest to the scan
+
+
+@dataclass
+class JobResult:
+    output: Path
+    mode: str
+    scored: list  # frame ids with a score file (new or resumed)
+    computed: list  # frame ids computed by this run
+    dropped: list  # frame ids with fewer than 2 usable other traversals
+    seconds: float
+    timings: dict = field(default_factory=dict)
+    report: dict | None = None
+
+
+class _Context:
+    """What a job needs about its dataset: frames, poses, traversal layout."""
+
+    def __init__(self, ds: KittiDataset, match_distance: float):
+        travs = ds.traversals
+        if travs is None:
+            raise FileNotFoundError(f"{ds.root} has no traversals.json: the PP-score job needs to know which scans "
+                                    "form each traversal (see rote.data.write_traversals)")
+        if len(travs) < 3:
+            raise ValueError(f"{ds.root} has {len(travs)} traversal(s); PP-scores compare a scan with at least 2 "
+                             "other traversals of the same place, so the dataset needs at least 3")
+        self.ds = ds
+        self.travs = travs
+        missing = [f for f in travs.frames if not ds.path("velodyne", f).is_file()]
+        if missing:
+            raise FileNotFoundError(f"{len(missing)} scan(s) of traversals.json have no velodyne file "
+                                    f"(first: {ds.path('velodyne', missing[0])})")
+        missing = [f for f in travs.frames if not ds.path("poses", f).is_file()]
+        if missing:
+            raise FileNotFoundError(f"{len(missing)} scan(s) have no pose (first: {ds.path('poses', missing[0])}); "
+                                    "the PP-score job needs poses/NNNNNN.txt for every scan of traversals.json")
+        self.poses = {f: ds.pose(f) for f in travs.frames}
+        self.xy = [np.array([self.poses[f][:2, 3] for f in t.frames]).reshape(-1, 2) for t in travs]
+        # Distance travelled along each traversal (for the reference rule).
+        self.travelled = [np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+                          for p in self.xy]
+        self.match_distance = match_distance
+
+    def plan(self, frame_id: str) -> ScanPlan:
+        t, _ = self.travs.locate(frame_id)
+        q = self.poses[frame_id][:2, 3]
+        others, anchors = [], {}
+        for u, xy in enumerate(self.xy):
+            if u == t or not len(xy):
+                continue
+            d = np.linalg.norm(xy - q, axis=1)
+            j = int(np.argmin(d))
+            if d[j] <= self.match_distance:
+                others.append(u)
+                anchors[u] = j
+        return ScanPlan(frame_id, t, others, anchors)
+
+
+def _check_settings(out: Path, params: dict) -> None:
+    path = out / "params.json"
+    if path.is_file():
+        old = json.loads(path.read_text())
+        if old != params:
+            diff = ", ".join(f"{k}: {old.get(k)!r} -> {params[k]!r}" for k in params if old.get(k) != params[k])
+            raise ValueError(f"{out} holds PP-scores made with other settings ({diff}); "
+                             "delete it or write elsewhere with --output NAME")
+    else:
+        atomic_write_text(path, json.dumps(params, indent=1) + "\n")
+
+
+def run_ppscore_job(root, *, mode: str = "map", radius: float = 0.3, split: str | None = None,
+                    output: str = "ppscore", match_distance: float = 3.0, horizon: float = 70.0, step: float = 2.0,
+                    workers: int | None = None, num_threads: int | None = None, progress: bool = True,
+                    report: bool = True) -> JobResult:
+    """Compute and store the PP-scores of the scans of `root` (all scans in
+    traversals.json, or those of ImageSets/`split`). Resumable."""
+    from .._validate import as_radius, as_threads
+
+    if mode not in MODES:
+        raise ValueError(f"unknown PP-score mode {mode!r}; choose one of {', '.join(MODES)}")
+    radius = as_radius(radius)
+    match_distance = as_radius(match_distance, "match_distance")
+    horizon = as_radius(horizon, "horizon")
+    step = as_radius(step, "step")
+    as_threads(num_threads)
+    if not str(output) or Path(str(output)).name != str(output):
+        raise ValueError(f"output must be a plain folder name inside the dataset, got {output!r}")
+    t0 = time.perf_counter()
+    ds = KittiDataset(root, split)
+    ctx = _Context(ds, match_distance)
+    frames = [f for f in ds.frame_ids if f in set(ctx.travs.frames)]
+    if not frames:
+        raise ValueError(f"no scan of split {split!r} is in traversals.json")
+    out = ds.data_dir / output
+    params = {"mode": mode, "radius": radius, "match_distance": match_distance}
+    if mode == "reference":
+        params.update(horizon=horizon, step=step)
+    out.mkdir(parents=True, exist_ok=True)
+    _check_settings(out, params)
+
+    plans = [ctx.plan(f) for f in frames]
+    dropped = [p.frame_id for p in plans if len(p.others) < 2]
+    usable = [p for p in plans if len(p.others) >= 2]
+    tasks = [Task(p.frame_id, (p,), [out / f"{p.frame_id}.npy"]) for p in usable]
+    timings = {}
+    todo = [t for t in tasks if not t.done()]
+    if mode == "map":
+        if todo:
+            tb = time.perf_counter()
+            index = _build_map(ctx, radius, num_threads, progress)
+            timings["build_s"] = time.perf_counter() - tb
+
+            def score(plan: ScanPlan) -> int:
+                pts = ds.points(plan.frame_id)
+                counts = index.counts(_to_world(pts, ctx.poses[plan.frame_id]), num_threads=num_threads)
+                tau = pp.entropy_score(np.ascontiguousarray(counts[:, plan.others]))
+                atomic_save_npy(out / f"{plan.frame_id}.npy", tau.astype(np.float32))
+                return len(tau)
+
+            tq = time.perf_counter()
+            res = run_batch(score, tasks, workers=1, desc="ppscore (map)", progress=progress)
+            timings["query_s"] = time.perf_counter() - tq
+            del index
+        else:
+            res = run_batch(lambda p: 0, tasks, workers=1, progress=False)
+    else:
+        if workers is None:
+            workers = os.cpu_count() or 1
+        threads = num_threads if num_threads is not None else (1 if workers > 1 else None)
+        tq = time.perf_counter()
+        res = run_batch(_reference_task, tasks, workers=workers, initializer=_init_reference,
+                        initargs=(str(ds.root), split, match_distance, radius, horizon, step, str(out), threads),
+                        desc="ppscore (reference)", progress=progress)
+        timings["query_s"] = time.perf_counter() - tq
+    scored = [t.key for t in tasks]
+    result = JobResult(out, mode, scored, res.ran, dropped, time.perf_counter() - t0, timings)
+    if report and ds.has("point_labels"):
+        result.report = score_report(ds, scored, output=output)
+        result.report.update(mode=mode, radius=radius, scans=len(scored), dropped=len(dropped))
+        atomic_write_text(out / "report.json", json.dumps(result.report, indent=1) + "\n")
+    return result
+
+
+# --------------------------------------------------------------------------- map mode
+
+
+def _to_world(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    xyz = points[:, :3].astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
+    return xyz.astype(np.float32)
+
+
+def _build_map(ctx: _Context, radius: float, num_threads, progress: bool):
+    from tqdm import tqdm
+
+    clouds = []
+    eye = np.eye(4)
+    for t in tqdm(ctx.travs, desc="ppscore (map): load traversals", unit="trav", disable=not progress):
+        frames = [ctx.ds.points(f) for f in t.frames]
+        poses = np.array([ctx.poses[f] for f in t.frames]).reshape(-1, 4, 4)
+        clouds.append(pp.aggregate_traversal(frames, poses, eye, num_threads=num_threads) if frames
+                      else np.zeros((0, 3), np.float32))
+    return pp.TraversalIndex(clouds, radius, num_threads=num_threads)
+
+
+# --------------------------------------------------------------------------- reference mode
+
+_REF = {}
+
+
+def _init_reference(root, split, match_distance, radius, horizon, step, out, num_threads):
+    ds = KittiDataset(root, split)
+    _REF.update(ctx=_Context(ds, match_distance), radius=radius, horizon=horizon, step=step, out=Path(out),
+                threads=num_threads, cache=OrderedDict())
+
+
+def _cached_points(frame_id: str) -> np.ndarray:
+    cache = _REF["cache"]
+    if frame_id in cache:
+        cache.move_to_end(frame_id)
+        return cache[frame_id]
+    pts = _REF["ctx"].ds.points(frame_id)
+    cache[frame_id] = pts
+    if len(cache) > 400:  # consecutive scans reuse most frames
+        cache.popitem(last=False)
+    return pts
+
+
+def reference_frames(travelled: np.ndarray, anchor: int, horizon: float, step: float) -> list:
+    """Indices of the frames of a traversal used for a scan: from `anchor`
+    onwards, one every `step` metres of travel, up to `horizon` metres."""
+    picked = [anchor]
+    last = travelled[anchor]
+    for j in range(anchor + 1, len(travelled)):
+        d = travelled[j] - travelled[anchor]
+        if d > horizon + 1e-9:
+            break
+        if travelled[j] - last >= step - 1e-9:
+            picked.append(j)
+            last = travelled[j]
+    return picked
+
+
+def _reference_task(plan: ScanPlan) -> int:
+    ctx = _REF["ctx"]
+    pose = ctx.poses[plan.frame_id]
+    clouds = []
+    for u in plan.others:
+        trav = ctx.travs[u]
+        idx = reference_frames(ctx.travelled[u], plan.anchors[u], _REF["horizon"], _REF["step"])
+        frames = [_cached_points(trav.frames[j]) for j in idx]
+        poses = np.array([ctx.poses[trav.frames[j]] for j in idx])
+        clouds.append(pp.aggregate_traversal(frames, poses, pose, num_threads=_REF["threads"]))
+    scan = ctx.ds.points(plan.frame_id)
+    tau = pp.TraversalIndex(clouds, _REF["radius"], num_threads=_REF["threads"]).ppscore(scan,
+                                                                                        num_threads=_REF["threads"])
+    atomic_save_npy(_REF["out"] / f"{plan.frame_id}.npy", tau.astype(np.float32))
+    return len(tau)
+
+
+# --------------------------------------------------------------------------- report
+
+
+def _instance_groups(ds: KittiDataset) -> dict:
+    """Per traversal, instance id -> category ("Car:moving", "Car:parked",
+    "Car:persistent", ...), from the simulator's extras in traversals.json."""
+    extra = ds.traversals.extra if ds.traversals is not None else {}
+    persistent = set(extra.get("persistent_instances", []))
+    groups = []
+    for by_cat in extra.get("instances", []):
+        g = {i: cat for cat, ids in by_cat.items() for i in ids}
+        g.update({i: "Car:persistent" for i in persistent})
+        groups.append(g)
+    return {"groups": groups, "persistent": persistent}
+
+
+def score_report(ds: KittiDataset, frames, *, output: str = "ppscore", max_points: int = 4_000_000,
+                 seed: int = 0) -> dict:
+    """AUROC of 1 - tau for mobile-object points against background points,
+    overall and per class (and per kind of object where traversals.json
+    says), over `frames`. Background = point classes below Car (road,
+    buildings, ...). Parked cars that stay in every traversal are reported
+    on their own ("Car:persistent") and left out of "mobile": no
+    persistency prior can find them. For speed, at most `max_points` points
+    (an even random sample) enter each AUROC."""
+    car, ped, cyc = POINT_CLASS_IDS["Car"], POINT_CLASS_IDS["Pedestrian"], POINT_CLASS_IDS["Cyclist"]
+    names = {car: "Car", ped: "Pedestrian", cyc: "Cyclist"}
+    info = _instance_groups(ds)
+    taus, cats = [], []
+    cat_ids = {"background": 0}
+    for f in frames:
+        tau = ds.ppscore(f, output)
+        cls, inst = ds.point_labels(f)
+        if len(cls) != len(tau):
+            raise ValueError(f"{ds.path(output, f)} has {len(tau)} scores for {len(cls)} points")
+        t, _ = ds.traversals.locate(f) if ds.traversals is not None else (None, None)
+        group = info["groups"][t] if t is not None and t < len(info["groups"]) else {}
+        cat = np.full(len(cls), -1, np.int32)  # -1: neither (unlabeled)
+        cat[(cls > 0) & (cls < car)] = 0
+        obj = np.isin(cls, list(names))
+        if obj.any():
+            pair = (cls[obj].astype(np.int64) << 16) | inst[obj]
+            uniq, inv = np.unique(pair, return_inverse=True)
+            codes = np.empty(len(uniq), np.int32)
+            for j, pk in enumerate(uniq.tolist()):
+                ci, ii = pk >> 16, pk & 0xFFFF
+                key = group.get(ii)
+                if key is None:
+                    key = f"{names[ci]}:persistent" if ii in info["persistent"] and ci == car else names[ci]
+                codes[j] = cat_ids.setdefault(key, len(cat_ids))
+            cat[obj] = codes[inv.ravel()]
+        taus.append(tau)
+        cats.append(cat)
+    tau = np.concatenate(taus) if taus else np.zeros(0, np.float32)
+    cat = np.concatenate(cats) if cats else np.zeros(0, np.int32)
+    if len(tau) > max_points:
+        keep = np.sort(np.random.default_rng(seed).choice(len(tau), max_points, replace=False))
+        tau, cat = tau[keep], cat[keep]
+    code_name = {v: k for k, v in cat_ids.items()}
+    bg = cat == 0
+    out = {"points": int(len(tau)), "background_points": int(bg.sum()),
+           "background_mean_tau": float(tau[bg].mean()) if bg.any() else None, "classes": {}}
+
+    def entry(mask):
+        sel = mask | bg
+        return {"points": int(mask.sum()), "mean_tau": float(tau[mask].mean()) if mask.any() else None,
+                "auroc": auroc(1.0 - tau[sel], mask[sel]) if mask.any() and bg.any() else None}
+
+    mobile = np.zeros(len(cat), bool)
+    for code, name in sorted(code_name.items(), key=lambda kv: kv[1]):
+        if code == 0:
+            continue
+        m = cat == code
+        out["classes"][name] = entry(m)
+        if not name.endswith(":persistent"):
+            mobile |= m
+    # Per class over all its kinds except persistent.
+    for cname in names.values():
+        m = np.zeros(len(cat), bool)
+        for code, name in code_name.items():
+            if name.split(":")[0] == cname and not name.endswith(":persistent") and code != 0:
+                m |= cat == code
+        if m.any() and cname not in out["classes"]:
+            out["classes"][cname] = entry(m)
+    out["mobile"] = entry(mobile)
+    return out
+
+
+def format_report(rep: dict) -> str:
+    lines = [f"  AUROC of 1 - PP-score, object points vs. background ({rep['points']:,} points"
+             f"{', sampled' if rep.get('sampled') else ''}; background mean tau "
+             f"{rep['background_mean_tau']:.3f}):" if rep.get("background_mean_tau") is not None else
+             "  (no background points)"]
+    m = rep["mobile"]
+    if m["auroc"] is not None:
+        lines.append(f"    {'mobile objects (all)':<24} AUROC {m['auroc']:.4f}   mean tau {m['mean_tau']:.3f}   "
+                     f"{m['points']:,} points")
+    for name, e in sorted(rep["classes"].items()):
+        if e["auroc"] is None:
+            continue
+        label = name.replace(":", " ")
+        note = "  (stays in every traversal: not mobile)" if name.endswith(":persistent") else ""
+        lines.append(f"    {label:<24} AUROC {e['auroc']:.4f}   mean tau {e['mean_tau']:.3f}   "
+                     f"{e['points']:,} points{note}")
+    return "\n".join(lines)
