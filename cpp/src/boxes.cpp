@@ -357,16 +357,24 @@ std::vector<std::int64_t> nms(const double* boxes, std::int64_t n, const double*
   std::stable_sort(order.begin(), order.end(), [&](std::int64_t i, std::int64_t j) { return scores[i] > scores[j]; });
   std::vector<char> suppressed(n, 0);
   std::vector<std::int64_t> keep;
+  // BEV circumscribed circles: most pairs are rejected by one comparison.
+  std::vector<double> radius(n);
+  for (std::int64_t i = 0; i < n; ++i) radius[i] = 0.5 * std::hypot(boxes[7 * i + 3], boxes[7 * i + 4]);
   const int threads = resolve_threads(num_threads);
   for (std::int64_t a = 0; a < n; ++a) {
     const std::int64_t i = order[a];
     if (suppressed[i]) continue;
     keep.push_back(i);
+    const double* bi = boxes + 7 * i;
     const std::int64_t rest = n - a - 1;
-#pragma omp parallel for schedule(static) num_threads(threads) if (rest > 2048)
+#pragma omp parallel for schedule(static) num_threads(threads) if (rest > 4096)
     for (std::int64_t b = a + 1; b < n; ++b) {
       const std::int64_t j = order[b];
-      if (!suppressed[j] && box_iou(boxes + 7 * i, boxes + 7 * j, three_d) > iou_threshold) suppressed[j] = 1;
+      if (suppressed[j]) continue;
+      const double* bj = boxes + 7 * j;
+      const double dx = bi[0] - bj[0], dy = bi[1] - bj[1], reach = (radius[i] + radius[j]) * (1.0 + 1e-12);
+      if (dx * dx + dy * dy > reach * reach) continue;
+      if (box_iou(bi, bj, three_d) > iou_threshold) suppressed[j] = 1;
     }
   }
   return keep;

@@ -1,17 +1,36 @@
 #include "rote/ppscore.hpp"
 
 #include <algorithm>
+#include <array>
 #include <cmath>
 
 namespace rote {
 
+namespace {
+// n log n for the small counts that make up nearly every neighbourhood.
+constexpr int kTable = 1024;
+const std::array<double, kTable>& nlogn_table() {
+  static const std::array<double, kTable> table = [] {
+    std::array<double, kTable> t{};
+    for (int n = 1; n < kTable; ++n) t[n] = n * std::log(static_cast<double>(n));
+    return t;
+  }();
+  return table;
+}
+}  // namespace
+
 float entropy_score(const std::int32_t* counts, int num_traversals) {
   // H = log S - (1/S) sum n log n, with S the total count.
+  const std::array<double, kTable>& table = nlogn_table();
   double total = 0.0, sum_nlogn = 0.0;
   for (int t = 0; t < num_traversals; ++t) {
-    const double n = counts[t];
+    const std::int32_t n = counts[t];
     total += n;
-    if (n > 0.0) sum_nlogn += n * std::log(n);
+    if (n >= kTable) {
+      sum_nlogn += n * std::log(static_cast<double>(n));
+    } else {
+      sum_nlogn += table[n];
+    }
   }
   if (total <= 0.0) return 0.0f;
   const double h = std::log(total) - sum_nlogn / total;

@@ -45,18 +45,6 @@ void GridFrame::check_span() const {
   }
 }
 
-double GridFrame::min_dist2(const float* p, const Cell& c) const {
-  double d2 = 0.0;
-  for (int a = 0; a < 3; ++a) {
-    const double lo = origin_[a] + static_cast<double>(c[a]) * edge_;
-    const double hi = lo + edge_;
-    const double x = p[a];
-    const double d = x < lo ? lo - x : (x > hi ? x - hi : 0.0);
-    d2 += d * d;
-  }
-  return d2 * (1.0 - 1e-9) - 1e-12 * edge_ * edge_;
-}
-
 void GridFrame::bounds(const std::vector<PointView>& clouds, std::array<double, 3>& lo,
                        std::array<double, 3>& hi) {
   float l[3] = {std::numeric_limits<float>::infinity(), std::numeric_limits<float>::infinity(),
@@ -203,17 +191,10 @@ CellIndex::CellIndex(const std::vector<PointView>& sets, double radius, bool kee
   GridFrame::bounds(sets, lo, hi);
   frame_ = GridFrame(2.0 * radius * (1.0 + kCellMargin), lo, hi);
   groups_ = frame_.halved();
-  build(sets, keep_indices, num_threads);
+  build(sets, lo, hi, keep_indices, num_threads);
 }
 
 namespace {
-
-// Uninitialised storage for the build's large scratch arrays (std::vector
-// would zero hundreds of megabytes only to overwrite them).
-template <typename T>
-std::unique_ptr<T[]> scratch(std::size_t n) {
-  return std::unique_ptr<T[]>(new T[n]);
-}
 
 // Tile ids: a dense box of tiles when it is small (the usual case: a city
 // block or a route), else a hash table filled by a sequential pre-pass.
@@ -266,7 +247,8 @@ class TileMap {
 
 }  // namespace
 
-void CellIndex::build(const std::vector<PointView>& sets, bool keep_indices, int num_threads) {
+void CellIndex::build(const std::vector<PointView>& sets, const std::array<double, 3>& lo,
+                      const std::array<double, 3>& hi, bool keep_indices, int num_threads) {
   const int S = num_sets_;
   std::vector<std::int64_t> set_offset(S + 1, 0);
   for (int s = 0; s < S; ++s) set_offset[s + 1] = set_offset[s] + sets[s].n;
@@ -285,16 +267,10 @@ void CellIndex::build(const std::vector<PointView>& sets, bool keep_indices, int
                                       (c[2] & kTileMask));
   };
 
-  Cell lo_tile{0, 0, 0}, hi_tile{0, 0, 0};
-  {
-    std::array<double, 3> lo, hi;
-    GridFrame::bounds(sets, lo, hi);
-    const float flo[3] = {float(lo[0]), float(lo[1]), float(lo[2])};
-    const float fhi[3] = {float(hi[0]), float(hi[1]), float(hi[2])};
-    lo_tile = tile_of(frame_.cell_of(flo));
-    hi_tile = tile_of(frame_.cell_of(fhi));
-  }
-  TileMap tiles(lo_tile, hi_tile);
+  // lo and hi are float32 values (the bounds of float32 clouds).
+  const float flo[3] = {float(lo[0]), float(lo[1]), float(lo[2])};
+  const float fhi[3] = {float(hi[0]), float(hi[1]), float(hi[2])};
+  TileMap tiles(tile_of(frame_.cell_of(flo)), tile_of(frame_.cell_of(fhi)));
   if (!tiles.dense()) {
     int s = 0;
     for (std::int64_t g = 0; g < total; ++g) tiles.add(tile_of(frame_.cell_of(point_at(g, s))));
@@ -327,14 +303,17 @@ void CellIndex::build(const std::vector<PointView>& sets, bool keep_indices, int
     tile_start[k + 1] = at;
   }
 
-  // Pass 2: scatter one 16-byte record per point to tile order.
-  struct Staged {
-    float xyz[3];
+  // Pass 2: scatter the points to tile order, straight into the final
+  // coordinate arrays, with each point's cell within its tile and its set.
+  x_.resize(static_cast<std::size_t>(total));
+  y_.resize(static_cast<std::size_t>(total));
+  z_.resize(static_cast<std::size_t>(total));
+  if (keep_indices) original_.resize(static_cast<std::size_t>(total));
+  struct CellAndSet {
     std::uint16_t cell;  // cell within the tile
     std::uint16_t set;
   };
-  auto staged = scratch<Staged>(static_cast<std::size_t>(total));
-  auto staged_row = scratch<std::int32_t>(keep_indices ? static_cast<std::size_t>(total) : 0);
+  UninitializedVector<CellAndSet> label(static_cast<std::size_t>(total));
 #pragma omp parallel for schedule(static, 1) num_threads(threads)
   for (int t = 0; t < threads; ++t) {
     std::vector<std::int64_t>& cur = cursor[t];
@@ -343,18 +322,18 @@ void CellIndex::build(const std::vector<PointView>& sets, bool keep_indices, int
       const float* p = point_at(g, s);
       const Cell c = frame_.cell_of(p);
       const std::int64_t at = cur[tiles.id(tile_of(c))]++;
-      staged[at] = Staged{{p[0], p[1], p[2]}, cell_in_tile(c), static_cast<std::uint16_t>(s)};
-      if (keep_indices) staged_row[at] = static_cast<std::int32_t>(g - set_offset[s]);
+      x_[at] = p[0];
+      y_[at] = p[1];
+      z_[at] = p[2];
+      label[at] = CellAndSet{cell_in_tile(c), static_cast<std::uint16_t>(s)};
+      if (keep_indices) original_[at] = static_cast<std::int32_t>(g - set_offset[s]);
     }
   }
   cursor.clear();
 
   // Pass 3: within each tile (a cache-sized problem), a stable counting sort
-  // by cell; record each non-empty cell and where each set starts in it.
-  x_.resize(static_cast<std::size_t>(total));
-  y_.resize(static_cast<std::size_t>(total));
-  z_.resize(static_cast<std::size_t>(total));
-  if (keep_indices) original_.resize(static_cast<std::size_t>(total));
+  // by cell through a per-thread copy of the tile; record each non-empty cell
+  // and where each set starts in it.
   std::vector<std::vector<std::uint64_t>> cell_keys(static_cast<std::size_t>(ntiles));
   std::vector<std::vector<std::int32_t>> cell_sets(static_cast<std::size_t>(ntiles));
 #pragma omp parallel num_threads(threads)
@@ -362,12 +341,21 @@ void CellIndex::build(const std::vector<PointView>& sets, bool keep_indices, int
     std::vector<std::int32_t> count(kTileCells + 1);
     std::vector<std::int32_t> rank_of_cell(kTileCells);
     std::vector<std::int32_t> set_count;
+    UninitializedVector<float> tx, ty, tz;
+    UninitializedVector<std::int32_t> trow;
+    UninitializedVector<CellAndSet> tlabel;
 #pragma omp for schedule(dynamic, 4)
     for (std::int64_t k = 0; k < ntiles; ++k) {
       const std::int64_t b = tile_start[k], e = tile_start[k + 1];
       if (b == e) continue;
+      const std::size_t n = static_cast<std::size_t>(e - b);
+      tx.assign(x_.begin() + b, x_.begin() + e);
+      ty.assign(y_.begin() + b, y_.begin() + e);
+      tz.assign(z_.begin() + b, z_.begin() + e);
+      tlabel.assign(label.begin() + b, label.begin() + e);
+      if (keep_indices) trow.assign(original_.begin() + b, original_.begin() + e);
       std::fill(count.begin(), count.end(), 0);
-      for (std::int64_t i = b; i < e; ++i) ++count[staged[i].cell + 1];
+      for (std::size_t i = 0; i < n; ++i) ++count[tlabel[i].cell + 1];
       const Cell tile = tiles.tile(k);
       std::vector<std::uint64_t>& keys = cell_keys[k];
       std::int32_t ranked = 0;
@@ -381,14 +369,14 @@ void CellIndex::build(const std::vector<PointView>& sets, bool keep_indices, int
         count[c + 1] += count[c];
       }
       set_count.assign(keys.size() * S, 0);
-      for (std::int64_t i = b; i < e; ++i) {
-        const Staged& st = staged[i];
-        const std::int64_t at = b + count[st.cell]++;
-        x_[at] = st.xyz[0];
-        y_[at] = st.xyz[1];
-        z_[at] = st.xyz[2];
-        if (keep_indices) original_[at] = staged_row[i];
-        ++set_count[static_cast<std::size_t>(rank_of_cell[st.cell]) * S + st.set];
+      for (std::size_t i = 0; i < n; ++i) {
+        const CellAndSet l = tlabel[i];
+        const std::int64_t at = b + count[l.cell]++;
+        x_[at] = tx[i];
+        y_[at] = ty[i];
+        z_[at] = tz[i];
+        if (keep_indices) original_[at] = trow[i];
+        ++set_count[static_cast<std::size_t>(rank_of_cell[l.cell]) * S + l.set];
       }
       std::vector<std::int32_t>& starts = cell_sets[k];
       starts.resize(set_count.size());
@@ -399,8 +387,7 @@ void CellIndex::build(const std::vector<PointView>& sets, bool keep_indices, int
       }
     }
   }
-  staged.reset();
-  staged_row.reset();
+  label = UninitializedVector<CellAndSet>();
 
   // Pass 4: global cell ids (tile order), set starts and the hash table.
   std::vector<std::int64_t> first_cell(static_cast<std::size_t>(ntiles) + 1, 0);

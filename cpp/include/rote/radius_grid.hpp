@@ -35,6 +35,7 @@ using Cell = std::array<std::int64_t, 3>;
 // first would only cost time.
 template <typename T>
 struct UninitializedAllocator : std::allocator<T> {
+  using value_type = T;
   template <typename U>
   struct rebind {
     using other = UninitializedAllocator<U>;
@@ -96,7 +97,17 @@ class GridFrame {
   }
   // Squared distance from p to the box of cell c, shrunk by a tiny relative
   // margin so that rounding can only keep a cell, never wrongly skip one.
-  double min_dist2(const float* p, const Cell& c) const;
+  double min_dist2(const float* p, const Cell& c) const {
+    double d2 = 0.0;
+    for (int a = 0; a < 3; ++a) {
+      const double lo = origin_[a] + static_cast<double>(c[a]) * edge_;
+      const double hi = lo + edge_;
+      const double x = p[a];
+      const double d = x < lo ? lo - x : (x > hi ? x - hi : 0.0);
+      d2 += d * d;
+    }
+    return d2 * (1.0 - 1e-9) - 1e-12 * edge_ * edge_;
+  }
 
   // Bounding box of the union of clouds; lo = hi = 0 if all are empty.
   static void bounds(const std::vector<PointView>& clouds, std::array<double, 3>& lo, std::array<double, 3>& hi);
@@ -215,7 +226,8 @@ class CellIndex {
     }
     return n;
   }
-  void build(const std::vector<PointView>& sets, bool keep_indices, int num_threads);
+  void build(const std::vector<PointView>& sets, const std::array<double, 3>& lo, const std::array<double, 3>& hi,
+             bool keep_indices, int num_threads);
 
   double radius_ = 0.0;
   double r2_ = 0.0;
