@@ -123,6 +123,22 @@ void CellTable::insert_unique_concurrent(std::uint64_t key, std::int32_t id) {
 
 // ---------------------------------------------------------------- grouping
 
+namespace {
+// Spreads the low 21 bits of v so that bit i moves to bit 3i.
+std::uint64_t spread_bits(std::uint64_t v) {
+  v &= 0x1fffff;
+  v = (v | v << 32) & 0x1f00000000ffffull;
+  v = (v | v << 16) & 0x1f0000ff0000ffull;
+  v = (v | v << 8) & 0x100f00f00f00f00full;
+  v = (v | v << 4) & 0x10c30c30c30c30c3ull;
+  v = (v | v << 2) & 0x1249249249249249ull;
+  return v;
+}
+std::uint64_t morton_code(const Cell& c) {
+  return spread_bits(std::uint64_t(c[0])) << 2 | spread_bits(std::uint64_t(c[1])) << 1 | spread_bits(std::uint64_t(c[2]));
+}
+}  // namespace
+
 QueryGroups group_queries(const PointView& queries, const GridFrame& frame) {
   QueryGroups groups;
   if (queries.n == 0) {
@@ -152,11 +168,14 @@ QueryGroups group_queries(const PointView& queries, const GridFrame& frame) {
     }
     cell_of[i] = last_id;
   }
-  // Spatial order of the groups: by key.
+  // Spatial order of the groups: along a Morton (Z-order) curve, so that
+  // consecutive groups are close in all three axes and share cells.
   const std::size_t ngroups = keys.size();
+  std::vector<std::uint64_t> morton(ngroups);
+  for (std::size_t g = 0; g < ngroups; ++g) morton[g] = morton_code(GridFrame::unpack(keys[g]));
   std::vector<std::int32_t> by_key(ngroups);
   std::iota(by_key.begin(), by_key.end(), 0);
-  std::sort(by_key.begin(), by_key.end(), [&](std::int32_t a, std::int32_t b) { return keys[a] < keys[b]; });
+  std::sort(by_key.begin(), by_key.end(), [&](std::int32_t a, std::int32_t b) { return morton[a] < morton[b]; });
   std::vector<std::int32_t> rank(ngroups);
   for (std::size_t g = 0; g < ngroups; ++g) rank[by_key[g]] = static_cast<std::int32_t>(g);
   groups.runs.assign(ngroups + 1, 0);
@@ -187,6 +206,8 @@ CellIndex::CellIndex(const std::vector<PointView>& sets, double radius, bool kee
   if (total >= std::numeric_limits<std::int32_t>::max()) {
     throw InvalidArgument("an index holds fewer than 2^31 points, got " + std::to_string(total));
   }
+  r2_inner_ = static_cast<float>(r2_ * (1.0 - 1e-5));
+  r2_outer_ = static_cast<float>(r2_ * (1.0 + 1e-5));
   std::array<double, 3> lo, hi;
   GridFrame::bounds(sets, lo, hi);
   frame_ = GridFrame(2.0 * radius * (1.0 + kCellMargin), lo, hi);

@@ -212,16 +212,30 @@ class CellIndex {
 
  private:
   std::int32_t count_range(const float* q, std::int32_t begin, std::int32_t end) const {
-    // Coordinates are stored per axis so that this loop vectorises.
-    const double qx = q[0], qy = q[1], qz = q[2];
+    // A float32 pass (4 lanes; coordinates stored per axis so it vectorises)
+    // decides every point except those within a relative 1e-5 of the
+    // radius, whose float rounding could go either way; if any point falls
+    // in that band, the range is recounted exactly in double precision.
+    const float qx = q[0], qy = q[1], qz = q[2];
     const float* x = x_.data();
     const float* y = y_.data();
     const float* z = z_.data();
+    std::int32_t sure = 0, maybe = 0;
+    for (std::int32_t j = begin; j < end; ++j) {
+      const float dx = x[j] - qx, dy = y[j] - qy, dz = z[j] - qz;
+      const float d2 = dx * dx + dy * dy + dz * dz;
+      sure += d2 < r2_inner_;
+      maybe += d2 < r2_outer_;
+    }
+    return sure == maybe ? sure : count_range_exact(q, begin, end);
+  }
+  std::int32_t count_range_exact(const float* q, std::int32_t begin, std::int32_t end) const {
+    const double qx = q[0], qy = q[1], qz = q[2];
     std::int32_t n = 0;
     for (std::int32_t j = begin; j < end; ++j) {
-      const double dx = static_cast<double>(x[j]) - qx;
-      const double dy = static_cast<double>(y[j]) - qy;
-      const double dz = static_cast<double>(z[j]) - qz;
+      const double dx = static_cast<double>(x_[j]) - qx;
+      const double dy = static_cast<double>(y_[j]) - qy;
+      const double dz = static_cast<double>(z_[j]) - qz;
       n += (dx * dx + dy * dy + dz * dz) < r2_;
     }
     return n;
@@ -231,6 +245,8 @@ class CellIndex {
 
   double radius_ = 0.0;
   double r2_ = 0.0;
+  float r2_inner_ = 0.0f;  // r^2 (1 - 1e-5) and r^2 (1 + 1e-5): the float32
+  float r2_outer_ = 0.0f;  // pass is only trusted outside this band
   int num_sets_ = 0;
   GridFrame frame_;   // cells of edge 2r (1 + margin)
   GridFrame groups_;  // half cells: the query groups
@@ -269,7 +285,7 @@ void CellIndex::for_each_query(const PointView& queries, int num_threads, Visit&
   {
     // Consecutive groups are neighbours and share cells: a small
     // direct-mapped cache of recent look-ups avoids most hash-table misses.
-    constexpr std::size_t kCache = 256;
+    constexpr std::size_t kCache = 1024;
     std::array<std::uint64_t, kCache> cache_key;
     std::array<std::int32_t, kCache> cache_id;
     cache_key.fill(CellTable::kEmpty);
