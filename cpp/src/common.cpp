@@ -1,5 +1,6 @@
 #include "rote/common.hpp"
 
+#include <algorithm>
 #include <cmath>
 #include <omp.h>
 
@@ -7,6 +8,22 @@ namespace rote {
 
 int resolve_threads(int requested) {
   return requested > 0 ? requested : omp_get_max_threads();
+}
+
+NeighborLists flatten(std::vector<std::vector<std::int64_t>>&& lists, int num_threads) {
+  const std::int64_t n = static_cast<std::int64_t>(lists.size());
+  NeighborLists result;
+  result.offsets.resize(static_cast<std::size_t>(n) + 1, 0);
+  for (std::int64_t i = 0; i < n; ++i) {
+    result.offsets[i + 1] = result.offsets[i] + static_cast<std::int64_t>(lists[i].size());
+  }
+  result.indices.resize(static_cast<std::size_t>(result.offsets.back()));
+#pragma omp parallel for schedule(static) num_threads(resolve_threads(num_threads))
+  for (std::int64_t i = 0; i < n; ++i) {
+    std::copy(lists[i].begin(), lists[i].end(), result.indices.begin() + result.offsets[i]);
+    std::vector<std::int64_t>().swap(lists[i]);
+  }
+  return result;
 }
 
 void check_finite(const PointView& points, const std::string& what) {

@@ -187,16 +187,7 @@ NeighborLists KDTree::search_radius(const PointView& queries, const double* radi
     visit_radius(queries[i], r * r, [&](std::int32_t s) { list.push_back(original_[s]); }, nullptr);
     std::sort(list.begin(), list.end());
   }
-  NeighborLists result;
-  result.offsets.resize(static_cast<std::size_t>(queries.n) + 1, 0);
-  for (std::int64_t i = 0; i < queries.n; ++i) {
-    result.offsets[i + 1] = result.offsets[i] + static_cast<std::int64_t>(found[i].size());
-  }
-  result.indices.resize(static_cast<std::size_t>(result.offsets.back()));
-  for (std::int64_t i = 0; i < queries.n; ++i) {
-    std::copy(found[i].begin(), found[i].end(), result.indices.begin() + result.offsets[i]);
-  }
-  return result;
+  return flatten(std::move(found), num_threads);
 }
 
 void KDTree::knn(const PointView& queries, int k, std::int64_t* indices, double* distances,

@@ -471,17 +471,7 @@ NeighborLists RadiusGrid::search(const PointView& queries, int num_threads) cons
     }
     std::sort(list.begin(), list.end());
   });
-  NeighborLists result;
-  result.offsets.resize(static_cast<std::size_t>(queries.n) + 1, 0);
-  for (std::int64_t i = 0; i < queries.n; ++i) {
-    result.offsets[i + 1] = result.offsets[i] + static_cast<std::int64_t>(found[i].size());
-  }
-  result.indices.resize(static_cast<std::size_t>(result.offsets.back()));
-#pragma omp parallel for schedule(static) num_threads(resolve_threads(num_threads))
-  for (std::int64_t i = 0; i < queries.n; ++i) {
-    std::copy(found[i].begin(), found[i].end(), result.indices.begin() + result.offsets[i]);
-  }
-  return result;
+  return flatten(std::move(found), num_threads);
 }
 
 }  // namespace rote

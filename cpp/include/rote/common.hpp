@@ -26,6 +26,9 @@ struct NeighborLists {
   std::vector<std::int64_t> indices;
 };
 
+// Per-query lists to the CSR form (parallel copy).
+NeighborLists flatten(std::vector<std::vector<std::int64_t>>&& lists, int num_threads);
+
 // Invalid input reaching the core. The bindings translate it to ValueError.
 class InvalidArgument : public std::invalid_argument {
  public:
