@@ -9,10 +9,11 @@ Two modes:
   (2 m) of travel over `horizon` (70 m) ahead, full 360 degrees, brought into
   the scan's frame; a neighbour index is built per scan.
 * ``map`` (default) -- each traversal's frames are brought into world
-  coordinates once, over the whole route, into one :class:`rote.TraversalIndex`
-  (one column per traversal); every scan is moved into world coordinates and
-  queried against it. The scan's own traversal's column is left out, as are
-  traversals that never pass within `match_distance` of the scan. Much
+  coordinates once, over the whole route, into one fixed-radius count index
+  per traversal (:class:`rote.RadiusGrid`, what a :class:`rote.TraversalIndex`
+  holds per traversal); every scan is moved into world coordinates and
+  counted against the indices of the other traversals that pass within
+  `match_distance` of it (never its own). Much
   faster; it differs from the reference in which frames are counted: all of
   each traversal's frames (also those behind the scan and farther than the
   horizon), not the 0-70 m ahead, so the counts are larger and far or
@@ -41,6 +42,7 @@ from ..batch import Task, atomic_save_npy, atomic_write_text, run_batch
 from ..data import KittiDataset
 from ..data.kitti import POINT_CLASS_IDS
 from ..metrics import auroc
+from ..neighbors import RadiusGrid
 
 MODES = ("map", "reference")
 
@@ -163,9 +165,11 @@ def run_ppscore_job(root, *, mode: str = "map", radius: float = 0.3, split: str 
             timings["build_s"] = time.perf_counter() - tb
 
             def score(plan: ScanPlan) -> int:
-                pts = ds.points(plan.frame_id)
-                counts = index.counts(_to_world(pts, ctx.poses[plan.frame_id]), num_threads=num_threads)
-                tau = pp.entropy_score(np.ascontiguousarray(counts[:, plan.others]))
+                q = _to_world(ds.points(plan.frame_id), ctx.poses[plan.frame_id])
+                # Only the other traversals' grids are queried: the scan's own
+                # traversal is never counted (SPEC 1).
+                counts = np.column_stack([index[u].count(q, num_threads=num_threads) for u in plan.others])
+                tau = pp.entropy_score(counts)
                 atomic_save_npy(out / f"{plan.frame_id}.npy", tau.astype(np.float32))
                 return len(tau)
 
@@ -201,17 +205,21 @@ def _to_world(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return xyz.astype(np.float32)
 
 
-def _build_map(ctx: _Context, radius: float, num_threads, progress: bool):
+def _build_map(ctx: _Context, radius: float, num_threads, progress: bool) -> list:
+    """One fixed-radius count index per traversal over its whole route, in
+    world coordinates (the counting half of a rote.TraversalIndex, one
+    traversal each, so that a scan's own traversal can be left out)."""
     from tqdm import tqdm
 
-    clouds = []
+    grids = []
     eye = np.eye(4)
-    for t in tqdm(ctx.travs, desc="ppscore (map): load traversals", unit="trav", disable=not progress):
+    for t in tqdm(ctx.travs, desc="ppscore (map): index traversals", unit="trav", disable=not progress):
         frames = [ctx.ds.points(f) for f in t.frames]
         poses = np.array([ctx.poses[f] for f in t.frames]).reshape(-1, 4, 4)
-        clouds.append(pp.aggregate_traversal(frames, poses, eye, num_threads=num_threads) if frames
-                      else np.zeros((0, 3), np.float32))
-    return pp.TraversalIndex(clouds, radius, num_threads=num_threads)
+        cloud = (pp.aggregate_traversal(frames, poses, eye, num_threads=num_threads) if frames
+                 else np.zeros((0, 3), np.float32))
+        grids.append(RadiusGrid(cloud, radius, keep_indices=False, num_threads=num_threads))
+    return grids
 
 
 # --------------------------------------------------------------------------- reference mode

@@ -8,7 +8,8 @@ instant, built per scan) gives the range; then
 
 * Gaussian range noise (``range_noise``),
 * returns beyond ``max_range`` or nearer than ``min_range`` are lost,
-* random dropout, growing with range and for dark surfaces,
+* random dropout: ``dropout`` at short range, growing to 5x at ``max_range``,
+  doubled for dark returns (intensity < 0.05),
 * intensity from the surface's reflectivity, the incidence angle and the range.
 
 Every return keeps the class and instance id of what it hit.
@@ -144,7 +145,7 @@ class Lidar:
         tt = np.where(finite, t, 0.0)
         intensity = hits.reflectivity * (0.3 + 0.7 * hits.cos_incidence) * np.exp(-tt / 150.0) + int_noise
         intensity = np.clip(intensity, 0.0, 1.0)
-        p_drop = s.dropout + 0.25 * (tt / s.max_range) ** 2 + 0.1 * (intensity < 0.05)
+        p_drop = s.dropout * (1 + 4 * (tt / s.max_range) ** 2) * np.where(intensity < 0.05, 2.0, 1.0)
         keep = finite & (r >= s.min_range) & (r <= s.max_range) & (drop_draw >= p_drop)
         idx = np.flatnonzero(keep)
         xyz = local_dirs[idx] * r[idx, None]

@@ -215,10 +215,11 @@ def cyclist_mesh(size, rng: np.random.Generator) -> tuple[Mesh, np.ndarray]:
 
 
 def tree_mesh(rng: np.random.Generator, x: float, y: float, z0: float, scale: float = 1.0) -> Mesh:
-    trunk_h = rng.uniform(1.8, 3.2) * scale
+    # Crowns start above head height (street trees are pruned so).
+    trunk_h = rng.uniform(2.6, 3.6) * scale
     r = rng.uniform(1.4, 2.8) * scale
     trunk = cuboid(x - 0.15, x + 0.15, y - 0.15, y + 0.15, z0, z0 + trunk_h + 0.6 * r)
-    crown = blob(rng, (x, y, z0 + trunk_h + 0.8 * r), (r, r * rng.uniform(0.85, 1.15), r * rng.uniform(0.8, 1.2)))
+    crown = blob(rng, (x, y, z0 + trunk_h + r), (r, r * rng.uniform(0.85, 1.15), r * rng.uniform(0.7, 0.9)))
     return merge([trunk, crown])
 
 

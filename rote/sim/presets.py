@@ -30,7 +30,7 @@ class LidarSpec:
     max_range: float  # metres
     min_range: float
     range_noise: float  # std of the Gaussian range noise, metres
-    dropout: float  # share of returns lost at short range (grows with range)
+    dropout: float  # share of returns lost at short range (5x at max_range, 2x on dark surfaces)
     height: float  # sensor height above the road, metres
 
     @property

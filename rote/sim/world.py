@@ -368,12 +368,12 @@ class World:
                 taken.append(u)
         for u in along(t.tree_spacing, rng.uniform(4.0, 4.0 + max(t.tree_spacing, 1.0))):
             if free(u, 3.0) and rng.random() < 0.85:
-                p = p0 + d * u + n * min(1.1, sw / 2)
+                p = p0 + d * u + n * 0.8  # tree pits by the curb, clear of the walkway
                 add(obj.tree_mesh(rng, p[0], p[1], z, scale=rng.uniform(0.8, 1.2)), VEGETATION)
                 taken.append(u)
         for u in along(t.bush_spacing, rng.uniform(2.0, 2.0 + max(t.bush_spacing, 1.0))):
             if free(u, 1.5) and rng.random() < 0.6:
-                p = p0 + d * u + n * (sw - 0.5)
+                p = p0 + d * u + n * (sw + 0.6)  # just behind the sidewalk, in front of the buildings
                 add(obj.bush_mesh(rng, p[0], p[1], z), VEGETATION)
 
     # ------------------------------------------------------------------ traversals
@@ -416,6 +416,7 @@ class Movers:
     size: np.ndarray  # (K, 3) l, w, h
     reflectivity: np.ndarray
     priority: np.ndarray  # lower wins when two objects would overlap
+    base: np.ndarray  # height of the surface it stands on (road 0, sidewalk CURB_HEIGHT)
     meshes: list  # local-frame meshes
     category: list  # "moving", "parked", "walking", "standing", "crossing"
 
@@ -480,10 +481,10 @@ class TraversalPlan:
         rows = []  # dicts
 
         def add(cls, kind, origin, direction, length, speed, u0, size, mesh, priority, category, lateral=0.0,
-                refl=None):
+                refl=None, base=0.0):
             rows.append(dict(cls=cls, kind=kind, origin=origin, direction=direction, length=length, speed=speed,
                              u0=u0, lateral=lateral, size=size, mesh=mesh, priority=priority, category=category,
-                             refl=REFLECTIVITY[cls] if refl is None else refl))
+                             refl=REFLECTIVITY[cls] if refl is None else refl, base=base))
 
         def car():
             mesh, dims = obj.car_mesh(p.car.sample(rng), rng)
@@ -555,17 +556,17 @@ class TraversalPlan:
                         (np.array([bx0, by1]), np.array([0, -1.0]), np.array([1.0, 0]), by1 - by0),
                         (np.array([bx1, by0]), np.array([0, 1.0]), np.array([-1.0, 0]), by1 - by0)):
                     for _ in range(rng.poisson(tr.pedestrians_per_100m * length / 100)):
-                        lat = rng.uniform(1.0, sw - 0.5)
+                        lat = rng.uniform(1.5, max(1.6, sw - 0.5))  # the walkway, clear of poles and trees
                         standing = rng.random() < tr.standing_share
                         mesh, dims = obj.pedestrian_mesh(p.pedestrian.sample(rng), rng, walking=not standing)
                         u = rng.uniform(2.0, length - 2.0)
                         if standing:
                             ang = rng.uniform(0, 2 * np.pi)
                             add(PEDESTRIAN, STATIC, start + d * u + n * lat, np.array([np.cos(ang), np.sin(ang)]),
-                                0.0, 0.0, 0.0, dims, mesh, 2, "standing")
+                                0.0, 0.0, 0.0, dims, mesh, 2, "standing", base=CURB_HEIGHT)
                         else:
                             add(PEDESTRIAN, PINGPONG, start + d * 2.0 + n * lat, d, length - 4.0,
-                                rng.uniform(0.8, 1.6), u - 2.0, dims, mesh, 2, "walking")
+                                rng.uniform(0.8, 1.6), u - 2.0, dims, mesh, 2, "walking", base=CURB_HEIGHT)
         # Pedestrians crossing at intersections (back and forth over the crosswalk).
         for x in w.xs:
             for y in w.ys:
@@ -576,7 +577,7 @@ class TraversalPlan:
                             across = np.array([-d[1], d[0]])
                             c = np.array([x, y]) + d * side * (hw + 2.0 + rng.uniform(-0.6, 0.6))
                             mesh, dims = obj.pedestrian_mesh(p.pedestrian.sample(rng), rng)
-                            length = 2 * hw + 1.0
+                            length = 2 * hw - 0.8  # curb to curb, on the road surface
                             add(PEDESTRIAN, PINGPONG, c - across * length / 2, across, length,
                                 rng.uniform(1.0, 1.6), rng.uniform(0, 2 * length), dims, mesh, 2, "crossing")
 
@@ -598,6 +599,7 @@ class TraversalPlan:
             size=np.array([r["size"] for r in rows], float).reshape(k, 3),
             reflectivity=np.array([r["refl"] for r in rows], float),
             priority=np.array([r["priority"] for r in rows], np.int8),
+            base=np.array([r["base"] for r in rows], float),
             meshes=[r["mesh"] for r in rows],
             category=[r["category"] for r in rows],
         )

@@ -76,7 +76,7 @@ class ScanSimulator:
         m = plan.movers
         meshes, classes, insts, refls = [], [], [], []
         for row, xy, hd in zip(state.index, state.xy, state.heading):
-            mesh = obj.transform(m.meshes[row], xy[0], xy[1], hd)
+            mesh = obj.transform(m.meshes[row], xy[0], xy[1], hd, m.base[row])
             meshes.append(mesh)
             n = mesh.num_triangles
             classes.append(np.full(n, m.cls[row], np.uint16))
@@ -94,12 +94,12 @@ class ScanSimulator:
 
         # Everything that could get a label: road users of this instant and
         # the persistent parked cars.
-        cand = [(int(m.instance[r]), int(m.cls[r]), xy, hd, m.size[r], mesh)
+        cand = [(int(m.instance[r]), int(m.cls[r]), xy, hd, m.size[r], mesh, m.base[r])
                 for r, xy, hd, mesh in zip(state.index, state.xy, state.heading, meshes)]
         for car in self.world.persistent:
             if np.linalg.norm(car.xy - pose[:2, 3]) < self.preset.label_range + 5:
                 cand.append((car.instance, car.cls, car.xy, car.heading, car.size,
-                             obj.transform(car.mesh, car.xy[0], car.xy[1], car.heading)))
+                             obj.transform(car.mesh, car.xy[0], car.xy[1], car.heading), 0.0))
         labels, label_ids = self._labels(cand, pose, plan.azimuth_phase[k], hits.instance)
         return ScanData(scan.points, scan.cls, scan.instance, labels, label_ids, pose)
 
@@ -111,9 +111,9 @@ class ScanSimulator:
         rows, ids = [], []
         az = self.lidar.azimuths(phase)
         el = self.lidar.elevation
-        for inst, cls, xy, heading, size, mesh in cand:
+        for inst, cls, xy, heading, size, mesh, base in cand:
             l, w, h = size
-            centre = inv[:3, :3] @ np.array([xy[0], xy[1], h / 2]) + inv[:3, 3]
+            centre = inv[:3, :3] @ np.array([xy[0], xy[1], base + h / 2]) + inv[:3, 3]
             if np.hypot(centre[0], centre[1]) > self.preset.label_range or centre[0] <= 0.5:
                 continue
             box = np.array([*centre, l, w, h, (heading - yaw + np.pi) % (2 * np.pi) - np.pi])
