@@ -7,6 +7,7 @@ void bind_neighbors(py::module_& m);
 void bind_ppscore(py::module_& m);
 void bind_boxes(py::module_& m);
 void bind_eval(py::module_& m);
+void bind_point_ops(py::module_& m);
 }  // namespace rote::bindings
 
 PYBIND11_MODULE(_core, m) {
@@ -16,4 +17,5 @@ PYBIND11_MODULE(_core, m) {
   rote::bindings::bind_ppscore(m);
   rote::bindings::bind_boxes(m);
   rote::bindings::bind_eval(m);
+  rote::bindings::bind_point_ops(m);
 }
