@@ -32,6 +32,8 @@ def run(args) -> int:
                    workers=args.workers, progress=not args.no_progress)
     note = f" ({res.skipped} already there)" if res.skipped else ""
     print(f"simulate {args.preset}: {res.frames} scans in {res.root}{note}; {res.seconds:.1f} s")
+    sizes = {s: len((res.root / "ImageSets" / f"{s}.txt").read_text().split()) for s in ("train", "val")}
+    print(f"  splits (disjoint parts of the route): train {sizes['train']} scans, val {sizes['val']} scans")
     stats = dataset_stats(KittiDataset(res.root))
     print(format_stats(stats))
     return 0

@@ -155,6 +155,9 @@ def run_ppscore_job(root, *, mode: str = "map", radius: float = 0.3, split: str 
     plans = [ctx.plan(f) for f in frames]
     dropped = [p.frame_id for p in plans if len(p.others) < 2]
     usable = [p for p in plans if len(p.others) >= 2]
+    if not usable:
+        raise ValueError(f"no scan has 2 other traversals with a pose within {match_distance} m; are the poses of "
+                         "all traversals in one world frame (and is --match-distance large enough)?")
     tasks = [Task(p.frame_id, (p,), [out / f"{p.frame_id}.npy"]) for p in usable]
     timings = {}
     todo = [t for t in tasks if not t.done()]

@@ -115,7 +115,7 @@ class Preset:
     ego_speed: tuple = (8.0, 12.0)  # m/s, drawn per traversal
     lateral_std: float = 0.3  # lateral offset of the ego in its lane, per traversal
     val_fraction: float = 0.35  # end of the route kept for validation
-    split_gap: float = 60.0  # metres of route between train and val that belong to neither
+    split_gap: float = 60.0  # metres of route between train and val that belong to neither (<= 1/4 route)
     label_range: float = 80.0  # objects farther than this from the sensor get no label
 
 

@@ -213,17 +213,19 @@ def plan_frames(world: World) -> list:
 def splits(world: World, frames) -> dict:
     """Geographically disjoint splits by position along the route: the last
     `val_fraction` of the route is val, the first part train, and
-    `split_gap` metres between them belong to neither."""
+    `split_gap` metres between them (at most a quarter of the route, so
+    that short routes keep both splits) belong to neither."""
     p = world.preset
     cut = (1 - p.val_fraction) * world.route.length
+    gap = min(p.split_gap, 0.25 * world.route.length)
     s = np.array([f[4] for f in frames])
     ids = [f[0] for f in frames]
     if p.val_fraction == 0:
         train = list(ids)
         val = []
     else:
-        train = [i for i, x in zip(ids, s) if x < cut - p.split_gap / 2]
-        val = [i for i, x in zip(ids, s) if x > cut + p.split_gap / 2]
+        train = [i for i, x in zip(ids, s) if x < cut - gap / 2]
+        val = [i for i, x in zip(ids, s) if x > cut + gap / 2]
     return {"train": train, "val": val, "trainval": list(ids)}
 
 
