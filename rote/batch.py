@@ -11,9 +11,13 @@ for a finished one.
 Backends are plain functions registered in :data:`BACKENDS` under a name:
 ``"serial"`` (in this process; any callable) and ``"process"`` (a local
 process pool; the task function and its arguments must be picklable, i.e.
-module-level functions). Another backend (Ray, say) is one more function
-with the same signature, added with :func:`register_backend`; callers do not
-change.
+module-level functions) and ``"ray"`` (actors on a Ray cluster, or on a
+local Ray instance started for the batch; Ray is the optional extra
+``pip install 'rote[ray]'``). Another backend is one more function with the
+same signature, added with :func:`register_backend`; callers do not change.
+Backend options (the Ray cluster's ``address``) go through
+``run_batch(..., backend_options={...})``; :func:`add_backend_arguments`
+gives a command line the matching ``--workers/--backend/--address`` flags.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ import numpy as np
 
 __all__ = [
     "BACKENDS",
+    "BackendUnavailable",
     "BatchError",
     "BatchResult",
     "Task",
@@ -41,6 +46,7 @@ __all__ = [
     "atomic_save_npy",
     "atomic_write_bytes",
     "atomic_write_text",
+    "add_backend_arguments",
     "register_backend",
     "run_batch",
 ]
@@ -135,9 +141,15 @@ class BatchError(RuntimeError):
         self.cause = cause
 
 
-# A backend: (fn, tasks, workers, initializer, initargs, on_done) -> None,
-# calling on_done(task, result) once per finished task, in any order, and
-# raising BatchError on the first failure.
+class BackendUnavailable(ValueError):
+    """A backend cannot run here (e.g. Ray is not installed). A ValueError,
+    so that the command line reports it as a clean error."""
+
+
+# A backend: (fn, tasks, workers, initializer, initargs, on_done, **options)
+# -> None, calling on_done(task, result) once per finished task, in any
+# order, and raising BatchError on the first failure. `workers` is None only
+# for backends that size themselves (Ray: the cluster's CPUs).
 Backend = Callable[..., None]
 BACKENDS: dict[str, Backend] = {}
 
@@ -191,13 +203,108 @@ def _process(fn, tasks, workers, initializer, initargs, on_done) -> None:
             raise
 
 
+# --------------------------------------------------------------------------- Ray
+
+
+def _import_ray():
+    try:
+        import ray
+    except ImportError:
+        raise BackendUnavailable("the 'ray' batch backend needs Ray, which is not installed: "
+                                 "pip install 'rote[ray]' (or pip install ray)") from None
+    return ray
+
+
+class _RayWorker:
+    """One Ray actor: runs the initializer once, then tasks one at a time."""
+
+    def __init__(self, fn, initializer, initargs):
+        if initializer is not None:
+            initializer(*initargs)
+        self.fn = fn
+
+    def run(self, args):
+        return _call_with_traceback(self.fn, args)
+
+
+def _ray(fn, tasks, workers, initializer, initargs, on_done, address=None) -> None:
+    import logging
+
+    ray = _import_ray()
+    started = False
+    if not ray.is_initialized():
+        opts = {"include_dashboard": False, "logging_level": logging.WARNING, "log_to_driver": False}
+        if address:
+            ray.init(address=address, **opts)
+        else:
+            ray.init(num_cpus=workers or (os.cpu_count() or 1), **opts)
+        started = True
+    actors = []
+    try:
+        if workers is None:
+            workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
+        n = max(1, min(int(workers), len(tasks)))
+        remote_worker = ray.remote(num_cpus=1)(_RayWorker)
+        actors = [remote_worker.remote(fn, initializer, initargs) for _ in range(n)]
+        queue = list(reversed(tasks))
+        pending = {}
+
+        def submit(actor):
+            if queue:
+                task = queue.pop()
+                pending[actor.run.remote(task.args)] = (task, actor)
+
+        for actor in actors:  # two in flight per actor hide the round trip
+            submit(actor)
+            submit(actor)
+        finished = 0
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            ref = ready[0]
+            task, actor = pending.pop(ref)
+            try:
+                result = ray.get(ref)
+            except Exception as exc:
+                cause = getattr(exc, "cause", None) or exc
+                details = getattr(cause, "rote_traceback", "") or str(exc)
+                raise BatchError(task.key, cause, details, finished) from exc
+            finished += 1
+            on_done(task, result)
+            submit(actor)
+    finally:
+        for actor in actors:
+            try:
+                ray.kill(actor)
+            except Exception:
+                pass
+        if started:
+            ray.shutdown()
+
+
 register_backend("serial", _serial)
 register_backend("process", _process)
+register_backend("ray", _ray)
+
+
+def add_backend_arguments(parser, *, workers_help: str | None = None) -> None:
+    """``--workers N``, ``--backend {process,ray,serial}`` and ``--address
+    ADDR`` for a command that runs a batch; read them back with
+    ``run_batch(..., workers=args.workers, backend=args.backend,
+    backend_options={"address": args.address} if args.address else None)``."""
+    parser.add_argument("--workers", type=int, default=None,
+                        help=workers_help or "worker processes (default: the CPU count; with Ray, the cluster's CPUs)")
+    parser.add_argument("--backend", choices=sorted(BACKENDS), default=None,
+                        help="where tasks run: process (a local process pool, the default), ray (a Ray cluster, "
+                             "see --address; needs pip install 'rote[ray]') or serial (this process)")
+    parser.add_argument("--address", default=None,
+                        help="with --backend ray: the cluster to join (e.g. auto, or ray://HEAD:10001); "
+                             "default: start a local Ray instance for this run")
 
 
 def run_batch(fn: Callable[..., Any], tasks: Iterable[Task], *, workers: int | None = None, backend: str | None = None,
               initializer: Callable | None = None, initargs: tuple = (), desc: str = "", progress: bool = True,
-              on_result: Callable[[Task, Any], None] | None = None) -> BatchResult:
+              on_result: Callable[[Task, Any], None] | None = None,
+              backend_options: dict | None = None) -> BatchResult:
     """Run ``fn(*task.args)`` for every task whose outputs are not all there.
 
     `workers`: processes for the "process" backend (default: the CPU count);
@@ -205,19 +312,31 @@ def run_batch(fn: Callable[..., Any], tasks: Iterable[Task], *, workers: int | N
     (default "serial" for one worker, else "process"). `initializer(*initargs)`
     runs once per worker before its first task (e.g. to load a shared world).
     `on_result(task, result)` is called in this process as tasks finish.
+    `backend_options`: extra keyword arguments of the backend (for "ray":
+    ``address``, the cluster to join; default a local instance).
     """
     tasks = list(tasks)
     keys = [t.key for t in tasks]
     if len(set(keys)) != len(keys):
         raise ValueError("task keys must be unique")
-    if workers is None:
+    if workers is None and backend != "ray":
         workers = os.cpu_count() or 1
-    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer))
+                                or workers < 1):
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
     if backend is None:
         backend = "serial" if workers == 1 else "process"
     if backend not in BACKENDS:
         raise ValueError(f"unknown batch backend {backend!r}; known: {', '.join(sorted(BACKENDS))}")
+    options = dict(backend_options or {})
+    if options and backend in ("serial", "process"):
+        raise ValueError(f"backend options ({', '.join(sorted(options))}) apply to the ray backend only, "
+                         f"not {backend!r}")
+    if backend == "ray":
+        bad = sorted(set(options) - {"address"})
+        if bad:
+            raise ValueError(f"unknown ray backend option(s): {', '.join(bad)} (known: address)")
+        _import_ray()  # a clear message before any work
 
     out = BatchResult()
     todo = []
@@ -238,7 +357,8 @@ def run_batch(fn: Callable[..., Any], tasks: Iterable[Task], *, workers: int | N
         bar.update(1)
 
     try:
-        BACKENDS[backend](fn, todo, min(int(workers), len(todo)), initializer, initargs, on_done)
+        n = None if workers is None else min(int(workers), len(todo))
+        BACKENDS[backend](fn, todo, n, initializer, initargs, on_done, **options)
     finally:
         bar.close()
     return out
