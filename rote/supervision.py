@@ -1,0 +1,156 @@
+"""Foreground/Background Supervision (FB-S, SPEC section 4): PP-scores change
+the per-point classification targets of a point-classifying first stage
+(PointRCNN), trained with the sigmoid focal loss.
+
+>>> targets, weights = fbs_targets(point_labels, ppscore, num_classes=3)
+>>> loss = sigmoid_focal_loss(logits, torch.from_numpy(targets), torch.from_numpy(weights))
+
+`point_labels` (N,) int: -1 ignore (e.g. PointRCNN's margin around boxes),
+0 background, k in 1..C class k (from the pseudo-labels). Two presets:
+
+* ``"paper"`` (default) -- the paper's rule: the target is all zeros where
+  tau > tau_U, all ones where tau < tau_L and the pseudo-label says
+  background, the one-hot pseudo-label otherwise. Every non-ignored point
+  has weight 1 / max(1, P), P = the points with a foreground target (the
+  usual PointRCNN normaliser, counted after the change).
+* ``"reference"`` -- the authors' code: points with tau_L <= tau < tau_U
+  are left out of the loss (weight 0, whatever their label); non-ignored
+  points with tau >= tau_U get background; the all-ones points (tau < tau_L,
+  background pseudo-label) have their loss weighted by 0.1; the normaliser
+  P counts the non-ignored points with tau < tau_L (whatever their label).
+
+Ignored points (-1) keep weight 0 in both presets. Box regression targets
+are not changed (not handled here).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["fbs_targets", "sigmoid_focal_loss", "PRESETS", "REFERENCE_ONES_WEIGHT"]
+
+PRESETS = ("paper", "reference")
+REFERENCE_ONES_WEIGHT = 0.1  # the authors' MARGIN_WEIGHT
+
+
+def _unit(value, name) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number in [0, 1], got {value!r}") from None
+    if not (0.0 <= v <= 1.0):
+        raise ValueError(f"{name} must be in [0, 1], got {value!r}")
+    return v
+
+
+def fbs_targets(point_labels, ppscore, num_classes, *, tau_l=0.2, tau_u=0.8, preset="paper"):
+    """Per-point classification targets and loss weights for FB-S.
+
+    Returns ``(targets, weights)``: float32 (N, C) and float32 (N,), ready for
+    :func:`sigmoid_focal_loss` (whose sum is then the normalised loss).
+    """
+    if isinstance(num_classes, bool) or not isinstance(num_classes, (int, np.integer)) or num_classes < 1:
+        raise ValueError(f"num_classes must be a positive integer, got {num_classes!r}")
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be 'paper' or 'reference', got {preset!r}")
+    lo, hi = _unit(tau_l, "tau_l"), _unit(tau_u, "tau_u")
+    if lo > hi:
+        raise ValueError(f"tau_l must not exceed tau_u, got tau_l={tau_l!r}, tau_u={tau_u!r}")
+    labels = np.asarray(point_labels)
+    if labels.ndim != 1:
+        raise ValueError(f"point_labels must be 1-D (one label per point), got shape {labels.shape}")
+    if labels.size and not np.issubdtype(labels.dtype, np.integer):
+        if np.issubdtype(labels.dtype, np.floating) and np.all(np.isfinite(labels)) and \
+                np.all(labels == np.round(labels)):
+            labels = labels.astype(np.int64)
+        else:
+            raise ValueError(f"point_labels must be integers (-1 ignore, 0 background, k class k), got {labels.dtype}")
+    labels = labels.astype(np.int64, copy=False)
+    bad = (labels < -1) | (labels > num_classes)
+    if bad.any():
+        raise ValueError(f"point_labels must be in -1..{num_classes}, got {int(labels[bad][0])} at point "
+                         f"{int(np.flatnonzero(bad)[0])}")
+    tau = np.asarray(ppscore)
+    if tau.dtype == object or not (np.issubdtype(tau.dtype, np.floating) or np.issubdtype(tau.dtype, np.integer)):
+        raise ValueError(f"ppscore must hold real numbers, got dtype {tau.dtype}")
+    if tau.shape != labels.shape:
+        raise ValueError(f"ppscore must have shape {labels.shape}, one per point, got {tau.shape}")
+    tau = tau.astype(np.float64)
+    if not np.isfinite(tau).all():
+        raise ValueError(f"ppscore has {int((~np.isfinite(tau)).sum())} non-finite value(s) (NaN or inf), first at "
+                         f"point {int(np.flatnonzero(~np.isfinite(tau))[0])}")
+    if tau.size and (tau.min() < 0 or tau.max() > 1):
+        raise ValueError(f"ppscore must be in [0, 1], got values in [{tau.min():g}, {tau.max():g}]")
+
+    n = len(labels)
+    valid = labels >= 0
+    targets = np.zeros((n, num_classes), np.float32)
+    fg = labels > 0
+    targets[np.flatnonzero(fg), labels[fg] - 1] = 1.0
+    weights = valid.astype(np.float64)
+    if preset == "paper":
+        background = valid & (tau > hi)
+        ones = valid & (tau < lo) & (labels == 0)
+        targets[background] = 0.0
+        targets[ones] = 1.0
+        normaliser = max(1, int((valid & (targets.max(axis=1, initial=0) > 0)).sum()))
+    else:
+        band = (tau >= lo) & (tau < hi)
+        background = valid & (tau >= hi)
+        ones = valid & (tau < lo) & (labels == 0)
+        targets[background] = 0.0
+        targets[ones] = 1.0
+        weights[band] = 0.0
+        weights[ones] *= REFERENCE_ONES_WEIGHT
+        normaliser = max(1, int((valid & (tau < lo)).sum()))
+    return targets, (weights / normaliser).astype(np.float32)
+
+
+def sigmoid_focal_loss(logits, targets, weights, alpha=0.25, gamma=2.0, *, reduction="sum"):
+    """Sigmoid focal loss (Lin et al. 2017) in torch, as OpenPCDet computes it:
+    ``w_i * alpha_t * (1 - p_t)^gamma * BCE(x, y)`` per point i and class c,
+    with ``p = sigmoid(x)``, ``p_t = y p + (1 - y)(1 - p)`` and ``alpha_t =
+    y alpha + (1 - y)(1 - alpha)``; the BCE is computed from the logits in
+    a stable form. `logits`, `targets`: (N, C); `weights`: (N,) (or (N, C)).
+    `reduction`: ``"sum"`` (default; with :func:`fbs_targets`' weights, the
+    normalised loss), ``"mean"`` or ``"none"`` (the (N, C) terms).
+
+    torch is imported here, so ``import rote`` stays light.
+    """
+    import torch
+
+    if not isinstance(logits, torch.Tensor):
+        raise ValueError(f"logits must be a torch.Tensor, got {type(logits).__name__}")
+    if not logits.is_floating_point():
+        raise ValueError(f"logits must be a floating-point tensor, got {logits.dtype}")
+    targets = torch.as_tensor(targets, dtype=logits.dtype, device=logits.device)
+    weights = torch.as_tensor(weights, dtype=logits.dtype, device=logits.device)
+    if logits.dim() != 2:
+        raise ValueError(f"logits must be (N, C), got shape {tuple(logits.shape)}")
+    if targets.shape != logits.shape:
+        raise ValueError(f"targets must have the shape of logits {tuple(logits.shape)}, got {tuple(targets.shape)}")
+    if weights.shape == logits.shape[:1]:
+        weights = weights.unsqueeze(-1)
+    elif weights.shape != logits.shape:
+        raise ValueError(f"weights must be (N,) or (N, C) for logits {tuple(logits.shape)}, got "
+                         f"{tuple(weights.shape)}")
+    try:
+        a, g = float(alpha), float(gamma)
+    except (TypeError, ValueError):
+        raise ValueError("alpha and gamma must be numbers") from None
+    if not (0.0 <= a <= 1.0) or not (math.isfinite(g) and g >= 0):
+        raise ValueError(f"alpha must be in [0, 1] and gamma >= 0, got alpha={alpha!r}, gamma={gamma!r}")
+    if reduction not in ("sum", "mean", "none"):
+        raise ValueError(f"reduction must be 'sum', 'mean' or 'none', got {reduction!r}")
+    p = torch.sigmoid(logits)
+    alpha_t = targets * a + (1 - targets) * (1 - a)
+    pt = targets * (1 - p) + (1 - targets) * p  # 1 - p_t
+    bce = torch.clamp(logits, min=0) - logits * targets + torch.log1p(torch.exp(-torch.abs(logits)))
+    loss = alpha_t * pt.pow(g) * bce * weights
+    if reduction == "sum":
+        return loss.sum()
+    if reduction == "mean":
+        return loss.mean()
+    return loss
