@@ -1,0 +1,37 @@
+"""`rote predict`: run a trained detector over a split and write OpenPCDet's result.pkl."""
+
+from __future__ import annotations
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "predict", help="detect objects with a trained PointRCNN; writes an OpenPCDet result.pkl",
+        description="Run a checkpoint of `rote train` over the scans of a split and write the detections in "
+                    "OpenPCDet's result.pkl layout (frame_id, name, score, boxes_lidar and the KITTI camera "
+                    "fields), which `rote eval` and `rote refine` read.")
+    p.add_argument("--ckpt", required=True, help="checkpoint (model.pt of a `rote train` run)")
+    p.add_argument("--dataset", required=True, help="KITTI-layout dataset folder")
+    p.add_argument("--split", default="val", help="ImageSets split (default val)")
+    p.add_argument("--out", required=True, help="output file (.pkl, or .npz)")
+    p.add_argument("--batch-size", type=int, default=4)
+    p.add_argument("--device", default=None, help="torch device (default cuda if available, else cpu)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..io import save_detections
+    from ..models import PointRCNN
+    from ..training import default_device, predict
+
+    if args.batch_size < 1:
+        raise ValueError("--batch-size must be positive")
+    device = args.device or default_device()
+    model = PointRCNN.from_checkpoint(args.ckpt, map_location=device)
+    stats = {}
+    dets = predict(model, args.dataset, split=args.split, batch_size=args.batch_size, device=device,
+                   progress=not args.no_progress, stats=stats)
+    save_detections(dets, args.out)
+    n = sum(len(d["name"]) for d in dets)
+    print(f"predict: {n} detections on {len(dets)} scans ({stats['scans_per_s']:.1f} scans/s) -> {args.out}")
+    return 0

@@ -1,0 +1,49 @@
+"""`rote train`: train PointRCNN on a KITTI-layout dataset."""
+
+from __future__ import annotations
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "train", help="train a PointRCNN detector (resumable; CUDA when available)",
+        description="Train PointRCNN with Adam and a one-cycle schedule on the labelled scans of a KITTI-layout "
+                    "dataset. A checkpoint is written after every epoch; rerunning the same command resumes from "
+                    "the last one. The run folder gets config.yaml, log.jsonl, losses.png and model.pt.")
+    p.add_argument("--config", default=None,
+                   help="'small', 'paper' or a YAML file (default small; with --init, the checkpoint's)")
+    p.add_argument("--dataset", required=True, help="KITTI-layout dataset folder")
+    p.add_argument("--split", default="train", help="ImageSets split to train on (default train)")
+    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--epochs", type=int, default=None, help="override train.epochs of the config")
+    p.add_argument("--init", default=None, help="start from the weights of this checkpoint (fine-tuning)")
+    p.add_argument("--fbs", action="store_true", help="FB-S: pass point targets through the PP-scores (ppscore/)")
+    p.add_argument("--sn-target", default=None, metavar="DIR",
+                   help="Statistical Normalization: scale the source cars to the mean Car size of this "
+                        "dataset's labels (split train)")
+    p.add_argument("--max-scans", type=int, default=None, help="train on the first N scans of the split only")
+    p.add_argument("--device", default=None, help="torch device (default cuda if available, else cpu)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..data import KittiDataset
+    from ..training import train
+
+    ds = KittiDataset(args.dataset, args.split)
+    ids = None
+    if args.max_scans is not None:
+        if args.max_scans < 1:
+            raise ValueError("--max-scans must be positive")
+        ids = ds.frame_ids[: args.max_scans]
+    transform = None
+    if args.sn_target:
+        from ..training.sn import sn_transform
+
+        transform = sn_transform(args.sn_target)
+    config = args.config if args.config is not None or args.init is not None else "small"
+    path = train(config, args.dataset, args.out,
+                 split=args.split, init=args.init, use_ppscore=args.fbs, epochs=args.epochs, device=args.device,
+                 progress=not args.no_progress, frame_ids=ids, transform=transform)
+    print(f"train: model written to {path}")
+    return 0

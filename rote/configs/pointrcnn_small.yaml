@@ -1,0 +1,84 @@
+# PointRCNN scaled down to train on the built-in worlds on a 2-core CPU in
+# minutes: 4,096 input points, a 3-level slim backbone, 128 proposals in
+# training / 64 at test, 256 pooled points per proposal, jittered copies of
+# the ground truth as extra RoIs so that stage two learns from the first epochs.
+# Same keys as pointrcnn_paper.yaml (see there).
+
+model:
+  classes: [Car, Pedestrian, Cyclist]
+  mean_sizes: [[3.9, 1.6, 1.56], [0.8, 0.6, 1.73], [1.76, 0.6, 1.73]]  # dx dy dz per class
+  backbone:
+    sa:
+      - {npoint: 1024, radii: [0.5, 1.0], nsamples: [16, 32], mlps: [[16, 16, 32], [16, 32, 32]]}
+      - {npoint: 256, radii: [1.0, 2.0], nsamples: [16, 32], mlps: [[64, 64, 96], [64, 64, 96]]}
+      - {npoint: 64, radii: [2.0, 4.0], nsamples: [16, 32], mlps: [[128, 128, 192], [128, 128, 192]]}
+    fp: [[64, 64], [128, 128], [128, 128]]
+  point_head:
+    cls_fc: [64, 64]
+    reg_fc: [64, 64]
+    gt_extra_width: [0.2, 0.2, 0.2]   # metres added to each box size; points in the margin are ignored
+    focal_alpha: 0.25
+    focal_gamma: 2.0
+    cls_weight: 1.0
+    reg_weight: 1.0
+    fbs: {tau_l: 0.2, tau_u: 0.8, preset: paper}   # FB-S (SPEC 4), used when the batch has PP-scores
+  proposal:
+    train: {nms_pre: 2048, nms_post: 128, nms_thresh: 0.8}
+    test: {nms_pre: 2048, nms_post: 64, nms_thresh: 0.85}
+  roi_head:
+    num_points: 256
+    pool_extra_width: 1.0       # metres added on every side of a proposal before pooling
+    depth_normalizer: 70.0
+    use_bn: true
+    xyz_up: [64, 64]
+    sa:
+      - {npoint: 64, radius: 0.3, nsample: 16, mlp: [64, 64, 64]}
+      - {npoint: 16, radius: 0.6, nsample: 16, mlp: [64, 64, 128]}
+      - {npoint: null, radius: 100.0, nsample: 16, mlp: [128, 128, 256]}
+    cls_fc: [128, 128]
+    reg_fc: [128, 128]
+    dropout: 0.0
+    cls_weight: 1.0
+    reg_weight: 1.0
+    corner_weight: 1.0
+    sampler:
+      roi_per_image: 64
+      fg_ratio: 0.5
+      reg_fg_thresh: 0.55
+      cls_fg_thresh: 0.6
+      cls_bg_thresh: 0.45
+      cls_bg_thresh_lo: 0.1
+      hard_bg_ratio: 0.8
+      gt_jitter_rois: 2          # extra RoIs per ground-truth box, jittered (0 = proposals only)
+  post:
+    score_thresh: 0.1
+    nms_thresh: 0.1
+    max_boxes: 500
+
+data:
+  num_points: 4096
+  point_range: [0.0, -40.0, -3.0, 80.0, 40.0, 1.0]   # xmin ymin zmin xmax ymax zmax, LiDAR frame
+  front_view: true            # keep the points inside the camera image only
+  far_depth: 40.0             # sampling keeps points beyond this depth first (OpenPCDet)
+  use_intensity: false
+  augment:
+    flip: true                # mirror y with probability 0.5
+    rotation: 0.785398        # uniform heading in [-r, r] radians
+    scaling: [0.95, 1.05]
+    gt_sampling:
+      enabled: true
+      per_class: {Car: 20, Pedestrian: 15, Cyclist: 15}   # objects per scene after sampling
+      min_points: {Car: 5, Pedestrian: 5, Cyclist: 5}
+
+train:
+  batch_size: 2
+  epochs: 12
+  lr: 0.0015                  # one-cycle maximum
+  weight_decay: 0.01
+  div_factor: 10.0
+  pct_start: 0.4
+  moms: [0.95, 0.85]
+  grad_clip: 10.0
+  seed: 0
+  workers: 0                  # data loader processes
+  log_every: 10               # iterations between JSONL loss records

@@ -1,0 +1,123 @@
+"""Detector configurations as plain YAML.
+
+``load_config("paper")`` / ``load_config("small")`` read the files shipped in
+``rote/configs/``; any other string is a path to a YAML file (copy one of the
+shipped files and edit it). A config must have exactly the keys of the
+shipped ``paper`` config, which serves as the schema: a misspelt, missing or
+wrongly typed key is a ValueError naming it.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+from pathlib import Path
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+BUILTIN = {"paper": "pointrcnn_paper.yaml", "small": "pointrcnn_small.yaml"}
+
+
+def _read_yaml(path: Path) -> dict:
+    import yaml
+
+    if not path.is_file():
+        raise FileNotFoundError(f"config file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except yaml.YAMLError as exc:
+        raise ValueError(f"{path}: not valid YAML ({exc})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: a config is a mapping of sections, got {type(data).__name__}")
+    return data
+
+
+def _kind(value) -> str:
+    if isinstance(value, bool):
+        return "bool"
+    if isinstance(value, (int, float)):
+        return "number"
+    if isinstance(value, str):
+        return "str"
+    if isinstance(value, list):
+        return "list"
+    if isinstance(value, dict):
+        return "mapping"
+    if value is None:
+        return "null"
+    return type(value).__name__
+
+
+def _check(value, ref, where: str) -> None:
+    if isinstance(ref, dict):
+        if not isinstance(value, dict):
+            raise ValueError(f"config: {where} must be a mapping, got {_kind(value)}")
+        unknown = sorted(set(value) - set(ref))
+        if unknown:
+            raise ValueError(f"config: unknown key {where + '.' if where else ''}{unknown[0]} "
+                             f"(known here: {', '.join(sorted(ref))})")
+        missing = sorted(set(ref) - set(value))
+        if missing:
+            raise ValueError(f"config: missing key {where + '.' if where else ''}{missing[0]}")
+        for k in ref:
+            _check(value[k], ref[k], f"{where}.{k}" if where else k)
+    elif isinstance(ref, list):
+        if not isinstance(value, list):
+            raise ValueError(f"config: {where} must be a list, got {_kind(value)}")
+        if ref and isinstance(ref[0], dict):
+            for i, item in enumerate(value):
+                _check(item, ref[0], f"{where}[{i}]")
+    elif ref is None or value is None:
+        # Keys whose reference is null (a global set abstraction's npoint) take null or a number.
+        if value is not None and _kind(value) != "number":
+            raise ValueError(f"config: {where} must be a number or null, got {_kind(value)}")
+        if value is None and ref is not None and not where.endswith("npoint"):
+            raise ValueError(f"config: {where} must not be null")
+    elif _kind(value) != _kind(ref):
+        raise ValueError(f"config: {where} must be a {_kind(ref)}, got {_kind(value)} ({value!r})")
+
+
+def _check_values(cfg: dict) -> None:
+    m, d, t = cfg["model"], cfg["data"], cfg["train"]
+    if not m["classes"]:
+        raise ValueError("config: model.classes is empty")
+    if len(m["mean_sizes"]) != len(m["classes"]) or any(len(s) != 3 or min(s) <= 0 for s in m["mean_sizes"]):
+        raise ValueError("config: model.mean_sizes needs one positive [dx, dy, dz] per class of model.classes")
+    for i, level in enumerate(m["backbone"]["sa"]):
+        n = len(level["radii"])
+        if n == 0 or len(level["nsamples"]) != n or len(level["mlps"]) != n:
+            raise ValueError(f"config: model.backbone.sa[{i}] needs as many radii, nsamples and mlps (>= 1)")
+    if len(m["backbone"]["fp"]) != len(m["backbone"]["sa"]):
+        raise ValueError("config: model.backbone.fp needs one MLP per set abstraction level")
+    if d["num_points"] < 1 or t["batch_size"] < 1 or t["epochs"] < 1:
+        raise ValueError("config: data.num_points, train.batch_size and train.epochs must be positive")
+    if len(d["point_range"]) != 6:
+        raise ValueError("config: data.point_range is [xmin, ymin, zmin, xmax, ymax, zmax]")
+    unknown = sorted(set(d["augment"]["gt_sampling"]["per_class"]) - set(m["classes"]))
+    if unknown:
+        raise ValueError(f"config: data.augment.gt_sampling.per_class names unknown class {unknown[0]!r}")
+    if m["point_head"]["fbs"]["preset"] not in ("paper", "reference"):
+        raise ValueError("config: model.point_head.fbs.preset must be 'paper' or 'reference'")
+
+
+def load_config(spec="small") -> dict:
+    """A validated config dict from a built-in name, a YAML path or a dict."""
+    reference = _read_yaml(CONFIG_DIR / BUILTIN["paper"])
+    if isinstance(spec, dict):
+        cfg = copy.deepcopy(spec)
+        source = "the given config"
+    else:
+        name = os.fspath(spec)
+        if name in BUILTIN:
+            path = CONFIG_DIR / BUILTIN[name]
+        elif name.endswith((".yaml", ".yml")) or os.path.sep in name or os.path.exists(name):
+            path = Path(name)
+        else:
+            raise ValueError(f"unknown config {name!r}: use {' or '.join(BUILTIN)}, or a path to a YAML file")
+        cfg = _read_yaml(path)
+        source = str(path)
+    try:
+        _check(cfg, reference, "")
+        _check_values(cfg)
+    except ValueError as exc:
+        raise ValueError(f"{source}: {exc}") from None
+    return cfg

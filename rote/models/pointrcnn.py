@@ -1,0 +1,149 @@
+"""PointRCNN (Shi, Wang and Li, CVPR 2019) on rote's core.
+
+Stage one: a PointNet++ (MSG) backbone gives every point a feature; the
+point head classifies points into the foreground classes and regresses a box
+from each; the boxes of the highest-scoring points survive a rotated NMS as
+proposals. Stage two pools the points of each proposal, moves them into its
+canonical frame and refines the box and its confidence.
+
+``model(batch)`` takes a collated batch (:func:`rote.training.data.collate`):
+
+* ``points`` (B, N, 3 + F) float: xyz in the LiDAR frame (+ intensity when
+  the config uses it);
+* ``gt_boxes`` (B, K, 8): boxes plus 1-based class (0 = padding) -- training;
+* ``ppscore`` (B, N), optional: turns FB-S on in the point head's loss.
+
+In training mode it returns a dict of losses (``loss`` is their sum); in eval
+mode a list with one dict per scan: ``boxes`` (D, 7), ``scores`` (D,),
+``labels`` (D,) 1-based class indices into ``model.classes``.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+from torch import nn
+
+from .config import load_config
+from .point_head import PointHead
+from .pointnet2 import PointNet2MSG, _ops
+from .roi_head import RoIHead
+
+
+class PointRCNN(nn.Module):
+    def __init__(self, config="small"):
+        super().__init__()
+        self.config = load_config(config)
+        m = self.config["model"]
+        self.classes = list(m["classes"])
+        self.num_point_features = 1 if self.config["data"]["use_intensity"] else 0
+        self.backbone = PointNet2MSG(self.num_point_features, m["backbone"]["sa"], m["backbone"]["fp"])
+        self.point_head = PointHead(self.backbone.out_channels, len(self.classes), m["point_head"], m["mean_sizes"])
+        self.roi_head = RoIHead(self.backbone.out_channels, m["roi_head"])
+
+    # ------------------------------------------------------------------ stage one
+    def _stage_one(self, points):
+        xyz = points[..., :3].contiguous()
+        feats = points[..., 3:].transpose(1, 2).contiguous() if self.num_point_features else None
+        point_features = self.backbone(xyz, feats)
+        cls_logits, box_codes = self.point_head(point_features)
+        return xyz, point_features, cls_logits, box_codes
+
+    @torch.no_grad()
+    def proposals(self, xyz, cls_logits, box_codes):
+        """Per scan: the boxes of the top-scoring points after rotated NMS.
+        Returns rois (R, 7), labels (R,) 1-based, scores (R,), batch index (R,)."""
+        cfg = self.config["model"]["proposal"]["train" if self.training else "test"]
+        scores, labels = torch.sigmoid(cls_logits).max(dim=2)
+        rois, roi_labels, roi_scores, index = [], [], [], []
+        for b in range(xyz.shape[0]):
+            s = scores[b]
+            top = torch.topk(s, min(cfg["nms_pre"], len(s))).indices
+            boxes = self.point_head.coder.decode(box_codes[b, top].float(), xyz[b, top], labels[b, top])
+            keep = _ops().nms(boxes.detach().cpu().double(), s[top].detach().cpu().double(), cfg["nms_thresh"])
+            keep = torch.as_tensor(keep, dtype=torch.int64)[: cfg["nms_post"]].to(xyz.device)
+            rois.append(boxes[keep])
+            roi_labels.append(labels[b, top][keep] + 1)
+            roi_scores.append(s[top][keep])
+            index.append(torch.full((len(keep),), b, dtype=torch.int64, device=xyz.device))
+        return torch.cat(rois), torch.cat(roi_labels), torch.cat(roi_scores), torch.cat(index)
+
+    # ------------------------------------------------------------------ forward
+    def forward(self, batch: dict):
+        points = batch["points"]
+        if points.dim() != 3 or points.shape[2] != 3 + self.num_point_features:
+            raise ValueError(f"points must be (B, N, {3 + self.num_point_features}) for this config, "
+                             f"got {tuple(points.shape)}")
+        xyz, point_features, cls_logits, box_codes = self._stage_one(points)
+        point_scores = torch.sigmoid(cls_logits).amax(dim=2)
+        rois, roi_labels, roi_scores, index = self.proposals(xyz, cls_logits.detach(), box_codes.detach())
+        if self.training:
+            return self._losses(batch, xyz, point_features, point_scores, cls_logits, box_codes,
+                                rois, roi_labels, index)
+        cls, codes = self.roi_head(xyz, point_features, point_scores, rois, index)
+        boxes = self.roi_head.decode(codes, rois)
+        return self._postprocess(boxes, torch.sigmoid(cls), roi_labels, index, xyz.shape[0])
+
+    def _losses(self, batch, xyz, point_features, point_scores, cls_logits, box_codes, rois, roi_labels, index):
+        gt_boxes = batch["gt_boxes"].to(xyz.device)
+        labels, box_targets = self.point_head.assign_targets(xyz, gt_boxes)
+        losses = self.point_head.loss(cls_logits, box_codes, labels, box_targets, batch.get("ppscore"))
+        gen = batch.get("generator")
+        sampled = [self.roi_head.sample(rois[index == b], roi_labels[index == b], gt_boxes[b], gen)
+                   for b in range(xyz.shape[0])]
+        s_rois = torch.cat([s[0] for s in sampled])
+        s_matched = torch.cat([s[2] for s in sampled])
+        s_iou = torch.cat([s[3] for s in sampled])
+        s_index = torch.cat([torch.full((len(s[0]),), b, dtype=torch.int64, device=xyz.device)
+                             for b, s in enumerate(sampled)])
+        cls, codes = self.roi_head(xyz, point_features, point_scores, s_rois, s_index)
+        losses.update(self.roi_head.loss(cls, codes, s_rois, s_matched, s_iou))
+        fg_point = losses.pop("point_fg")
+        total = sum(losses.values())
+        losses["loss"] = total
+        losses["point_fg"] = fg_point
+        losses["roi_fg"] = (s_iou > self.roi_head.cfg["sampler"]["reg_fg_thresh"]).float().mean()
+        return losses
+
+    def _postprocess(self, boxes, scores, labels, index, batch_size):
+        post = self.config["model"]["post"]
+        out = []
+        for b in range(batch_size):
+            sel = (index == b) & (scores >= post["score_thresh"])
+            bx, sc, lb = boxes[sel], scores[sel], labels[sel]
+            if len(bx):
+                keep = torch.as_tensor(_ops().nms(bx.detach().cpu().double(), sc.detach().cpu().double(),
+                                                  post["nms_thresh"]), dtype=torch.int64)[: post["max_boxes"]]
+                keep = keep.to(bx.device)
+                bx, sc, lb = bx[keep], sc[keep], lb[keep]
+            out.append({"boxes": bx.detach(), "scores": sc.detach(), "labels": lb.detach()})
+        return out
+
+    # ------------------------------------------------------------------ checkpoints
+    def checkpoint(self) -> dict:
+        return {"config": copy.deepcopy(self.config), "model": self.state_dict(), "format": "rote.PointRCNN/1"}
+
+    @classmethod
+    def from_checkpoint(cls, ckpt, map_location="cpu") -> "PointRCNN":
+        """A model from a checkpoint dict or file (``rote train`` writes them)."""
+        if not isinstance(ckpt, dict):
+            ckpt = load_checkpoint(ckpt, map_location)
+        model = cls(ckpt["config"])
+        model.load_state_dict(ckpt["model"])
+        return model
+
+
+def load_checkpoint(path, map_location="cpu") -> dict:
+    import os
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as exc:
+        raise ValueError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != "rote.PointRCNN/1":
+        raise ValueError(f"{path} is not a rote PointRCNN checkpoint")
+    return ckpt

@@ -1,0 +1,164 @@
+"""PointRCNN's second stage: the points inside each (enlarged) proposal are
+pooled, moved to the proposal's canonical frame, encoded by a small
+PointNet++ and scored and refined (class-agnostic confidence, residual box
+regression with a corner loss).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..boxes import iou_3d
+from .box_coding import RoIResidualCoder, box_corners, limit_period, rotate_z, to_canonical
+from .point_head import fc_layers, smooth_l1
+from .pointnet2 import SetAbstraction, _ops, gather_points, shared_mlp
+
+
+class RoIHead(nn.Module):
+    def __init__(self, point_channels: int, cfg: dict):
+        super().__init__()
+        self.cfg = cfg
+        bn = cfg["use_bn"]
+        up = cfg["xyz_up"]
+        self.xyz_up = shared_mlp([5, *up], dim=1, bn=bn)
+        self.merge_down = shared_mlp([up[-1] + point_channels, up[-1]], dim=1, bn=bn)
+        self.sa = nn.ModuleList()
+        c = up[-1]
+        for level in cfg["sa"]:
+            sa = SetAbstraction(level["npoint"], [level["radius"]], [level["nsample"]], c, [level["mlp"]], bn=bn)
+            self.sa.append(sa)
+            c = sa.out_channels
+        self.cls_layers = fc_layers(c, cfg["cls_fc"], 1)
+        self.reg_layers = fc_layers(c, cfg["reg_fc"], RoIResidualCoder.code_size)
+        nn.init.normal_(self.reg_layers[-1].weight, std=0.001)
+        nn.init.zeros_(self.reg_layers[-1].bias)
+        self.dropout = nn.Dropout(cfg["dropout"]) if cfg["dropout"] > 0 else nn.Identity()
+
+    # ------------------------------------------------------------------ pooling
+    def pool(self, xyz, point_features, point_scores, rois, batch_index):
+        """Points of each RoI in its canonical frame, with (score, depth,
+        features): returns (R, S, 3) xyz, (R, 2 + C, S) features, (R,) empty."""
+        s = self.cfg["num_points"]
+        ops = _ops()
+        depth = xyz.norm(dim=2) / self.cfg["depth_normalizer"] - 0.5
+        extra = torch.cat([point_scores[..., None], depth[..., None], point_features.transpose(1, 2)], dim=2)
+        r = rois.shape[0]
+        pooled_xyz = xyz.new_zeros(r, s, 3)
+        pooled_feat = xyz.new_zeros(r, s, extra.shape[2])
+        empty = torch.zeros(r, dtype=torch.bool, device=xyz.device)
+        for b in range(xyz.shape[0]):
+            sel = torch.nonzero(batch_index == b).flatten()
+            if not len(sel):
+                continue
+            idx, emp = ops.roi_pool_indices(xyz[b].detach().cpu().float().contiguous(),
+                                            rois[sel].detach().cpu().float().contiguous(), s,
+                                            enlarge=self.cfg["pool_extra_width"])
+            idx = idx.to(xyz.device)
+            pooled_xyz[sel] = gather_points(xyz[b:b + 1], idx[None])[0]
+            pooled_feat[sel] = gather_points(extra[b:b + 1], idx[None])[0]
+            empty[sel] = emp.to(xyz.device)
+        local = rotate_z(pooled_xyz - rois[:, None, 0:3], -rois[:, 6])
+        keep = (~empty).to(local.dtype)
+        local = local * keep[:, None, None]
+        pooled_feat = pooled_feat * keep[:, None, None]
+        return local, pooled_feat.transpose(1, 2), empty
+
+    def forward(self, xyz, point_features, point_scores, rois, batch_index):
+        """-> confidence logits (R,), box codes (R, 7) relative to the RoIs."""
+        local, feats, _ = self.pool(xyz, point_features, point_scores.detach(), rois, batch_index)
+        geometry = torch.cat([local.transpose(1, 2), feats[:, :2]], dim=1)  # (R, 5, S)
+        f = self.merge_down(torch.cat([self.xyz_up(geometry), feats[:, 2:]], dim=1))
+        pts = local
+        for sa in self.sa:
+            pts, f, _ = sa(pts, f)
+        f = self.dropout(f)
+        return self.cls_layers(f).reshape(-1), self.reg_layers(f).reshape(-1, RoIResidualCoder.code_size)
+
+    # ------------------------------------------------------------------ targets
+    def sample(self, rois, roi_labels, gt_boxes, generator=None):
+        """Training RoIs of one scan: ``roi_per_image`` of them, up to
+        ``fg_ratio`` foreground (3D IoU with a same-class box >= the
+        foreground threshold), the rest background, hard (IoU in
+        [bg_lo, reg_fg)) before easy. Returns rois, labels, their matched
+        ground truth (zeros when none) and IoU."""
+        c = self.cfg["sampler"]
+        n_rois = c["roi_per_image"]
+        gt = gt_boxes[gt_boxes[:, 7] > 0]
+        if c["gt_jitter_rois"] > 0 and len(gt):
+            rois, roi_labels = self._with_jittered_gt(rois, roi_labels, gt, c["gt_jitter_rois"], generator)
+        if len(gt):
+            iou = torch.from_numpy(iou_3d(rois.detach().cpu().double().numpy(),
+                                          gt[:, :7].detach().cpu().double().numpy())).float().to(rois.device)
+            iou[roi_labels[:, None] != gt[None, :, 7].long()] = 0.0
+            max_iou, assign = iou.max(dim=1)
+        else:
+            max_iou = rois.new_zeros(len(rois))
+            assign = torch.zeros(len(rois), dtype=torch.int64, device=rois.device)
+        fg_thresh = min(c["reg_fg_thresh"], c["cls_fg_thresh"])
+        fg = torch.nonzero(max_iou >= fg_thresh).flatten()
+        hard = torch.nonzero((max_iou < c["reg_fg_thresh"]) & (max_iou >= c["cls_bg_thresh_lo"])).flatten()
+        easy = torch.nonzero(max_iou < c["cls_bg_thresh_lo"]).flatten()
+
+        def pick(idx, k):
+            if k <= 0 or not len(idx):
+                return idx[:0]
+            if len(idx) >= k:
+                return idx[torch.randperm(len(idx), generator=generator)[:k].to(idx.device)]
+            return idx[torch.randint(len(idx), (k,), generator=generator).to(idx.device)]
+
+        n_fg = min(int(round(c["fg_ratio"] * n_rois)), len(fg))
+        if not len(hard) and not len(easy):
+            chosen = pick(fg, n_rois)
+        else:
+            n_bg = n_rois - n_fg
+            n_hard = int(n_bg * c["hard_bg_ratio"]) if len(easy) else n_bg
+            if not len(hard):
+                n_hard = 0
+            chosen = torch.cat([pick(fg, n_fg), pick(hard, n_hard), pick(easy, n_bg - n_hard)])
+        matched = gt[assign[chosen], :7] if len(gt) else rois.new_zeros(len(chosen), 7)
+        return rois[chosen], roi_labels[chosen], matched, max_iou[chosen]
+
+    def _with_jittered_gt(self, rois, roi_labels, gt, copies, generator):
+        g = gt.repeat(copies, 1)
+        noise = torch.randn(len(g), 7, generator=generator).to(g.device)
+        j = g[:, :7].clone()
+        j[:, 0:3] += noise[:, 0:3] * 0.15 * g[:, 3:6].clamp(max=2.0)
+        j[:, 3:6] *= torch.exp(noise[:, 3:6] * 0.08)
+        j[:, 6] += noise[:, 6] * 0.15
+        return torch.cat([rois, j]), torch.cat([roi_labels, g[:, 7].long()])
+
+    # ------------------------------------------------------------------ loss
+    def loss(self, cls_logits, codes, rois, matched, iou) -> dict:
+        c = self.cfg["sampler"]
+        labels = (iou > c["cls_fg_thresh"]).float()
+        valid = ((iou > c["cls_fg_thresh"]) | (iou < c["cls_bg_thresh"])).float()
+        bce = F.binary_cross_entropy_with_logits(cls_logits, labels, reduction="none")
+        loss_cls = (bce * valid).sum() / valid.sum().clamp(min=1.0)
+        fg = iou > c["reg_fg_thresh"]
+        zero = cls_logits.sum() * 0.0
+        if not fg.any():
+            return {"rcnn_cls": loss_cls * self.cfg["cls_weight"], "rcnn_box": zero, "rcnn_corner": zero}
+        r, m, p = rois[fg], matched[fg], codes[fg]
+        canon = to_canonical(m, r)
+        heading = canon[:, 6]
+        flip = heading.abs() > math.pi / 2  # the opposite heading is as good a box
+        canon[:, 6] = limit_period(heading + flip.float() * math.pi)
+        target = RoIResidualCoder.encode(canon, r)
+        loss_box = smooth_l1(p - target, 1.0 / 9.0).sum() / len(r)
+        pred = RoIResidualCoder.decode(p, r)
+        corners = box_corners(pred)
+        flipped = m.clone()
+        flipped[:, 6] += math.pi
+        d = torch.minimum((corners - box_corners(m)).norm(dim=2), (corners - box_corners(flipped)).norm(dim=2))
+        loss_corner = smooth_l1(d, 1.0).mean()
+        return {"rcnn_cls": loss_cls * self.cfg["cls_weight"], "rcnn_box": loss_box * self.cfg["reg_weight"],
+                "rcnn_corner": loss_corner * self.cfg["corner_weight"]}
+
+    @staticmethod
+    def decode(codes, rois):
+        return RoIResidualCoder.decode(codes, rois)
+

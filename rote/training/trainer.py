@@ -1,0 +1,229 @@
+"""Training PointRCNN: Adam with a one-cycle schedule, gradient clipping,
+a checkpoint per epoch, resume after a crash, fixed seeds, a JSONL log.
+
+Run folder layout (``out``)::
+
+    config.yaml               the resolved config (a rerun must match it)
+    checkpoints/epoch_NNN.pt  model, optimizer, schedule and epoch after each epoch
+    log.jsonl                 one record per `log_every` iterations and per epoch
+    model.pt                  the final model (what `rote predict` takes)
+    gt_database.pkl           the ground-truth sampling database, when enabled
+    losses.png                the loss curves
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..batch import atomic_open, atomic_write_text
+from ..models import PointRCNN, load_checkpoint, load_config
+from .data import DetectionDataset, GTDatabase, collate, to_device
+
+LOSS_KEYS = ("loss", "point_cls", "point_box", "rcnn_cls", "rcnn_box", "rcnn_corner")
+
+
+def default_device() -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def save_checkpoint(path, payload: dict) -> Path:
+    path = Path(path)
+    with atomic_open(path, "wb") as f:
+        torch.save(payload, f)
+    return path
+
+
+def _yaml_dump(cfg: dict) -> str:
+    import yaml
+
+    return yaml.safe_dump(cfg, sort_keys=False, default_flow_style=None)
+
+
+def latest_checkpoint(out) -> Path | None:
+    ckpts = sorted((Path(out) / "checkpoints").glob("epoch_*.pt"))
+    return ckpts[-1] if ckpts else None
+
+
+def train(config, dataset, out, *, split="train", labels=None, init=None, use_ppscore=False, epochs=None,
+          device=None, progress=True, frame_ids=None, transform=None, gt_labels_for_db=True) -> Path:
+    """Train (or fine-tune, with `init` a checkpoint) PointRCNN; returns the
+    path of ``out/model.pt``. Rerunning with the same arguments after a crash
+    resumes from the last finished epoch; a finished run returns at once.
+
+    * `config`: a name, YAML path or dict (:func:`rote.models.load_config`);
+      ignored when `init` is given and `config` is None (the checkpoint's).
+    * `dataset`: a KITTI-layout folder, `split` its ImageSets list.
+    * `labels`: pseudo-labels ``{frame_id: (boxes, names)}`` instead of label_2.
+    * `use_ppscore`: FB-S on the point head's targets (needs ``ppscore/``).
+    * `epochs`: overrides ``train.epochs``.
+    """
+    from tqdm import tqdm
+
+    out = Path(out)
+    init_ckpt = load_checkpoint(init) if init is not None and not isinstance(init, dict) else init
+    if config is None:
+        if init_ckpt is None:
+            raise ValueError("train: give a config or a checkpoint to start from")
+        config = init_ckpt["config"]
+    cfg = load_config(config)
+    if epochs is not None:
+        if int(epochs) < 1:
+            raise ValueError(f"epochs must be positive, got {epochs}")
+        cfg["train"]["epochs"] = int(epochs)
+    t = cfg["train"]
+    device = torch.device(device) if device is not None else default_device()
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_path = out / "config.yaml"
+    text = _yaml_dump(cfg)
+    if cfg_path.is_file() and cfg_path.read_text(encoding="utf-8") != text:
+        raise ValueError(f"{out} holds a run with a different config ({cfg_path}); use another --out")
+    atomic_write_text(cfg_path, text)
+    final = out / "model.pt"
+    if final.is_file():
+        return final
+
+    seed = int(t["seed"])
+    seed_everything(seed)
+    gt_db = None
+    if cfg["data"]["augment"]["gt_sampling"]["enabled"]:
+        db_path = out / "gt_database.pkl"
+        if db_path.is_file():
+            gt_db = GTDatabase.load(db_path)
+            if gt_db.with_ppscore != bool(use_ppscore):
+                raise ValueError(f"{db_path} was built {'with' if gt_db.with_ppscore else 'without'} PP-scores; "
+                                 "delete it or use another --out")
+        else:
+            from ..data import KittiDataset
+
+            ds = KittiDataset(dataset, split)
+            gt_db = GTDatabase.build(ds, cfg["model"]["classes"], labels=labels, with_ppscore=use_ppscore,
+                                     frame_ids=frame_ids, progress=progress)
+            gt_db.save(db_path)
+    data = DetectionDataset(dataset, cfg, split=split, train=True, labels=labels, use_ppscore=use_ppscore,
+                            gt_database=gt_db, seed=seed, transform=transform, frame_ids=frame_ids)
+    if len(data) < t["batch_size"]:
+        raise ValueError(f"{len(data)} training scans is fewer than one batch of {t['batch_size']}")
+
+    model = PointRCNN(cfg).to(device)
+    if init_ckpt is not None:
+        model.load_state_dict(init_ckpt["model"])
+    steps_per_epoch = len(data) // t["batch_size"]
+    total = steps_per_epoch * t["epochs"]
+    opt = torch.optim.AdamW(model.parameters(), lr=t["lr"], betas=(t["moms"][0], 0.99),
+                            weight_decay=t["weight_decay"])
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=t["lr"], total_steps=total, pct_start=t["pct_start"],
+                                                div_factor=t["div_factor"], base_momentum=t["moms"][1],
+                                                max_momentum=t["moms"][0], cycle_momentum=True)
+    start = 0
+    last = latest_checkpoint(out)
+    if last is not None:
+        state = torch.load(last, map_location=device, weights_only=False)
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        start = state["epoch"]
+    log_path = out / "log.jsonl"
+    log = open(log_path, "a", encoding="utf-8")
+
+    def write(record):
+        log.write(json.dumps(record) + "\n")
+        log.flush()
+
+    write({"event": "start", "epoch": start, "device": str(device), "scans": len(data), "time": time.time()})
+    skipped = 0
+    try:
+        for epoch in range(start, t["epochs"]):
+            seed_everything(seed + 1000 * epoch)
+            data.set_epoch(epoch)
+            gen = torch.Generator().manual_seed(seed + epoch)
+            loader = torch.utils.data.DataLoader(data, batch_size=t["batch_size"], shuffle=True, drop_last=True,
+                                                 collate_fn=collate, num_workers=t["workers"], generator=gen)
+            model.train()
+            sums = {k: 0.0 for k in LOSS_KEYS}
+            t0 = time.perf_counter()
+            bar = tqdm(loader, desc=f"epoch {epoch + 1}/{t['epochs']}", disable=not progress, unit="batch")
+            for it, batch in enumerate(bar):
+                losses = model(to_device(batch, device))
+                loss = losses["loss"]
+                if not torch.isfinite(loss):
+                    skipped += 1
+                    opt.zero_grad(set_to_none=True)
+                    if skipped > max(3, total // 10):
+                        raise RuntimeError(f"training diverged: {skipped} batches with a non-finite loss")
+                    sched.step()
+                    continue
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                grad = torch.nn.utils.clip_grad_norm_(model.parameters(), t["grad_clip"])
+                opt.step()
+                sched.step()
+                vals = {k: float(losses[k].detach()) for k in LOSS_KEYS}
+                for k in LOSS_KEYS:
+                    sums[k] += vals[k]
+                bar.set_postfix(loss=f"{vals['loss']:.3f}")
+                if it % t["log_every"] == 0:
+                    write({"event": "iter", "epoch": epoch + 1, "iter": it, "step": epoch * steps_per_epoch + it,
+                           "lr": sched.get_last_lr()[0], "grad_norm": float(grad),
+                           "point_fg": float(losses["point_fg"]), "roi_fg": float(losses["roi_fg"]), **vals})
+            n = max(1, steps_per_epoch)
+            record = {"event": "epoch", "epoch": epoch + 1, "seconds": time.perf_counter() - t0,
+                      "scans_per_s": steps_per_epoch * t["batch_size"] / max(time.perf_counter() - t0, 1e-9),
+                      **{k: sums[k] / n for k in LOSS_KEYS}}
+            save_checkpoint(out / "checkpoints" / f"epoch_{epoch + 1:03d}.pt",
+                            {"model": model.state_dict(), "optimizer": opt.state_dict(),
+                             "scheduler": sched.state_dict(), "epoch": epoch + 1, "config": cfg})
+            write(record)
+    finally:
+        log.close()
+    save_checkpoint(final, model.checkpoint())
+    try:
+        plot_losses(log_path, out / "losses.png")
+    except Exception as exc:  # a plot is a convenience, never a reason to lose a run
+        print(f"(no loss plot: {exc})")
+    return final
+
+
+def read_log(path) -> list[dict]:
+    with open(path, encoding="utf-8") as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def plot_losses(log_path, png) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    recs = [r for r in read_log(log_path) if r.get("event") == "iter"]
+    if not recs:
+        raise ValueError("no iterations logged")
+    fig, ax = plt.subplots(figsize=(7, 4))
+    steps = [r["step"] for r in recs]
+    for k in LOSS_KEYS:
+        ax.plot(steps, [r[k] for r in recs], label=k, lw=1.5 if k == "loss" else 1)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("loss")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_open(png, "wb") as f:
+        fig.savefig(f, format="png", dpi=110)
+    plt.close(fig)
+    return Path(png)
+
+
+__all__ = ["default_device", "latest_checkpoint", "plot_losses", "read_log", "save_checkpoint", "seed_everything",
+           "train"]
