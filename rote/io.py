@@ -155,7 +155,7 @@ def _per_box_keys(det: Mapping) -> list:
             continue
         if key in BOX_FIELDS or key in CAMERA_FIELDS:
             keys.append(key)
-        elif isinstance(value, np.ndarray) and value.ndim >= 1 and value.shape[0] == n and n > 0:
+        elif isinstance(value, np.ndarray) and value.ndim >= 1 and value.shape[0] == n:
             keys.append(key)
     return keys
 
