@@ -6,14 +6,13 @@ namespace rote::bindings {
 namespace {
 using BoolArray = py::array_t<bool, py::array::c_style>;
 
-// (batch, n, 3) of a C-contiguous float32 cloud array.
+// (batch, n, 3) of a C-contiguous float32 cloud array (the core checks the values).
 void cloud_shape(const FloatArray& a, const char* what, std::int64_t& batch, std::int64_t& n) {
   if (a.ndim() != 3 || a.shape(2) != 3) {
     throw InvalidArgument(std::string(what) + " must have shape (B, N, 3)");
   }
   batch = a.shape(0);
   n = a.shape(1);
-  check_finite(PointView{a.data(), batch * n, 3}, what);
 }
 
 void same_batch(std::int64_t a, std::int64_t b, const char* what) {

@@ -199,7 +199,7 @@ def test_ball_query_padding_duplicates_and_empty_rows():
 
 
 def test_ball_query_tiny_radius_on_a_wide_cloud():
-    # span / radius beyond the radius grid's range: the KD-tree answers.
+    # A radius tiny against the span (10^7 radii wide) still finds the close pairs.
     gen = torch.Generator().manual_seed(7)
     xyz = torch.rand(1, 2000, 3, generator=gen) * 1000
     xyz[0, 1000:1010] = xyz[0, 5] + torch.tensor([1e-4, 0.0, 0.0])

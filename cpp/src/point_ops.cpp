@@ -9,7 +9,6 @@
 
 #include "rote/boxes.hpp"
 #include "rote/kdtree.hpp"
-#include "rote/radius_grid.hpp"
 
 namespace rote {
 
@@ -29,6 +28,24 @@ void check_cloud_sizes(std::int64_t batch, std::int64_t n, const char* what) {
 }
 
 PointView cloud(const float* data, std::int64_t b, std::int64_t n) { return PointView{data + b * n * 3, n, 3}; }
+
+// Threads worth using for about `work` elementary steps (distance tests,
+// point visits). A parallel region costs microseconds on an idle machine but
+// up to a scheduler time slice (milliseconds) on a busy one, so problems of
+// well under a millisecond run on the calling thread.
+constexpr double kSerialWork = 2.0e5;
+int threads_for(double work, int threads) { return work < kSerialWork ? 1 : threads; }
+
+void require_finite(const float* xyz, std::int64_t count, const char* what, int threads) {
+  std::int64_t first_bad = count;
+#pragma omp parallel for reduction(min : first_bad) schedule(static) num_threads(threads_for(3.0 * count, threads))
+  for (std::int64_t i = 0; i < count; ++i) {
+    const float* p = xyz + 3 * i;
+    if (!(std::isfinite(p[0]) && std::isfinite(p[1]) && std::isfinite(p[2]))) first_bad = std::min(first_bad, i);
+  }
+  require(first_bad == count, std::string(what) + " contains non-finite coordinates (NaN or inf), first at point " +
+                                  std::to_string(first_bad));
+}
 
 // ------------------------------------------------------------ furthest points
 
@@ -121,40 +138,6 @@ constexpr std::int64_t kFpsPointsPerThread = 4096;
 // Queries per neighbour-list chunk: bounds the memory of the full lists.
 constexpr std::int64_t kBallQueryChunk = 2048;
 
-// Neighbour lists (ascending indices) of queries within radius: the radius
-// grid when the cloud spans few enough cells, else the KD-tree.
-class RadiusSearch {
- public:
-  RadiusSearch(const PointView& points, double radius, int threads) : radius_(radius) {
-    float lo[3], hi[3];
-    for (int a = 0; a < 3; ++a) lo[a] = hi[a] = points[0][a];
-    for (std::int64_t i = 1; i < points.n; ++i) {
-      for (int a = 0; a < 3; ++a) {
-        lo[a] = std::min(lo[a], points[i][a]);
-        hi[a] = std::max(hi[a], points[i][a]);
-      }
-    }
-    double span = 0.0;
-    for (int a = 0; a < 3; ++a) span = std::max(span, static_cast<double>(hi[a]) - lo[a]);
-    // The grid's cells have an edge of ~2r and it allows 2^21 per axis.
-    if (span / (2.0 * radius) < 1.0e6) {
-      grid_.emplace_back(points, radius, true, threads);
-    } else {
-      tree_.emplace_back(points, 16, threads);
-    }
-  }
-
-  NeighborLists search(const PointView& queries, int threads) const {
-    if (!grid_.empty()) return grid_[0].search(queries, threads);
-    return tree_[0].search_radius(queries, &radius_, false, threads);
-  }
-
- private:
-  double radius_;
-  std::vector<RadiusGrid> grid_;  // one of the two is used
-  std::vector<KDTree> tree_;
-};
-
 // ------------------------------------------------------------------ RoI pool
 
 // SplitMix64 (Steele, Lea, Flood 2014): a small, well-mixed generator whose
@@ -204,12 +187,13 @@ void furthest_point_sample(const float* xyz, std::int64_t batch, std::int64_t n,
   require(npoint >= 1 && npoint <= n,
           "npoint must be in [1, N] = [1, " + std::to_string(n) + "], got " + std::to_string(npoint));
   const int threads = resolve_threads(num_threads);
+  require_finite(xyz, batch * n, "xyz", threads);
   const int per_cloud = static_cast<int>(std::min<std::int64_t>(threads, n / kFpsPointsPerThread));
   if (batch < threads && per_cloud >= 2) {
     for (std::int64_t b = 0; b < batch; ++b) fps_parallel(xyz + b * n * 3, n, npoint, out + b * npoint, per_cloud);
     return;
   }
-#pragma omp parallel for schedule(dynamic, 1) num_threads(threads)
+#pragma omp parallel for schedule(dynamic, 1) num_threads(threads_for(double(batch) * n * npoint, threads))
   for (std::int64_t b = 0; b < batch; ++b) fps_serial(xyz + b * n * 3, n, npoint, out + b * npoint);
 }
 
@@ -219,14 +203,21 @@ void ball_query(const float* xyz, std::int64_t batch, std::int64_t n, const floa
   check_cloud_sizes(batch, m, "new_xyz");
   require(radius > 0.0 && std::isfinite(radius), "radius must be a positive finite number, got " + std::to_string(radius));
   require(nsample >= 1, "nsample must be at least 1, got " + std::to_string(nsample));
-  const int threads = resolve_threads(num_threads);
+  const int all = resolve_threads(num_threads);
+  require_finite(xyz, batch * n, "xyz", all);
+  require_finite(new_xyz, batch * m, "new_xyz", all);
+  // Work per cloud: indexing the points, then every query's cells.
+  const int threads = threads_for(double(n) + double(m) * (16.0 + double(nsample)), all);
   for (std::int64_t b = 0; b < batch; ++b) {
-    const RadiusSearch search(cloud(xyz, b, n), radius, threads);
+    // The KD-tree rather than the radius grid: at PointNet++'s sizes (10^2 to
+    // 10^4 points, radii from 0.1 m to the whole cloud) it builds and
+    // searches faster, and it has no limit on span / radius.
+    const KDTree tree(cloud(xyz, b, n), 16, threads);
     for (std::int64_t q0 = 0; q0 < m; q0 += kBallQueryChunk) {
       const std::int64_t q1 = std::min(m, q0 + kBallQueryChunk);
       const PointView queries{new_xyz + (b * m + q0) * 3, q1 - q0, 3};
-      const NeighborLists lists = search.search(queries, threads);
-#pragma omp parallel for schedule(static) num_threads(threads)
+      const NeighborLists lists = tree.search_radius(queries, &radius, false, threads);
+#pragma omp parallel for schedule(static) num_threads(threads_for(double(q1 - q0) * nsample, threads))
       for (std::int64_t q = q0; q < q1; ++q) {
         const std::int64_t* first = lists.indices.data() + lists.offsets[q - q0];
         const std::int64_t count = std::min(nsample, lists.offsets[q - q0 + 1] - lists.offsets[q - q0]);
@@ -243,7 +234,11 @@ void three_nn(const float* unknown, std::int64_t batch, std::int64_t n, const fl
               float* dist, std::int64_t* idx, int num_threads) {
   check_cloud_sizes(batch, n, "unknown");
   check_cloud_sizes(batch, m, "known");
-  const int threads = resolve_threads(num_threads);
+  const int all = resolve_threads(num_threads);
+  require_finite(unknown, batch * n, "unknown", all);
+  require_finite(known, batch * m, "known", all);
+  // Work per cloud: building the tree, then a descent of ~log m per query.
+  const int threads = threads_for(double(m) + double(n) * (8.0 + std::log2(double(m))), all);
   std::vector<double> d(static_cast<std::size_t>(n) * 3);
   for (std::int64_t b = 0; b < batch; ++b) {
     const KDTree tree(cloud(known, b, m), 16, threads);
@@ -271,7 +266,9 @@ void roi_pool_indices(const float* points, std::int64_t batch, std::int64_t n, c
   require(num_sampled >= 1, "num_sampled must be at least 1, got " + std::to_string(num_sampled));
   require(enlarge >= 0.0 && std::isfinite(enlarge), "enlarge must be finite and >= 0, got " + std::to_string(enlarge));
   check_boxes(boxes, batch * k, 7, 3, 3, "boxes");
-  const int threads = resolve_threads(num_threads);
+  const int all = resolve_threads(num_threads);
+  require_finite(points, batch * n, "points", all);
+  const int threads = threads_for(double(n) + double(k) * num_sampled, all);
   std::vector<double> grown(static_cast<std::size_t>(k) * 7);
   for (std::int64_t b = 0; b < batch; ++b) {
     const double* src = boxes + b * k * 7;
@@ -280,7 +277,7 @@ void roi_pool_indices(const float* points, std::int64_t batch, std::int64_t n, c
       for (int a = 3; a < 6; ++a) grown[7 * r + a] += 2.0 * enlarge;
     }
     const NeighborLists lists = box_point_indices(cloud(points, b, n), grown.data(), k, threads);
-#pragma omp parallel for schedule(dynamic, 16) num_threads(threads)
+#pragma omp parallel for schedule(dynamic, 16) num_threads(threads_for(double(k) * num_sampled, threads))
     for (std::int64_t r = 0; r < k; ++r) {
       const std::int64_t count = lists.offsets[r + 1] - lists.offsets[r];
       std::int64_t* row = idx + (b * k + r) * num_sampled;

@@ -1,6 +1,6 @@
 // Point index ops against brute-force references, on random and adversarial
-// clouds, on every code path (serial and point-parallel FPS, radius grid and
-// KD-tree ball query, m < 3 neighbours, box sampling modes).
+// clouds, on every code path (serial and point-parallel FPS, chunked
+// ball query, m < 3 neighbours, box sampling modes).
 #include <gtest/gtest.h>
 
 #include <algorithm>
@@ -114,7 +114,7 @@ TEST(BallQuery, MatchesBruteForceOnGridAndTree) {
   const Cloud extra = random_cloud(2 * 200, 12.0f, rng);
   queries.insert(queries.end(), extra.begin(), extra.end());
   for (double r : {0.2, 1.0, 3.0}) expect_ball_query_matches(xyz, queries, 2, r, 16);
-  // span / radius beyond the grid's range: the KD-tree path
+  // a radius tiny against the cloud's span
   expect_ball_query_matches(xyz, queries, 2, 1e-6, 4);
   expect_ball_query_matches(xyz, queries, 2, 0.5, 1);
 }

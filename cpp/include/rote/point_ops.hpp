@@ -6,8 +6,9 @@
 // Batched clouds are contiguous (batch, n, 3) float32 arrays. Distances are
 // computed in double precision from the float32 coordinates (as everywhere
 // in rote), so results are exactly reproducible by a float64 reference.
-// Every function validates its sizes and throws InvalidArgument; coordinates
-// must be finite (checked by the caller or with check_finite).
+// Every function validates its sizes and coordinates (finite) and throws
+// InvalidArgument. Problems of well under a millisecond run on the calling
+// thread: on a busy machine a parallel region can cost more than they do.
 #pragma once
 
 #include <cstdint>
