@@ -68,15 +68,18 @@ def _as_cloud(x, name: str) -> tuple[np.ndarray, torch.device, bool]:
     if t.shape[0] == 0 or t.shape[1] == 0:
         raise ValueError(f"{name} is empty (shape {tuple(t.shape)})")
     device = t.device
-    t = t.detach().to(device="cpu", dtype=torch.float32).contiguous()
-    # float64 values beyond float32's range became inf, so one check covers both.
-    finite = torch.isfinite(t).all(dim=-1)
-    if not bool(finite.all()):
-        b, i = (int(v) for v in torch.nonzero(~finite)[0])
-        raise ValueError(
-            f"{name} has non-finite coordinates (NaN, inf, or beyond the float32 range), first at [{b}, {i}]"
-        )
-    return t.numpy(), device, unbatched
+    converted = t.dtype != torch.float32
+    arr = t.detach().to(device="cpu", dtype=torch.float32).contiguous().numpy()
+    # The core rejects NaN/inf itself (without a second pass here); float64
+    # values beyond float32's range turn into inf, which deserves its own message.
+    if converted:
+        finite = np.isfinite(arr).all(axis=-1)
+        if not finite.all():
+            b, i = (int(v) for v in np.argwhere(~finite)[0])
+            raise ValueError(
+                f"{name} has non-finite coordinates (NaN, inf, or beyond the float32 range), first at [{b}, {i}]"
+            )
+    return arr, device, unbatched
 
 
 def _as_count(value, name: str, minimum: int = 1) -> int:

@@ -36,15 +36,17 @@ PointView cloud(const float* data, std::int64_t b, std::int64_t n) { return Poin
 constexpr double kSerialWork = 2.0e5;
 int threads_for(double work, int threads) { return work < kSerialWork ? 1 : threads; }
 
-void require_finite(const float* xyz, std::int64_t count, const char* what, int threads) {
+// Throws naming the first [cloud, point] whose coordinates are NaN or inf.
+void require_finite(const float* xyz, std::int64_t batch, std::int64_t n, const char* what, int threads) {
+  const std::int64_t count = batch * n;
   std::int64_t first_bad = count;
 #pragma omp parallel for reduction(min : first_bad) schedule(static) num_threads(threads_for(3.0 * count, threads))
   for (std::int64_t i = 0; i < count; ++i) {
     const float* p = xyz + 3 * i;
     if (!(std::isfinite(p[0]) && std::isfinite(p[1]) && std::isfinite(p[2]))) first_bad = std::min(first_bad, i);
   }
-  require(first_bad == count, std::string(what) + " contains non-finite coordinates (NaN or inf), first at point " +
-                                  std::to_string(first_bad));
+  require(first_bad == count, std::string(what) + " has non-finite coordinates (NaN or inf), first at [" +
+                                  std::to_string(first_bad / n) + ", " + std::to_string(first_bad % n) + "]");
 }
 
 // ------------------------------------------------------------ furthest points
@@ -69,25 +71,43 @@ struct Farthest {
   std::int64_t i;
 };
 
-// Lowers mind[begin, end) by the squared distances to point c and returns
-// the farthest point of the range (ties: lowest index).
+// Lowers mind[begin, end) by the squared distances to point `chosen` and
+// returns the farthest point of the range (ties: lowest index). Blocks of
+// kFpsBlock points are updated with a vectorised max reduction (exact: the
+// values are finite, and the maximum does not depend on the order); the
+// index is then found in the first block that reaches the maximum.
+constexpr std::int64_t kFpsBlock = 256;
+
 Farthest update_range(FpsCloud& c, std::int64_t chosen, std::int64_t begin, std::int64_t end) {
   const double cx = c.x[chosen], cy = c.y[chosen], cz = c.z[chosen];
   const float* x = c.x.data();
   const float* y = c.y.data();
   const float* z = c.z.data();
   double* mind = c.mind.data();
-  Farthest best{-1.0, begin};
-  for (std::int64_t j = begin; j < end; ++j) {
-    const double dx = static_cast<double>(x[j]) - cx;
-    const double dy = static_cast<double>(y[j]) - cy;
-    const double dz = static_cast<double>(z[j]) - cz;
-    const double d = dx * dx + dy * dy + dz * dz;
-    const double m = d < mind[j] ? d : mind[j];
-    mind[j] = m;
-    if (m > best.d) best = Farthest{m, j};
+  double best = -1.0;
+  std::int64_t best_block = begin;
+  for (std::int64_t b0 = begin; b0 < end; b0 += kFpsBlock) {
+    const std::int64_t b1 = std::min(end, b0 + kFpsBlock);
+    double block_max = -1.0;
+#pragma omp simd reduction(max : block_max)
+    for (std::int64_t j = b0; j < b1; ++j) {
+      const double dx = static_cast<double>(x[j]) - cx;
+      const double dy = static_cast<double>(y[j]) - cy;
+      const double dz = static_cast<double>(z[j]) - cz;
+      const double d = dx * dx + dy * dy + dz * dz;
+      const double m = d < mind[j] ? d : mind[j];
+      mind[j] = m;
+      block_max = m > block_max ? m : block_max;
+    }
+    if (block_max > best) {
+      best = block_max;
+      best_block = b0;
+    }
   }
-  return best;
+  if (begin == end) return Farthest{-1.0, begin};
+  std::int64_t i = best_block;
+  while (mind[i] != best) ++i;
+  return Farthest{best, i};
 }
 
 void fps_serial(const float* xyz, std::int64_t n, std::int64_t npoint, std::int64_t* out) {
@@ -187,7 +207,7 @@ void furthest_point_sample(const float* xyz, std::int64_t batch, std::int64_t n,
   require(npoint >= 1 && npoint <= n,
           "npoint must be in [1, N] = [1, " + std::to_string(n) + "], got " + std::to_string(npoint));
   const int threads = resolve_threads(num_threads);
-  require_finite(xyz, batch * n, "xyz", threads);
+  require_finite(xyz, batch, n, "xyz", threads);
   const int per_cloud = static_cast<int>(std::min<std::int64_t>(threads, n / kFpsPointsPerThread));
   if (batch < threads && per_cloud >= 2) {
     for (std::int64_t b = 0; b < batch; ++b) fps_parallel(xyz + b * n * 3, n, npoint, out + b * npoint, per_cloud);
@@ -204,8 +224,8 @@ void ball_query(const float* xyz, std::int64_t batch, std::int64_t n, const floa
   require(radius > 0.0 && std::isfinite(radius), "radius must be a positive finite number, got " + std::to_string(radius));
   require(nsample >= 1, "nsample must be at least 1, got " + std::to_string(nsample));
   const int all = resolve_threads(num_threads);
-  require_finite(xyz, batch * n, "xyz", all);
-  require_finite(new_xyz, batch * m, "new_xyz", all);
+  require_finite(xyz, batch, n, "xyz", all);
+  require_finite(new_xyz, batch, m, "new_xyz", all);
   // Work per cloud: indexing the points, then every query's cells.
   const int threads = threads_for(double(n) + double(m) * (16.0 + double(nsample)), all);
   for (std::int64_t b = 0; b < batch; ++b) {
@@ -235,8 +255,8 @@ void three_nn(const float* unknown, std::int64_t batch, std::int64_t n, const fl
   check_cloud_sizes(batch, n, "unknown");
   check_cloud_sizes(batch, m, "known");
   const int all = resolve_threads(num_threads);
-  require_finite(unknown, batch * n, "unknown", all);
-  require_finite(known, batch * m, "known", all);
+  require_finite(unknown, batch, n, "unknown", all);
+  require_finite(known, batch, m, "known", all);
   // Work per cloud: building the tree, then a descent of ~log m per query.
   const int threads = threads_for(double(m) + double(n) * (8.0 + std::log2(double(m))), all);
   std::vector<double> d(static_cast<std::size_t>(n) * 3);
@@ -267,7 +287,7 @@ void roi_pool_indices(const float* points, std::int64_t batch, std::int64_t n, c
   require(enlarge >= 0.0 && std::isfinite(enlarge), "enlarge must be finite and >= 0, got " + std::to_string(enlarge));
   check_boxes(boxes, batch * k, 7, 3, 3, "boxes");
   const int all = resolve_threads(num_threads);
-  require_finite(points, batch * n, "points", all);
+  require_finite(points, batch, n, "points", all);
   const int threads = threads_for(double(n) + double(k) * num_sampled, all);
   std::vector<double> grown(static_cast<std::size_t>(k) * 7);
   for (std::int64_t b = 0; b < batch; ++b) {
