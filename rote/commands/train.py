@@ -27,6 +27,8 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
+    import numpy as np
+
     from ..data import KittiDataset
     from ..training import train
 
@@ -40,7 +42,9 @@ def run(args) -> int:
     if args.sn_target:
         from ..training.sn import sn_transform
 
-        transform = sn_transform(args.sn_target)
+        transform = sn_transform(args.sn_target, args.dataset, source_split=args.split)
+        src, tgt = transform.sizes
+        print(f"SN: source Car size {np.round(src, 2).tolist()} -> target {np.round(tgt, 2).tolist()}")
     config = args.config if args.config is not None or args.init is not None else "small"
     path = train(config, args.dataset, args.out,
                  split=args.split, init=args.init, use_ppscore=args.fbs, epochs=args.epochs, device=args.device,

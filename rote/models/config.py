@@ -47,7 +47,14 @@ def _kind(value) -> str:
     return type(value).__name__
 
 
+FREE_MAPPINGS = ("per_class", "min_points")  # keyed by class name: any subset of model.classes
+
+
 def _check(value, ref, where: str) -> None:
+    if where.rsplit(".", 1)[-1] in FREE_MAPPINGS:
+        if not isinstance(value, dict) or any(_kind(v) != "number" for v in value.values()):
+            raise ValueError(f"config: {where} must map class names to numbers")
+        return
     if isinstance(ref, dict):
         if not isinstance(value, dict):
             raise ValueError(f"config: {where} must be a mapping, got {_kind(value)}")
@@ -92,9 +99,11 @@ def _check_values(cfg: dict) -> None:
         raise ValueError("config: data.num_points, train.batch_size and train.epochs must be positive")
     if len(d["point_range"]) != 6:
         raise ValueError("config: data.point_range is [xmin, ymin, zmin, xmax, ymax, zmax]")
-    unknown = sorted(set(d["augment"]["gt_sampling"]["per_class"]) - set(m["classes"]))
-    if unknown:
-        raise ValueError(f"config: data.augment.gt_sampling.per_class names unknown class {unknown[0]!r}")
+    for key in FREE_MAPPINGS:
+        unknown = sorted(set(d["augment"]["gt_sampling"][key]) - set(m["classes"]))
+        if unknown:
+            raise ValueError(f"config: data.augment.gt_sampling.{key} names unknown class {unknown[0]!r} "
+                             f"(model.classes: {', '.join(m['classes'])})")
     if m["point_head"]["fbs"]["preset"] not in ("paper", "reference"):
         raise ValueError("config: model.point_head.fbs.preset must be 'paper' or 'reference'")
 

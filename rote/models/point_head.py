@@ -31,15 +31,6 @@ def fc_layers(in_channels: int, hidden, out_channels: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-def focal_loss(logits, targets, weights, alpha: float, gamma: float) -> torch.Tensor:
-    """Element-wise sigmoid focal loss (Lin et al. 2017) times per-row weights."""
-    p = torch.sigmoid(logits)
-    ce = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
-    p_t = p * targets + (1 - p) * (1 - targets)
-    alpha_t = alpha * targets + (1 - alpha) * (1 - targets)
-    return alpha_t * (1 - p_t) ** gamma * ce * weights[..., None]
-
-
 def smooth_l1(diff: torch.Tensor, beta: float) -> torch.Tensor:
     a = diff.abs()
     return torch.where(a < beta, 0.5 * a * a / beta, a - 0.5 * beta)
@@ -63,7 +54,8 @@ class PointHead(nn.Module):
     # ------------------------------------------------------------------ targets
     def assign_targets(self, xyz: torch.Tensor, gt_boxes: torch.Tensor):
         """xyz (B, N, 3), gt_boxes (B, K, 8) (box, 1-based class; class 0 is
-        padding) -> point labels (B, N) int64 (-1 ignore, 0 background, k
+        padding, a negative class an *ignored* box whose points leave the
+        classification loss) -> point labels (B, N) int64 (-1 ignore, 0 background, k
         class k), box targets (B, N, 8) (zero off the foreground)."""
         b, n, _ = xyz.shape
         labels = torch.zeros(b, n, dtype=torch.int64)
@@ -72,7 +64,10 @@ class PointHead(nn.Module):
         xyz_cpu = xyz.detach().cpu().numpy()
         gt_cpu = gt_boxes.detach().cpu().numpy().astype(np.float64)
         for i in range(b):
+            ignored = gt_cpu[i][gt_cpu[i][:, 7] < 0]
             gt = gt_cpu[i][gt_cpu[i][:, 7] > 0]
+            if len(ignored):
+                labels[i, torch.from_numpy(points_in_boxes(xyz_cpu[i], ignored[:, :7]) >= 0)] = -1
             if not len(gt):
                 continue
             inside = points_in_boxes(xyz_cpu[i], gt[:, :7])
@@ -81,6 +76,7 @@ class PointHead(nn.Module):
             near = points_in_boxes(xyz_cpu[i], big)
             lab = np.where(inside >= 0, gt[np.maximum(inside, 0), 7].astype(np.int64), 0)
             lab[(inside < 0) & (near >= 0)] = -1
+            lab[(inside < 0) & (labels[i].numpy() < 0)] = -1
             labels[i] = torch.from_numpy(lab)
             fg = inside >= 0
             matched[i, torch.from_numpy(fg)] = torch.from_numpy(gt[inside[fg], :7]).float()
@@ -94,12 +90,15 @@ class PointHead(nn.Module):
 
     # ------------------------------------------------------------------ loss
     def cls_targets(self, labels: torch.Tensor, ppscore: torch.Tensor | None):
-        """One-hot targets (B, N, C) and weights (B, N); FB-S when ``ppscore`` is given."""
-        if ppscore is None:
-            valid = labels >= 0
-            onehot = F.one_hot(labels.clamp(min=0), self.num_classes + 1)[..., 1:].float()
-            return onehot, valid.float()
+        """One-hot targets (B, N, C) and weights (B, N) whose focal-loss sum is
+        the normalised loss; FB-S (:func:`rote.supervision.fbs_targets`) when
+        ``ppscore`` is given."""
         from ..supervision import fbs_targets
+
+        if ppscore is None:  # the usual PointRCNN targets, normalised by the foreground count
+            valid = (labels >= 0).float()
+            onehot = F.one_hot(labels.clamp(min=0), self.num_classes + 1)[..., 1:].float()
+            return onehot, valid / (labels > 0).float().sum().clamp(min=1.0)
 
         fbs = self.cfg["fbs"]
         lab = labels.detach().cpu().numpy().reshape(-1)
@@ -111,10 +110,11 @@ class PointHead(nn.Module):
         return t, w
 
     def loss(self, cls_logits, box_codes, labels, box_targets, ppscore=None) -> dict:
+        from ..supervision import sigmoid_focal_loss
+
         targets, weights = self.cls_targets(labels, ppscore)
-        positives = ((targets.amax(dim=-1) > 0) & (weights > 0)).float().sum().clamp(min=1.0)
-        cls = focal_loss(cls_logits, targets, weights, self.cfg["focal_alpha"], self.cfg["focal_gamma"])
-        loss_cls = cls.sum() / positives
+        loss_cls = sigmoid_focal_loss(cls_logits.reshape(-1, self.num_classes), targets.reshape(-1, self.num_classes),
+                                      weights.reshape(-1), self.cfg["focal_alpha"], self.cfg["focal_gamma"])
         fg = labels > 0
         n_fg = fg.float().sum().clamp(min=1.0)
         diff = (box_codes - box_targets) * fg[..., None].float()

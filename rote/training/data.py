@@ -9,7 +9,9 @@ rotation about z and a global scaling. :func:`collate` stacks samples into
 the batch :class:`rote.models.PointRCNN` takes.
 
 Boxes come from ``label_2`` or, for self-training, from pseudo-labels
-(``labels={frame_id: (boxes (K, 7), names (K,))}``).
+(``labels={frame_id: (boxes (K, 7), names (K,)[, ignored (K,) bool])}``;
+ignored boxes take their points out of the point classification loss and
+are no training target otherwise).
 """
 
 from __future__ import annotations
@@ -90,7 +92,8 @@ class GTDatabase:
 
         entries = []
         for fid in tqdm(dataset.frame_ids if frame_ids is None else frame_ids, desc="gt database", disable=not progress, unit="scan"):
-            boxes, names = _labels_of(dataset, fid, classes, labels)
+            boxes, names, ignored = _labels_of(dataset, fid, classes, labels)
+            boxes, names = boxes[~ignored], names[~ignored]
             if not len(boxes):
                 continue
             pts = dataset.points(fid)
@@ -157,16 +160,21 @@ class GTDatabase:
 
 
 def _labels_of(dataset: KittiDataset, fid, classes, labels):
+    """(boxes (K, 7), names (K,), ignored (K,) bool) of a scan, of `classes` only."""
     if labels is not None:
-        boxes, names = labels.get(fid, (np.zeros((0, 7)), np.zeros(0, dtype="<U16")))
-        boxes, names = np.asarray(boxes, dtype=np.float64).reshape(-1, 7), np.asarray(names).astype(str)
+        entry = labels.get(fid, (np.zeros((0, 7)), np.zeros(0, dtype="<U16")))
+        boxes, names = np.asarray(entry[0], dtype=np.float64).reshape(-1, 7), np.asarray(entry[1]).astype(str)
+        ignored = np.asarray(entry[2], bool) if len(entry) > 2 else np.zeros(len(boxes), bool)
+        if len(names) != len(boxes) or len(ignored) != len(boxes):
+            raise ValueError(f"pseudo-labels of scan {fid}: {len(boxes)} boxes, {len(names)} names")
     elif dataset.path("label_2", fid).is_file():
         boxes, names = dataset.boxes(fid)
+        ignored = np.zeros(len(boxes), bool)
     else:
         raise FileNotFoundError(f"no labels for scan {fid}: {dataset.path('label_2', fid)} is missing "
                                 "(give pseudo-labels, or use a split with labels)")
     keep = np.isin(names, list(classes))
-    return boxes[keep], names[keep]
+    return boxes[keep], names[keep], ignored[keep]
 
 
 # --------------------------------------------------------------------------- samples
@@ -225,9 +233,9 @@ class DetectionDataset(torch.utils.data.Dataset):
         plabels = self.ds.point_labels(fid)[0].astype(np.int64) if self.ds.has("point_labels") and \
             self.ds.path("point_labels", fid).is_file() else None
         if self.train or self.labels is not None or self.ds.path("label_2", fid).is_file():
-            boxes, names = _labels_of(self.ds, fid, self.classes, self.labels)
+            boxes, names, ignored = _labels_of(self.ds, fid, self.classes, self.labels)
         else:
-            boxes, names = np.zeros((0, 7)), np.zeros(0, dtype="<U16")
+            boxes, names, ignored = np.zeros((0, 7)), np.zeros(0, dtype="<U16"), np.zeros(0, bool)
         if self.transform is not None:
             raw, boxes = self.transform(raw, boxes, names, ppscore)
         pts = raw if d["use_intensity"] else raw[:, :3]
@@ -238,16 +246,19 @@ class DetectionDataset(torch.utils.data.Dataset):
         if self.train:
             aug = d["augment"]
             if self.gt_database is not None and aug["gt_sampling"]["enabled"]:
+                n0 = len(boxes)
                 boxes, names, pts, extras = self.gt_database.sample(boxes, names, pts, extras, aug["gt_sampling"],
                                                                     rng, fid)
+                ignored = np.concatenate([ignored, np.zeros(len(boxes) - n0, bool)])
             pts, boxes = augment(pts, boxes, aug, rng)
         keep = range_mask(pts, d["point_range"])
         pts = pts[keep]
         extras = {k: None if v is None else v[keep] for k, v in extras.items()}
         in_range = range_mask(boxes, d["point_range"]) if len(boxes) else np.zeros(0, bool)
-        boxes, names = boxes[in_range], names[in_range]
+        boxes, names, ignored = boxes[in_range], names[in_range], ignored[in_range]
         idx = sample_indices(pts, d["num_points"], d["far_depth"], rng)
-        cls = np.array([self.classes.index(n) + 1 for n in names], dtype=np.float64)
+        # 1-based class; negative for an ignored box (ST3D's uncertain pseudo-labels).
+        cls = np.array([self.classes.index(n) + 1 for n in names], dtype=np.float64) * np.where(ignored, -1, 1)
         return {
             "frame_id": fid,
             "points": pts[idx].astype(np.float32),

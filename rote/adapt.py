@@ -1,0 +1,249 @@
+"""Self-training on an unlabelled target domain (SPEC section 5): each round
+predicts on the target training scans, turns the detections into
+pseudo-labels, fine-tunes on them and evaluates on the target validation
+scans.
+
+Methods:
+
+* ``rote-da``: pseudo-labels refined by PO-F and FB-F (:func:`rote.refine.refine`),
+  fine-tuning with FB-S on the point head (``fbf``, ``pof``, ``fbs`` switch
+  each part off, for the paper's ablation);
+* ``vanilla``: every detection scoring at least ``score_threshold``, no filtering;
+* ``st3d``: ST3D's pseudo-label machinery (score thresholds and the memory
+  bank with consistency ensembling, :mod:`rote.baselines`).
+
+Fine-tuning starts from the source checkpoint every round (the authors'
+code: only the pseudo-labels carry progress) or, with ``continue_weights``,
+from the previous round's model.
+
+Run folder (``out``)::
+
+    adapt.json                 the settings (a rerun must match them)
+    round_00/                  the source model on the target val scans (no adaptation)
+    round_RR/detections.pkl    the previous model on the target train scans
+    round_RR/pseudo.pkl        the pseudo-labels (+ refine_report.txt)
+    round_RR/train/            the fine-tuning run (rote train layout; model.pt)
+    round_RR/val_result.pkl    the round's model on the target val scans
+    round_RR/eval.json         the depth-range AP table (rote eval --by-range)
+    round_RR/round.json        written last: the round is done
+    log.jsonl                  one record per round
+    rounds.png                 AP_BEV (R40, strict, 0-80 m) per class over rounds
+
+A rerun after a crash skips finished rounds and finished steps of the
+unfinished one (fine-tuning resumes from its last epoch checkpoint).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .batch import atomic_write_text
+
+METHODS = ("rote-da", "vanilla", "st3d")
+
+
+def _eval_round(model_path, target, split, out_dir: Path, *, device, progress, batch_size=4) -> dict:
+    from .data import KittiDataset
+    from .eval import io as eval_io
+    from .eval.kitti import evaluate_by_range
+    from .io import load_detections, save_detections
+    from .models import PointRCNN
+    from .training import predict
+
+    res_path = out_dir / "val_result.pkl"
+    ds = KittiDataset(target, split)
+    if res_path.is_file():
+        dets = load_detections(res_path)
+    else:
+        model = PointRCNN.from_checkpoint(model_path, map_location=device or "cpu")
+        dets = predict(model, ds, batch_size=batch_size, device=device, progress=progress)
+        save_detections(dets, res_path)
+    gt = eval_io.read_label_dir(ds.data_dir / "label_2", [str(d["frame_id"]) for d in dets])
+    classes = sorted({str(n) for a in gt for n in a["name"]} & {"Car", "Pedestrian", "Cyclist"},
+                     key=["Car", "Pedestrian", "Cyclist"].index) or ["Car"]
+    result = evaluate_by_range(gt, dets, classes)
+    table = result.table(recall_points=(40,))
+    atomic_write_text(out_dir / "eval.json", json.dumps(result.to_dict(), indent=1))
+    atomic_write_text(out_dir / "eval.txt", table + "\n")
+    summary = {c: {r: result.ap(m, c, r, recall_points=40, overlap="strict")
+                   for r in ("0-30", "30-50", "50-80", "0-80") for m in ("bev",)} for c in classes}
+    return {"table": table, "ap_bev_r40_strict": summary}
+
+
+def _labels_dict(pseudo) -> dict:
+    """{frame_id: (boxes, names, ignored)} for the trainer; ``ignored`` from
+    ST3D's pseudo-labels, all False otherwise."""
+    out = {}
+    for d in pseudo:
+        boxes = np.asarray(d["boxes_lidar"], dtype=np.float64).reshape(-1, 7)
+        ignored = np.asarray(d.get("ignored", np.zeros(len(boxes), bool)), bool)
+        out[str(d["frame_id"])] = (boxes, np.asarray(d["name"]).astype(str), ignored)
+    return out
+
+
+def _settings(**kw) -> dict:
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in kw.items()}
+
+
+def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, pof=True, fbs=True,
+          continue_weights=False, epochs_per_round=1, train_split="train", val_split="val", beta=0.333,
+          percentile=20, threshold=0.5, score_threshold=0.6, max_scans=None, device=None, progress=True,
+          batch_size=4) -> list[dict]:
+    """Run (or resume) the self-training loop; returns one record per round
+    (round 0 is the source model). See the module docstring for the files."""
+    from .data import KittiDataset
+    from .io import load_detections, save_detections
+    from .models import PointRCNN, load_checkpoint
+    from .training import predict, train
+
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1:
+        raise ValueError(f"rounds must be a positive integer, got {rounds!r}")
+    source_ckpt = Path(source_ckpt)
+    load_checkpoint(source_ckpt)  # a clear error now rather than after the first prediction
+    out = Path(out)
+    use_fbs = method == "rote-da" and bool(fbs)
+    tgt = KittiDataset(target, train_split)
+    KittiDataset(target, val_split).check(("velodyne", "calib", "label_2"))
+    train_ids = tgt.frame_ids[:max_scans] if max_scans else list(tgt.frame_ids)
+    if method == "rote-da" and (fbf or fbs) and not tgt.has("ppscore"):
+        raise FileNotFoundError(f"{tgt.data_dir / 'ppscore'} not found: rote-da needs the target's PP-scores "
+                                f"(run `rote ppscore {target}` first, or turn FB-F and FB-S off)")
+    settings = _settings(source_ckpt=source_ckpt.resolve(), target=Path(target).resolve(), method=method,
+                         fbf=bool(fbf), pof=bool(pof), fbs=use_fbs, continue_weights=bool(continue_weights),
+                         epochs_per_round=int(epochs_per_round), train_split=train_split, val_split=val_split,
+                         beta=beta, percentile=percentile, threshold=threshold, score_threshold=score_threshold,
+                         max_scans=max_scans)
+    out.mkdir(parents=True, exist_ok=True)
+    spath = out / "adapt.json"
+    if spath.is_file():
+        old = json.loads(spath.read_text())
+        if old != settings:
+            diff = sorted(k for k in settings if old.get(k) != settings[k])
+            raise ValueError(f"{out} holds an adaptation run with other settings ({', '.join(diff)}); "
+                             "use another --out")
+    else:
+        atomic_write_text(spath, json.dumps(settings, indent=1))
+
+    records = []
+    r0 = out / "round_00"
+    r0.mkdir(exist_ok=True)
+    done = r0 / "round.json"
+    if not done.is_file():
+        ev = _eval_round(source_ckpt, target, val_split, r0, device=device, progress=progress, batch_size=batch_size)
+        rec = {"round": 0, "model": str(source_ckpt), **ev, "time": time.time()}
+        atomic_write_text(done, json.dumps(rec, indent=1))
+        _log(out, rec)
+    records.append(json.loads(done.read_text()))
+    if progress:
+        print(f"round 0 (source model):\n{records[-1]['table']}")
+
+    for r in range(1, rounds + 1):
+        rdir = out / f"round_{r:02d}"
+        done = rdir / "round.json"
+        if done.is_file():
+            records.append(json.loads(done.read_text()))
+            continue
+        rdir.mkdir(exist_ok=True)
+        t0 = time.perf_counter()
+        prev = Path(records[-1]["model"])
+        det_path = rdir / "detections.pkl"
+        if det_path.is_file():
+            dets = load_detections(det_path)
+        else:
+            model = PointRCNN.from_checkpoint(prev, map_location=device or "cpu")
+            dets = predict(model, tgt, frame_ids=train_ids, batch_size=batch_size, device=device, progress=progress)
+            save_detections(dets, det_path)
+        pseudo_path = rdir / "pseudo.pkl"
+        if pseudo_path.is_file():
+            pseudo = load_detections(pseudo_path)
+        else:
+            report = ""
+            if method == "rote-da":
+                from .refine import refine
+
+                pseudo = refine(dets, tgt, fbf=fbf, pof=pof, beta=beta, percentile=percentile, threshold=threshold,
+                                progress=progress)
+                report = str(pseudo.report)
+                pseudo = list(pseudo)
+            elif method == "vanilla":
+                from .baselines import vanilla_pseudo_labels
+
+                pseudo = vanilla_pseudo_labels(dets, score_threshold)
+            else:
+                pseudo = _st3d_round(out, r)
+            save_detections(pseudo, pseudo_path)
+            atomic_write_text(rdir / "refine_report.txt", report + "\n")
+        labels = _labels_dict(pseudo)
+        ids = [f for f in train_ids if f in labels]
+        if not ids:
+            raise ValueError(f"round {r}: no target scan has pseudo-labels")
+        init = prev if continue_weights else source_ckpt
+        model_path = train(None, target, rdir / "train", split=train_split, labels=labels, init=init,
+                           use_ppscore=use_fbs, epochs=epochs_per_round, device=device, progress=progress,
+                           frame_ids=ids)
+        ev = _eval_round(model_path, target, val_split, rdir, device=device, progress=progress,
+                         batch_size=batch_size)
+        n_pseudo = int(sum(len(d["name"]) for d in pseudo))
+        rec = {"round": r, "model": str(model_path), "detections": int(sum(len(d["name"]) for d in dets)),
+               "pseudo_labels": n_pseudo, "seconds": time.perf_counter() - t0, **ev, "time": time.time()}
+        atomic_write_text(done, json.dumps(rec, indent=1))
+        _log(out, rec)
+        records.append(rec)
+        if progress:
+            print(f"round {r}: {n_pseudo} pseudo-labels\n{ev['table']}")
+    try:
+        plot_rounds(records, out / "rounds.png", title=f"{method} on {Path(target).name}")
+    except Exception as exc:
+        print(f"(no plot: {exc})")
+    return records
+
+
+def _st3d_round(out: Path, r: int) -> list:
+    """ST3D's pseudo-labels of round r: the memory bank after the detections
+    of rounds 1..r (replayed from their detections.pkl, so a resumed run
+    rebuilds the same bank without storing it)."""
+    from .baselines import ST3DMemoryBank
+    from .io import load_detections
+
+    bank = ST3DMemoryBank()
+    pseudo = []
+    for k in range(1, r + 1):
+        pseudo = bank.update(load_detections(out / f"round_{k:02d}" / "detections.pkl"))
+    return pseudo
+
+
+def _log(out: Path, rec: dict) -> None:
+    line = {k: v for k, v in rec.items() if k != "table"}
+    with open(out / "log.jsonl", "a", encoding="utf-8") as f:
+        f.write(json.dumps(line) + "\n")
+
+
+def plot_rounds(records, png, title="") -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .batch import atomic_open
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    classes = list(records[0]["ap_bev_r40_strict"])
+    rounds = [rec["round"] for rec in records]
+    for c in classes:
+        ax.plot(rounds, [rec["ap_bev_r40_strict"].get(c, {}).get("0-80", np.nan) for rec in records], "o-", label=c)
+    ax.set_xlabel("self-training round (0 = source model)")
+    ax.set_ylabel("AP_BEV R40, strict IoU, 0-80 m (%)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    with atomic_open(png, "wb") as f:
+        fig.savefig(f, format="png", dpi=110)
+    plt.close(fig)
+    return Path(png)

@@ -1,0 +1,281 @@
+"""rote.models: configs, box coding, PointNet++ blocks, PointRCNN forward,
+losses, FB-S targets in the point head, checkpoints."""
+
+import copy
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from rote.models import PointRCNN, load_config
+from rote.models.box_coding import PointResidualCoder, RoIResidualCoder, box_corners, to_canonical
+from rote.models.pointnet2 import FeaturePropagation, SetAbstraction
+
+
+def tiny_config():
+    """`small` shrunk further so that a forward/backward takes well under a second."""
+    cfg = load_config("small")
+    m = cfg["model"]
+    m["backbone"]["sa"] = [
+        {"npoint": 128, "radii": [1.0, 2.0], "nsamples": [8, 16], "mlps": [[8, 16], [8, 16]]},
+        {"npoint": 32, "radii": [2.0, 4.0], "nsamples": [8, 16], "mlps": [[32, 32], [32, 32]]},
+    ]
+    m["backbone"]["fp"] = [[32], [32]]
+    m["point_head"]["cls_fc"] = [32]
+    m["point_head"]["reg_fc"] = [32]
+    m["proposal"]["train"].update(nms_pre=256, nms_post=32)
+    m["proposal"]["test"].update(nms_pre=256, nms_post=16)
+    rh = m["roi_head"]
+    rh.update(num_points=32, xyz_up=[16])
+    rh["sa"] = [{"npoint": 8, "radius": 0.6, "nsample": 8, "mlp": [16, 32]},
+                {"npoint": None, "radius": 100.0, "nsample": 8, "mlp": [32, 64]}]
+    rh["cls_fc"] = [32]
+    rh["reg_fc"] = [32]
+    rh["sampler"]["roi_per_image"] = 16
+    cfg["data"]["num_points"] = 512
+    return cfg
+
+
+def scene(batch=2, n=512, seed=0):
+    """Random ground clutter plus two cars and a pedestrian made of points."""
+    g = torch.Generator().manual_seed(seed)
+    boxes = torch.tensor([[12.0, 2.0, -0.9, 3.9, 1.6, 1.5, 0.4, 1], [25.0, -6.0, -0.9, 4.2, 1.7, 1.6, -1.2, 1],
+                          [8.0, -3.0, -0.8, 0.8, 0.6, 1.7, 0.0, 2]])
+    pts = []
+    for b in range(batch):
+        clutter = torch.rand(n // 2, 3, generator=g) * torch.tensor([40.0, 30.0, 0.2]) + torch.tensor([0, -15, -1.7])
+        objs = []
+        for box in boxes:
+            local = (torch.rand(n // 6, 3, generator=g) - 0.5) * box[3:6] * 0.95
+            c, s = math.cos(box[6]), math.sin(box[6])
+            xy = torch.stack([local[:, 0] * c - local[:, 1] * s, local[:, 0] * s + local[:, 1] * c], 1)
+            objs.append(torch.cat([xy + box[:2], local[:, 2:] + box[2]], 1))
+        p = torch.cat([clutter] + objs)
+        pts.append(p[:n])
+    return {"points": torch.stack(pts), "gt_boxes": boxes[None].repeat(batch, 1, 1)}
+
+
+# --------------------------------------------------------------------------- configs
+
+
+def test_builtin_configs_load_and_match_schema():
+    paper, small = load_config("paper"), load_config("small")
+    assert paper["data"]["num_points"] == 16384
+    assert [lv["npoint"] for lv in paper["model"]["backbone"]["sa"]] == [4096, 1024, 256, 64]
+    assert paper["model"]["proposal"]["train"]["nms_post"] == 512
+    assert small["data"]["num_points"] == 4096
+    assert small["train"]["lr"] == pytest.approx(1.5e-3) == paper["train"]["lr"]
+    assert small["train"]["grad_clip"] == 10
+
+
+def test_config_errors(tmp_path):
+    cfg = load_config("small")
+    bad = copy.deepcopy(cfg)
+    bad["model"]["point_head"]["cls_fcc"] = [1]
+    with pytest.raises(ValueError, match="unknown key model.point_head.cls_fcc"):
+        load_config(bad)
+    bad = copy.deepcopy(cfg)
+    del bad["train"]["lr"]
+    with pytest.raises(ValueError, match="missing key train.lr"):
+        load_config(bad)
+    bad = copy.deepcopy(cfg)
+    bad["data"]["num_points"] = "many"
+    with pytest.raises(ValueError, match="data.num_points must be a number"):
+        load_config(bad)
+    bad = copy.deepcopy(cfg)
+    bad["data"]["augment"]["gt_sampling"]["per_class"]["Truck"] = 3
+    with pytest.raises(ValueError, match="unknown class 'Truck'"):
+        load_config(bad)
+    bad = copy.deepcopy(cfg)
+    bad["model"]["mean_sizes"] = bad["model"]["mean_sizes"][:2]
+    with pytest.raises(ValueError, match="mean_sizes"):
+        load_config(bad)
+    with pytest.raises(ValueError, match="unknown config 'tiny'"):
+        load_config("tiny")
+    with pytest.raises(FileNotFoundError):
+        load_config(str(tmp_path / "nope.yaml"))
+    (tmp_path / "list.yaml").write_text("- 1\n- 2\n")
+    with pytest.raises(ValueError, match="mapping"):
+        load_config(str(tmp_path / "list.yaml"))
+
+
+def test_config_file_round_trip(tmp_path):
+    import yaml
+
+    cfg = load_config("small")
+    cfg["train"]["epochs"] = 3
+    path = tmp_path / "mine.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    assert load_config(str(path))["train"]["epochs"] == 3
+
+
+# --------------------------------------------------------------------------- box coding
+
+
+def random_boxes(n, seed=0):
+    rng = np.random.default_rng(seed)
+    b = np.column_stack([rng.uniform(0, 60, n), rng.uniform(-20, 20, n), rng.uniform(-2, 0, n),
+                         rng.uniform(0.5, 5, n), rng.uniform(0.5, 2, n), rng.uniform(1, 2, n),
+                         rng.uniform(-math.pi, math.pi, n)])
+    return torch.tensor(b, dtype=torch.float32)
+
+
+def test_point_residual_coder_round_trip():
+    coder = PointResidualCoder([[3.9, 1.6, 1.56], [0.8, 0.6, 1.73]])
+    boxes = random_boxes(50)
+    pts = boxes[:, :3] + torch.randn(50, 3) * 0.5
+    labels = torch.randint(0, 2, (50,))
+    back = coder.decode(coder.encode(boxes, pts, labels), pts, labels)
+    assert torch.allclose(back[:, :6], boxes[:, :6], atol=1e-4)
+    assert torch.allclose(torch.cos(back[:, 6] - boxes[:, 6]), torch.ones(50), atol=1e-5)
+    with pytest.raises(ValueError):
+        PointResidualCoder([[1, 2]])
+
+
+def test_roi_coder_round_trip_and_canonical_frame():
+    rois, boxes = random_boxes(40, 1), random_boxes(40, 2)
+    boxes[:, :3] = rois[:, :3] + torch.randn(40, 3) * 0.3
+    canon = to_canonical(boxes, rois)
+    back = RoIResidualCoder.decode(RoIResidualCoder.encode(canon, rois), rois)
+    assert torch.allclose(back[:, :6], boxes[:, :6], atol=1e-4)
+    assert torch.allclose(torch.sin(back[:, 6] - boxes[:, 6]), torch.zeros(40), atol=1e-5)
+    # Distances to the RoI centre are invariant under the canonical transform.
+    assert torch.allclose(canon[:, :3].norm(dim=1), (boxes[:, :3] - rois[:, :3]).norm(dim=1), atol=1e-4)
+
+
+def test_box_corners_match_rote_boxes():
+    from rote.boxes import points_in_boxes
+
+    boxes = random_boxes(10, 3)
+    corners = box_corners(boxes)
+    centre_pull = boxes[:, None, :3] + (corners - boxes[:, None, :3]) * 0.99  # just inside each corner
+    inside = points_in_boxes(centre_pull.reshape(-1, 3).numpy(), boxes.double().numpy())
+    assert (inside == np.repeat(np.arange(10), 8)).all()
+
+
+# --------------------------------------------------------------------------- PointNet++ blocks
+
+
+def test_set_abstraction_and_feature_propagation_shapes():
+    xyz = torch.rand(2, 200, 3) * 10
+    feats = torch.rand(2, 4, 200)
+    sa = SetAbstraction(50, [1.0, 2.0], [8, 16], 4, [[8, 16], [8, 32]])
+    new_xyz, new_f, idx = sa(xyz, feats)
+    assert new_xyz.shape == (2, 50, 3) and new_f.shape == (2, 48, 50) and idx.shape == (2, 50)
+    assert torch.equal(new_xyz, torch.gather(xyz, 1, idx[..., None].expand(-1, -1, 3)))
+    g_xyz, g_f, _ = SetAbstraction(None, [100.0], [8], 4, [[8, 16]])(xyz, feats)
+    assert g_f.shape == (2, 16, 1)
+    fp = FeaturePropagation([48 + 4, 32])
+    out = fp(xyz, new_xyz, feats, new_f)
+    assert out.shape == (2, 32, 200)
+    out.sum().backward()  # differentiable end to end
+    assert all(p.grad is not None for p in sa.parameters())
+
+
+# --------------------------------------------------------------------------- PointRCNN
+
+
+def test_pointrcnn_train_and_eval_outputs():
+    torch.manual_seed(0)
+    model = PointRCNN(tiny_config())
+    batch = scene()
+    model.train()
+    losses = model(batch)
+    for k in ("loss", "point_cls", "point_box", "rcnn_cls", "rcnn_box", "rcnn_corner"):
+        assert torch.isfinite(losses[k]), k
+    assert losses["loss"].requires_grad
+    model.eval()
+    with torch.no_grad():
+        preds = model({"points": batch["points"]})
+    assert len(preds) == 2
+    for p in preds:
+        assert p["boxes"].shape[1] == 7 and len(p["scores"]) == len(p["labels"]) == len(p["boxes"])
+        assert (p["scores"] >= 0.1).all() and (p["labels"] >= 1).all() and (p["labels"] <= 3).all()
+        assert (p["boxes"][:, 3:6] > 0).all()
+    with pytest.raises(ValueError, match="points must be"):
+        model({"points": batch["points"][..., :2]})
+
+
+def test_losses_decrease_on_a_fixed_batch():
+    torch.manual_seed(0)
+    model = PointRCNN(tiny_config())
+    model.train()
+    batch = scene()
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    first = None
+    for _ in range(30):
+        losses = model(batch)
+        opt.zero_grad()
+        losses["loss"].backward()
+        opt.step()
+        if first is None:
+            first = {k: float(v.detach()) for k, v in losses.items()}
+    last = {k: float(v.detach()) for k, v in model(batch).items()}
+    assert last["loss"] < 0.5 * first["loss"]
+    assert last["point_cls"] < first["point_cls"]
+    assert last["point_box"] < first["point_box"]
+
+
+def test_point_targets_and_ignored_boxes():
+    model = PointRCNN(tiny_config())
+    batch = scene(batch=1)
+    xyz = batch["points"][..., :3]
+    labels, targets = model.point_head.assign_targets(xyz, batch["gt_boxes"])
+    from rote.boxes import points_in_boxes
+
+    inside = points_in_boxes(xyz[0].numpy(), batch["gt_boxes"][0, :, :7].double().numpy())
+    cls = batch["gt_boxes"][0, :, 7].long().numpy()
+    expect = np.where(inside >= 0, cls[np.maximum(inside, 0)], 0)
+    lab = labels[0].numpy()
+    assert (lab[inside >= 0] == expect[inside >= 0]).all()
+    assert set(np.unique(lab[inside < 0])) <= {0, -1}
+    assert (targets[0][lab <= 0] == 0).all() and (targets[0][lab > 0].abs().sum(1) > 0).all()
+    # A negative class marks an ignored box: its points leave the loss.
+    ign = batch["gt_boxes"].clone()
+    ign[0, 0, 7] = -1
+    lab2, _ = model.point_head.assign_targets(xyz, ign)
+    assert (lab2[0].numpy()[inside == 0] == -1).all()
+
+
+def test_fbs_targets_reach_the_point_loss():
+    from rote.supervision import fbs_targets
+
+    model = PointRCNN(tiny_config())
+    batch = scene(batch=1)
+    xyz = batch["points"][..., :3]
+    labels, _ = model.point_head.assign_targets(xyz, batch["gt_boxes"])
+    pp = torch.rand(labels.shape)
+    t, w = model.point_head.cls_targets(labels, pp)
+    t_ref, w_ref = fbs_targets(labels[0].numpy(), pp[0].numpy(), 3)
+    assert np.allclose(t[0].numpy(), t_ref) and np.allclose(w[0].numpy(), w_ref)
+    # Persistent everywhere: no foreground target survives.
+    t_bg, _ = model.point_head.cls_targets(labels, torch.ones_like(pp))
+    assert t_bg.sum() == 0
+    model.train()
+    plain = model.point_head.loss(*model.point_head(model.backbone(xyz, None)), *model.point_head.assign_targets(
+        xyz, batch["gt_boxes"]))
+    fbs = model.point_head.loss(*model.point_head(model.backbone(xyz, None)), *model.point_head.assign_targets(
+        xyz, batch["gt_boxes"]), ppscore=torch.zeros_like(pp))
+    # tau = 0 everywhere turns every background point into an all-ones target: a different loss.
+    assert not torch.isclose(plain["point_cls"], fbs["point_cls"])
+    assert torch.isclose(plain["point_box"], fbs["point_box"])
+
+
+def test_checkpoint_round_trip(tmp_path):
+    from rote.models import load_checkpoint
+    from rote.training.trainer import save_checkpoint
+
+    torch.manual_seed(1)
+    model = PointRCNN(tiny_config()).eval()
+    path = save_checkpoint(tmp_path / "m.pt", model.checkpoint())
+    again = PointRCNN.from_checkpoint(path).eval()
+    pts = scene(batch=1)["points"]
+    with torch.no_grad():
+        a, b = model({"points": pts})[0], again({"points": pts})[0]
+    assert torch.equal(a["boxes"], b["boxes"]) and torch.equal(a["scores"], b["scores"])
+    with pytest.raises(FileNotFoundError):
+        load_checkpoint(tmp_path / "missing.pt")
+    torch.save({"x": 1}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a rote PointRCNN checkpoint"):
+        load_checkpoint(tmp_path / "other.pt")
