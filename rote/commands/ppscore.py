@@ -96,8 +96,11 @@ def plot_scan(root, res, out_dir, frame_id=None, output="ppscore") -> Path:
         sel = truth | bg
         if truth.any() and bg.any():
             title += f" (AUROC {auroc(1 - tau[sel], truth[sel]):.3f})"
-    boxes = ds.boxes(frame_id)[0] if ds.path("label_2", frame_id).is_file() else None
     near = np.hypot(pts[:, 0], pts[:, 1]) < 50
+    boxes = None
+    if ds.path("label_2", frame_id).is_file():
+        boxes = ds.boxes(frame_id)[0]
+        boxes = boxes[np.hypot(boxes[:, 0], boxes[:, 1]) < 50]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     return save_bev_ppscore(out / f"ppscore_{frame_id}.png", pts[near], tau[near], boxes=boxes,

@@ -9,11 +9,10 @@ Two modes:
   (2 m) of travel over `horizon` (70 m) ahead, full 360 degrees, brought into
   the scan's frame; a neighbour index is built per scan.
 * ``map`` (default) -- each traversal's frames are brought into world
-  coordinates once, over the whole route, into one fixed-radius count index
-  per traversal (:class:`rote.RadiusGrid`, what a :class:`rote.TraversalIndex`
-  holds per traversal); every scan is moved into world coordinates and
-  counted against the indices of the other traversals that pass within
-  `match_distance` of it (never its own). Much
+  coordinates once, over the whole route, as one column of a single
+  :class:`rote.TraversalIndex`; every scan is moved into world coordinates
+  and counted against it, and the entropy uses the columns of the other
+  traversals that pass within `match_distance` of it (never its own). Much
   faster; it differs from the reference in which frames are counted: all of
   each traversal's frames (also those behind the scan and farther than the
   horizon), not the 0-70 m ahead, so the counts are larger and far or
@@ -42,7 +41,6 @@ from ..batch import Task, atomic_save_npy, atomic_write_text, run_batch
 from ..data import KittiDataset
 from ..data.kitti import POINT_CLASS_IDS
 from ..metrics import auroc
-from ..neighbors import RadiusGrid
 
 MODES = ("map", "reference")
 
@@ -122,12 +120,14 @@ def _check_settings(out: Path, params: dict) -> None:
         atomic_write_text(path, json.dumps(params, indent=1) + "\n")
 
 
-def run_ppscore_job(root, *, mode: str = "map", radius: float = 0.3, split: str | None = None,
+def run_ppscore_job(root, *, mode: str = "map", radius: float = 0.3, split: str | None = None, frames=None,
                     output: str = "ppscore", match_distance: float = 3.0, horizon: float = 70.0, step: float = 2.0,
                     workers: int | None = None, num_threads: int | None = None, progress: bool = True,
                     report: bool = True) -> JobResult:
     """Compute and store the PP-scores of the scans of `root` (all scans in
-    traversals.json, or those of ImageSets/`split`). Resumable."""
+    traversals.json, or those of ImageSets/`split`, or the frame ids in
+    `frames`). Every traversal of the dataset serves as history, whatever
+    the selection. Resumable: scans with a score file are skipped."""
     from .._validate import as_radius, as_threads
 
     if mode not in MODES:
@@ -142,7 +142,15 @@ def run_ppscore_job(root, *, mode: str = "map", radius: float = 0.3, split: str 
     t0 = time.perf_counter()
     ds = KittiDataset(root, split)
     ctx = _Context(ds, match_distance)
-    frames = [f for f in ds.frame_ids if f in set(ctx.travs.frames)]
+    known = set(ctx.travs.frames)
+    if frames is not None:
+        frames = [str(f) for f in frames]
+        unknown = [f for f in frames if f not in known or f not in ds]
+        if unknown:
+            raise ValueError(f"{len(unknown)} requested frame(s) are not scans of the selection / traversals.json "
+                             f"(first: {unknown[0]})")
+    else:
+        frames = [f for f in ds.frame_ids if f in known]
     if not frames:
         raise ValueError(f"no scan of split {split!r} is in traversals.json")
     out = ds.data_dir / output
@@ -169,10 +177,10 @@ def run_ppscore_job(root, *, mode: str = "map", radius: float = 0.3, split: str 
 
             def score(plan: ScanPlan) -> int:
                 q = _to_world(ds.points(plan.frame_id), ctx.poses[plan.frame_id])
-                # Only the other traversals' grids are queried: the scan's own
-                # traversal is never counted (SPEC 1).
-                counts = np.column_stack([index[u].count(q, num_threads=num_threads) for u in plan.others])
-                tau = pp.entropy_score(counts)
+                counts = index.counts(q, num_threads=num_threads)
+                # The scan's own traversal (and any that never comes near)
+                # is left out of the entropy (SPEC 1).
+                tau = pp.entropy_score(np.ascontiguousarray(counts[:, plan.others]))
                 atomic_save_npy(out / f"{plan.frame_id}.npy", tau.astype(np.float32))
                 return len(tau)
 
@@ -208,21 +216,22 @@ def _to_world(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return xyz.astype(np.float32)
 
 
-def _build_map(ctx: _Context, radius: float, num_threads, progress: bool) -> list:
-    """One fixed-radius count index per traversal over its whole route, in
-    world coordinates (the counting half of a rote.TraversalIndex, one
-    traversal each, so that a scan's own traversal can be left out)."""
+def _build_map(ctx: _Context, radius: float, num_threads, progress: bool) -> pp.TraversalIndex:
+    """Every traversal's frames in world coordinates, one column each of a
+    single rote.TraversalIndex (one shared grid: a query looks its cells up
+    once for all traversals, which measured 1.6x faster than one grid per
+    traversal even though the scan's own column is counted and dropped)."""
     from tqdm import tqdm
 
-    grids = []
+    clouds = []
     eye = np.eye(4)
     for t in tqdm(ctx.travs, desc="ppscore (map): index traversals", unit="trav", disable=not progress):
         frames = [ctx.ds.points(f) for f in t.frames]
         poses = np.array([ctx.poses[f] for f in t.frames]).reshape(-1, 4, 4)
         cloud = (pp.aggregate_traversal(frames, poses, eye, num_threads=num_threads) if frames
                  else np.zeros((0, 3), np.float32))
-        grids.append(RadiusGrid(cloud, radius, keep_indices=False, num_threads=num_threads))
-    return grids
+        clouds.append(cloud)
+    return pp.TraversalIndex(clouds, radius, num_threads=num_threads)
 
 
 # --------------------------------------------------------------------------- reference mode
