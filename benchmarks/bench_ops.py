@@ -9,8 +9,8 @@ car-sized blobs, front view 0-70 m; dense near the sensor) and PointRCNN's
   32 at the first level, ...);
 * three_nn for each feature-propagation level (16384 <- 4096, ...);
 * RoI pool indices: K = 512 RoIs x 512 samples, enlarge 1 m;
-* BEV NMS of 9,000 proposals at IoU 0.8 (ops.nms against rote.boxes.nms:
-  the cost of the tensor wrapper).
+* BEV NMS of 9,000 proposals clustered on 60 objects at IoU 0.8 (ops.nms
+  against rote.boxes.nms: the cost of the tensor wrapper).
 
 Baselines (torch, CPU, float32): a loop FPS over the batch with a running
 minimum; ball query as masked indices from squared distances (torch.cdist)
@@ -18,8 +18,10 @@ with topk of the nsample lowest; three_nn as torch.cdist + topk; RoI pool as
 all points transformed into every box frame with a (K, N) mask and topk.
 Baselines run one cloud at a time where a batched (B, M, N) matrix would take
 gigabytes. Each line prints both times, the ratio and the fraction of index
-rows on which the two agree (float32 vs double rounding at the radius, or
-ties, can differ).
+rows on which the two agree: torch's float32 distances round differently from
+rote's doubles, so points at the radius or near-ties can differ, and one
+different FPS pick changes every later pick of that row (the tests check
+rote against float64 references).
 
     python benchmarks/bench_ops.py [--batch 2] [--threads N] [--repeat 3]
 """
@@ -77,6 +79,19 @@ def make_rois(scans: torch.Tensor, k: int, seed: int = 1) -> torch.Tensor:
         heading = (torch.rand(k, 1, generator=gen, dtype=torch.float64) * 2 - 1) * math.pi
         rois.append(torch.cat([centres, size, heading], dim=1))
     return torch.stack(rois)
+
+
+def make_proposals(num: int, objects: int, seed: int = 2) -> torch.Tensor:
+    """Point-head proposals: many jittered boxes per object, as every
+    foreground point proposes one."""
+    gen = torch.Generator().manual_seed(seed)
+    centres = torch.rand(objects, 3, generator=gen, dtype=torch.float64) * torch.tensor([60.0, 30.0, 0.0])
+    centres[:, 1] -= 15.0
+    k = torch.randint(0, objects, (num,), generator=gen)
+    jitter = torch.randn(num, 3, generator=gen, dtype=torch.float64) * 0.3
+    size = torch.tensor([3.9, 1.6, 1.56], dtype=torch.float64) * (0.9 + 0.2 * torch.rand(num, 3, generator=gen, dtype=torch.float64))
+    heading = torch.randn(num, 1, generator=gen, dtype=torch.float64) * 0.2
+    return torch.cat([centres[k] + jitter, size, heading], dim=1)
 
 
 # ----------------------------------------------------------- torch baselines
@@ -158,10 +173,10 @@ def agree(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a == b).all(dim=-1).double().mean())
 
 
-def report(name: str, t_rote: float, t_torch: float | None, agreement: float | None):
+def report(name: str, t_rote: float, t_torch: float | None, agreement: float | None, baseline: str = "torch"):
     line = f"{name:<44} rote {t_rote * 1e3:9.2f} ms"
     if t_torch is not None:
-        line += f"   torch {t_torch * 1e3:10.2f} ms   x{t_torch / t_rote:7.1f}"
+        line += f"   {baseline} {t_torch * 1e3:10.2f} ms   x{t_torch / t_rote:7.1f}"
     if agreement is not None:
         line += f"   rows agree {agreement:6.1%}"
     print(line, flush=True)
@@ -225,18 +240,18 @@ def main():
     t_seed, _ = best_of(
         lambda: ops.roi_pool_indices(scans, rois, 512, enlarge=1.0, seed=0, num_threads=args.threads), args.repeat)
     report("  random subsets (seed)", t_seed, None, None)
-    print(f"  points per RoI: median {int(((idx[..., 1:] != idx[..., :1]).sum(-1) + 1).median())} of the first 512"
-          f", {int(empty.sum())} empty")
+    cyclic = (idx[..., 1:] <= idx[..., :-1]).any(-1) & ~empty
+    print(f"  {int(cyclic.sum())} of {cyclic.numel()} RoIs hold fewer than 512 points (repeated), {int(empty.sum())} empty")
 
-    print("\nBEV NMS, 9000 proposals, IoU 0.8")
-    props = make_rois(scans[:1], 9000, seed=2)[0]
+    print("\nBEV NMS, 9000 proposals (clustered on 60 objects), IoU 0.8")
+    props = make_proposals(9000, 60)
     scores = torch.rand(9000, generator=torch.Generator().manual_seed(3))
     t, kept = best_of(lambda: ops.nms(props, scores, 0.8, num_threads=args.threads), args.repeat)
     t_ref, ref = best_of(lambda: rote_boxes.nms(props.numpy(), scores.double().numpy(), 0.8, num_threads=args.threads),
                          args.repeat)
-    report(f"  ops.nms vs rote.boxes.nms ({len(kept)} kept)", t, t_ref, float(np.array_equal(kept.numpy(), ref)))
+    report(f"  ops.nms ({len(kept)} kept)", t, t_ref, float(np.array_equal(kept.numpy(), ref)), "rote.boxes.nms")
 
-    print(f"\nall ops above, per forward pass of B = {args.batch}: rote {total_rote * 1e3:.1f} ms,"
+    print(f"\nFPS + ball query + three_nn + RoI pool, one forward pass of B = {args.batch}: rote {total_rote * 1e3:.1f} ms,"
           f" torch {total_torch * 1e3:.1f} ms" + (" (torch FPS 16384 -> 4096 skipped)" if args.skip_torch_fps else ""))
 
 
