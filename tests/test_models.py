@@ -159,16 +159,16 @@ def test_box_corners_match_rote_boxes():
 
 def test_set_abstraction_and_feature_propagation_shapes():
     xyz = torch.rand(2, 200, 3) * 10
-    feats = torch.rand(2, 4, 200)
+    feats = torch.rand(2, 200, 4)
     sa = SetAbstraction(50, [1.0, 2.0], [8, 16], 4, [[8, 16], [8, 32]])
     new_xyz, new_f, idx = sa(xyz, feats)
-    assert new_xyz.shape == (2, 50, 3) and new_f.shape == (2, 48, 50) and idx.shape == (2, 50)
+    assert new_xyz.shape == (2, 50, 3) and new_f.shape == (2, 50, 48) and idx.shape == (2, 50)
     assert torch.equal(new_xyz, torch.gather(xyz, 1, idx[..., None].expand(-1, -1, 3)))
     g_xyz, g_f, _ = SetAbstraction(None, [100.0], [8], 4, [[8, 16]])(xyz, feats)
-    assert g_f.shape == (2, 16, 1)
+    assert g_f.shape == (2, 1, 16)
     fp = FeaturePropagation([48 + 4, 32])
     out = fp(xyz, new_xyz, feats, new_f)
-    assert out.shape == (2, 32, 200)
+    assert out.shape == (2, 200, 32)
     out.sum().backward()  # differentiable end to end
     assert all(p.grad is not None for p in sa.parameters())
 

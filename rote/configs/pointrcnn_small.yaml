@@ -1,7 +1,8 @@
-# PointRCNN scaled down to train on the built-in worlds on a 2-core CPU in
-# minutes: 4,096 input points, a 3-level slim backbone, 128 proposals in
-# training / 64 at test, 256 pooled points per proposal, jittered copies of
-# the ground truth as extra RoIs so that stage two learns from the first epochs.
+# PointRCNN scaled down to train on the built-in worlds on a 2-core CPU:
+# 4,096 input points, a 3-level slim backbone (512/128/32 centres), 128
+# proposals in training / 64 at test, 128 pooled points per proposal, 32
+# sampled RoIs per scan plus jittered copies of the ground truth as extra
+# RoIs so that stage two learns from the first epochs.
 # Same keys as pointrcnn_paper.yaml (see there).
 
 model:
@@ -9,9 +10,9 @@ model:
   mean_sizes: [[3.9, 1.6, 1.56], [0.8, 0.6, 1.73], [1.76, 0.6, 1.73]]  # dx dy dz per class
   backbone:
     sa:
-      - {npoint: 1024, radii: [0.5, 1.0], nsamples: [16, 32], mlps: [[16, 16, 32], [16, 32, 32]]}
-      - {npoint: 256, radii: [1.0, 2.0], nsamples: [16, 32], mlps: [[64, 64, 96], [64, 64, 96]]}
-      - {npoint: 64, radii: [2.0, 4.0], nsamples: [16, 32], mlps: [[128, 128, 192], [128, 128, 192]]}
+      - {npoint: 512, radii: [0.5, 1.0], nsamples: [16, 16], mlps: [[16, 32], [16, 32]]}
+      - {npoint: 128, radii: [1.0, 2.0], nsamples: [16, 16], mlps: [[64, 96], [64, 96]]}
+      - {npoint: 32, radii: [2.0, 4.0], nsamples: [16, 16], mlps: [[128, 192], [128, 192]]}
     fp: [[64, 64], [128, 128], [128, 128]]
   point_head:
     cls_fc: [64, 64]
@@ -26,15 +27,15 @@ model:
     train: {nms_pre: 2048, nms_post: 128, nms_thresh: 0.8}
     test: {nms_pre: 2048, nms_post: 64, nms_thresh: 0.85}
   roi_head:
-    num_points: 256
+    num_points: 128
     pool_extra_width: 1.0       # metres added on every side of a proposal before pooling
     depth_normalizer: 70.0
     use_bn: true
     xyz_up: [64, 64]
     sa:
-      - {npoint: 64, radius: 0.3, nsample: 16, mlp: [64, 64, 64]}
-      - {npoint: 16, radius: 0.6, nsample: 16, mlp: [64, 64, 128]}
-      - {npoint: null, radius: 100.0, nsample: 16, mlp: [128, 128, 256]}
+      - {npoint: 32, radius: 0.4, nsample: 16, mlp: [64, 64]}
+      - {npoint: 8, radius: 0.8, nsample: 16, mlp: [64, 128]}
+      - {npoint: null, radius: 100.0, nsample: 16, mlp: [128, 256]}
     cls_fc: [128, 128]
     reg_fc: [128, 128]
     dropout: 0.0
@@ -42,7 +43,7 @@ model:
     reg_weight: 1.0
     corner_weight: 1.0
     sampler:
-      roi_per_image: 64
+      roi_per_image: 32
       fg_ratio: 0.5
       reg_fg_thresh: 0.55
       cls_fg_thresh: 0.6

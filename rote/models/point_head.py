@@ -19,16 +19,23 @@ from torch import nn
 
 from ..boxes import points_in_boxes
 from .box_coding import PointResidualCoder
+from .pointnet2 import MLP
 
 
-def fc_layers(in_channels: int, hidden, out_channels: int) -> nn.Sequential:
-    layers = []
-    c = in_channels
-    for h in hidden:
-        layers += [nn.Conv1d(c, h, 1, bias=False), nn.BatchNorm1d(h), nn.ReLU(inplace=True)]
-        c = h
-    layers.append(nn.Conv1d(c, out_channels, 1))
-    return nn.Sequential(*layers)
+class FCHead(nn.Module):
+    """Hidden (Linear + BatchNorm + ReLU) layers, then a plain Linear output, over the last dimension."""
+
+    def __init__(self, in_channels: int, hidden, out_channels: int):
+        super().__init__()
+        self.hidden = MLP([in_channels, *hidden]) if hidden else None
+        self.out = nn.Linear(hidden[-1] if hidden else in_channels, out_channels)
+
+    def forward(self, x):
+        return self.out(self.hidden(x) if self.hidden is not None else x)
+
+
+def fc_layers(in_channels: int, hidden, out_channels: int) -> FCHead:
+    return FCHead(in_channels, hidden, out_channels)
 
 
 def smooth_l1(diff: torch.Tensor, beta: float) -> torch.Tensor:
@@ -45,11 +52,11 @@ class PointHead(nn.Module):
         self.cls_layers = fc_layers(in_channels, cfg["cls_fc"], num_classes)
         self.reg_layers = fc_layers(in_channels, cfg["reg_fc"], self.coder.code_size)
         # Start with a low foreground probability (focal loss convention).
-        nn.init.constant_(self.cls_layers[-1].bias, -float(np.log((1 - 0.01) / 0.01)))
+        nn.init.constant_(self.cls_layers.out.bias, -float(np.log((1 - 0.01) / 0.01)))
 
     def forward(self, features: torch.Tensor):
-        """features (B, C, N) -> class logits (B, N, num_classes), box codes (B, N, 8)."""
-        return self.cls_layers(features).transpose(1, 2), self.reg_layers(features).transpose(1, 2)
+        """features (B, N, C) -> class logits (B, N, num_classes), box codes (B, N, 8)."""
+        return self.cls_layers(features), self.reg_layers(features)
 
     # ------------------------------------------------------------------ targets
     def assign_targets(self, xyz: torch.Tensor, gt_boxes: torch.Tensor):

@@ -44,24 +44,32 @@ def gather_points(values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return out.reshape(*idx.shape, values.shape[-1])
 
 
-def gather_features(features: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """features (B, C, N), idx (B, ...) -> (B, C, ...)."""
-    b, c, _ = features.shape
-    flat = idx.reshape(b, 1, -1).expand(-1, c, -1)
-    return torch.gather(features, 2, flat).reshape(b, c, *idx.shape[1:])
+class MLP(nn.Module):
+    """A shared MLP over the last dimension: (Linear [+ BatchNorm] + ReLU) per
+    layer, channels[0] -> ... -> channels[-1]. Channel-last linear layers are
+    much faster on CPUs than the equivalent 1x1 convolutions."""
+
+    def __init__(self, channels, *, bn: bool = True, last_relu: bool = True):
+        super().__init__()
+        self.linears = nn.ModuleList(nn.Linear(i, o, bias=not bn) for i, o in zip(channels[:-1], channels[1:]))
+        self.norms = nn.ModuleList(nn.BatchNorm1d(o) for o in channels[1:]) if bn else None
+        self.last_relu = last_relu
+        self.out_channels = channels[-1]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        shape = x.shape[:-1]
+        x = x.reshape(-1, x.shape[-1])
+        for i, lin in enumerate(self.linears):
+            x = lin(x)
+            if self.norms is not None:
+                x = self.norms[i](x)
+            if self.last_relu or i + 1 < len(self.linears):
+                x = torch.relu(x)
+        return x.reshape(*shape, x.shape[-1])
 
 
-def shared_mlp(channels, *, dim: int = 2, bn: bool = True) -> nn.Sequential:
-    """1x1 convolutions (+ batch norm) + ReLU over channels[0] -> ... -> channels[-1]."""
-    conv = nn.Conv2d if dim == 2 else nn.Conv1d
-    norm = nn.BatchNorm2d if dim == 2 else nn.BatchNorm1d
-    layers = []
-    for cin, cout in zip(channels[:-1], channels[1:]):
-        layers.append(conv(cin, cout, kernel_size=1, bias=not bn))
-        if bn:
-            layers.append(norm(cout))
-        layers.append(nn.ReLU(inplace=True))
-    return nn.Sequential(*layers)
+def shared_mlp(channels, *, bn: bool = True) -> MLP:
+    return MLP(channels, bn=bn)
 
 
 class SetAbstraction(nn.Module):
@@ -81,24 +89,22 @@ class SetAbstraction(nn.Module):
         self.out_channels = sum(mlp[-1] for mlp in mlps)
 
     def forward(self, xyz: torch.Tensor, features: torch.Tensor | None):
-        """xyz (B, N, 3), features (B, C, N) or None -> new_xyz (B, M, 3),
-        new_features (B, C', M), centre indices (B, M) (None when global)."""
+        """xyz (B, N, 3), features (B, N, C) or None -> new_xyz (B, M, 3),
+        new_features (B, M, C'), centre indices (B, M) (None when global)."""
         if self.npoint is None:
-            grouped = xyz.transpose(1, 2)[:, :, None, :]  # (B, 3, 1, N)
-            if features is not None:
-                grouped = torch.cat([grouped, features[:, :, None, :]], dim=1)
-            out = [mlp(grouped).amax(dim=3) for mlp in self.mlps]
-            return xyz.new_zeros(xyz.shape[0], 1, 3), torch.cat(out, dim=1), None
+            grouped = xyz if features is None else torch.cat([xyz, features], dim=2)  # (B, N, 3 + C)
+            out = [mlp(grouped).amax(dim=1, keepdim=True) for mlp in self.mlps]
+            return xyz.new_zeros(xyz.shape[0], 1, 3), torch.cat(out, dim=2), None
         centre_idx = furthest_point_sample(xyz, min(self.npoint, xyz.shape[1]))
         new_xyz = gather_points(xyz, centre_idx)
         outs = []
         for radius, nsample, mlp in zip(self.radii, self.nsamples, self.mlps):
             idx, found = ball_query(xyz, new_xyz, radius, nsample)
-            rel = (gather_points(xyz, idx) - new_xyz[:, :, None, :]).permute(0, 3, 1, 2)  # (B, 3, M, k)
-            grouped = rel if features is None else torch.cat([rel, gather_features(features, idx)], dim=1)
-            grouped = grouped * found[:, None, :, None].to(grouped.dtype)  # empty balls give zeros
-            outs.append(mlp(grouped).amax(dim=3))
-        return new_xyz, torch.cat(outs, dim=1), centre_idx
+            rel = gather_points(xyz, idx) - new_xyz[:, :, None, :]  # (B, M, k, 3)
+            grouped = rel if features is None else torch.cat([rel, gather_points(features, idx)], dim=3)
+            pooled = mlp(grouped).amax(dim=2)  # (B, M, C')
+            outs.append(pooled * found[..., None].to(pooled.dtype))  # empty balls give zeros
+        return new_xyz, torch.cat(outs, dim=2), centre_idx
 
 
 class FeaturePropagation(nn.Module):
@@ -108,7 +114,7 @@ class FeaturePropagation(nn.Module):
 
     def __init__(self, channels, *, bn: bool = True):
         super().__init__()
-        self.mlp = shared_mlp(channels, dim=1, bn=bn)
+        self.mlp = shared_mlp(channels, bn=bn)
         self.out_channels = channels[-1]
 
     def forward(self, fine_xyz, coarse_xyz, fine_features, coarse_features):
@@ -117,9 +123,9 @@ class FeaturePropagation(nn.Module):
         dist, idx = ops.three_nn(u, k)
         weights = ops.three_interpolate_weights(dist).to(coarse_features.device, coarse_features.dtype)
         idx = idx.to(coarse_features.device)
-        interpolated = (gather_features(coarse_features, idx) * weights[:, None]).sum(dim=3)  # (B, C, n)
+        interpolated = (gather_points(coarse_features, idx) * weights[..., None]).sum(dim=2)  # (B, n, C)
         if fine_features is not None:
-            interpolated = torch.cat([interpolated, fine_features], dim=1)
+            interpolated = torch.cat([interpolated, fine_features], dim=2)
         return self.mlp(interpolated)
 
 
@@ -147,7 +153,7 @@ class PointNet2MSG(nn.Module):
         self.out_channels = fp_mlps[0][-1]
 
     def forward(self, xyz: torch.Tensor, features: torch.Tensor | None):
-        """xyz (B, N, 3), features (B, C, N) or None -> per-point features (B, C', N)."""
+        """xyz (B, N, 3), features (B, N, C) or None -> per-point features (B, N, C')."""
         xyzs, feats = [xyz], [features]
         for sa in self.sa:
             new_xyz, new_feat, _ = sa(xyzs[-1], feats[-1])

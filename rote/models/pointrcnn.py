@@ -45,7 +45,7 @@ class PointRCNN(nn.Module):
     # ------------------------------------------------------------------ stage one
     def _stage_one(self, points):
         xyz = points[..., :3].contiguous()
-        feats = points[..., 3:].transpose(1, 2).contiguous() if self.num_point_features else None
+        feats = points[..., 3:].contiguous() if self.num_point_features else None
         point_features = self.backbone(xyz, feats)
         cls_logits, box_codes = self.point_head(point_features)
         return xyz, point_features, cls_logits, box_codes

@@ -24,8 +24,8 @@ class RoIHead(nn.Module):
         self.cfg = cfg
         bn = cfg["use_bn"]
         up = cfg["xyz_up"]
-        self.xyz_up = shared_mlp([5, *up], dim=1, bn=bn)
-        self.merge_down = shared_mlp([up[-1] + point_channels, up[-1]], dim=1, bn=bn)
+        self.xyz_up = shared_mlp([5, *up], bn=bn)
+        self.merge_down = shared_mlp([up[-1] + point_channels, up[-1]], bn=bn)
         self.sa = nn.ModuleList()
         c = up[-1]
         for level in cfg["sa"]:
@@ -34,18 +34,18 @@ class RoIHead(nn.Module):
             c = sa.out_channels
         self.cls_layers = fc_layers(c, cfg["cls_fc"], 1)
         self.reg_layers = fc_layers(c, cfg["reg_fc"], RoIResidualCoder.code_size)
-        nn.init.normal_(self.reg_layers[-1].weight, std=0.001)
-        nn.init.zeros_(self.reg_layers[-1].bias)
+        nn.init.normal_(self.reg_layers.out.weight, std=0.001)
+        nn.init.zeros_(self.reg_layers.out.bias)
         self.dropout = nn.Dropout(cfg["dropout"]) if cfg["dropout"] > 0 else nn.Identity()
 
     # ------------------------------------------------------------------ pooling
     def pool(self, xyz, point_features, point_scores, rois, batch_index):
         """Points of each RoI in its canonical frame, with (score, depth,
-        features): returns (R, S, 3) xyz, (R, 2 + C, S) features, (R,) empty."""
+        features): returns (R, S, 3) xyz, (R, S, 2 + C) features, (R,) empty."""
         s = self.cfg["num_points"]
         ops = _ops()
         depth = xyz.norm(dim=2) / self.cfg["depth_normalizer"] - 0.5
-        extra = torch.cat([point_scores[..., None], depth[..., None], point_features.transpose(1, 2)], dim=2)
+        extra = torch.cat([point_scores[..., None], depth[..., None], point_features], dim=2)
         r = rois.shape[0]
         pooled_xyz = xyz.new_zeros(r, s, 3)
         pooled_feat = xyz.new_zeros(r, s, extra.shape[2])
@@ -65,13 +65,13 @@ class RoIHead(nn.Module):
         keep = (~empty).to(local.dtype)
         local = local * keep[:, None, None]
         pooled_feat = pooled_feat * keep[:, None, None]
-        return local, pooled_feat.transpose(1, 2), empty
+        return local, pooled_feat, empty
 
     def forward(self, xyz, point_features, point_scores, rois, batch_index):
         """-> confidence logits (R,), box codes (R, 7) relative to the RoIs."""
         local, feats, _ = self.pool(xyz, point_features, point_scores.detach(), rois, batch_index)
-        geometry = torch.cat([local.transpose(1, 2), feats[:, :2]], dim=1)  # (R, 5, S)
-        f = self.merge_down(torch.cat([self.xyz_up(geometry), feats[:, 2:]], dim=1))
+        geometry = torch.cat([local, feats[..., :2]], dim=2)  # (R, S, 5)
+        f = self.merge_down(torch.cat([self.xyz_up(geometry), feats[..., 2:]], dim=2))
         pts = local
         for sa in self.sa:
             pts, f, _ = sa(pts, f)
