@@ -1,4 +1,5 @@
 #include "rote/boxes.hpp"
+#include "rote/kdtree.hpp"
 
 #include <algorithm>
 #include <cmath>
@@ -352,28 +353,42 @@ NeighborLists box_point_indices(const PointView& points, const double* boxes, st
 
 std::vector<std::int64_t> nms(const double* boxes, std::int64_t n, const double* scores, double iou_threshold,
                               bool three_d, int num_threads) {
+  (void)num_threads;  // greedy NMS is sequential; the KD-tree keeps it near O(n log n)
   std::vector<std::int64_t> order(n);
   std::iota(order.begin(), order.end(), 0);
   std::stable_sort(order.begin(), order.end(), [&](std::int64_t i, std::int64_t j) { return scores[i] > scores[j]; });
+  std::vector<std::int64_t> rank(n);
+  for (std::int64_t a = 0; a < n; ++a) rank[order[a]] = a;
+  // Two boxes can only overlap if their BEV centres are closer than the sum
+  // of their circumscribed radii: a KD-tree over the centres finds those
+  // candidates, so a kept box is compared with its neighbours only.
+  std::vector<double> radius(n);
+  double max_radius = 0.0;
+  std::vector<float> centres(3 * n, 0.0f);
+  for (std::int64_t i = 0; i < n; ++i) {
+    radius[i] = 0.5 * std::hypot(boxes[7 * i + 3], boxes[7 * i + 4]);
+    max_radius = std::max(max_radius, radius[i]);
+    // Relative to the first box: float32 keeps centimetres far from the origin.
+    centres[3 * i] = static_cast<float>(boxes[7 * i] - boxes[0]);
+    centres[3 * i + 1] = static_cast<float>(boxes[7 * i + 1] - boxes[1]);
+  }
   std::vector<char> suppressed(n, 0);
   std::vector<std::int64_t> keep;
-  // BEV circumscribed circles: most pairs are rejected by one comparison.
-  std::vector<double> radius(n);
-  for (std::int64_t i = 0; i < n; ++i) radius[i] = 0.5 * std::hypot(boxes[7 * i + 3], boxes[7 * i + 4]);
-  const int threads = resolve_threads(num_threads);
+  if (n == 0) return keep;
+  const KDTree tree(PointView{centres.data(), n, 3}, 16, 1);
   for (std::int64_t a = 0; a < n; ++a) {
     const std::int64_t i = order[a];
     if (suppressed[i]) continue;
     keep.push_back(i);
     const double* bi = boxes + 7 * i;
-    const std::int64_t rest = n - a - 1;
-#pragma omp parallel for schedule(static) num_threads(threads) if (rest > 4096)
-    for (std::int64_t b = a + 1; b < n; ++b) {
-      const std::int64_t j = order[b];
-      if (suppressed[j]) continue;
+    // Float32 centres: widen the search radius so rounding cannot drop a pair.
+    const double reach = (radius[i] + max_radius) * (1.0 + 1e-6) + 1e-3;
+    const NeighborLists near = tree.search_radius(PointView{&centres[3 * i], 1, 3}, &reach, false, 1);
+    for (const std::int64_t j : near.indices) {
+      if (rank[j] <= a || suppressed[j]) continue;
       const double* bj = boxes + 7 * j;
-      const double dx = bi[0] - bj[0], dy = bi[1] - bj[1], reach = (radius[i] + radius[j]) * (1.0 + 1e-12);
-      if (dx * dx + dy * dy > reach * reach) continue;
+      const double dx = bi[0] - bj[0], dy = bi[1] - bj[1], r = (radius[i] + radius[j]) * (1.0 + 1e-12);
+      if (dx * dx + dy * dy > r * r) continue;
       if (box_iou(bi, bj, three_d) > iou_threshold) suppressed[j] = 1;
     }
   }
