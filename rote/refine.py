@@ -19,7 +19,9 @@
 from __future__ import annotations
 
 import hashlib
+import io
 import json
+import re
 import math
 import os
 import time
@@ -29,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .boxes import as_lidar_boxes, box_point_indices, iou_3d, iou_bev, points_in_boxes
+from .boxes import as_lidar_boxes, iou_3d, iou_bev
 from .io import check_detections, frame_key, num_boxes, select_boxes
 
 __all__ = ["KITTI_COUNTS", "KITTI_SCENES", "ASSIGNMENTS", "ORDERS", "CAP_RULES", "fb_percentiles", "fb_filter",
@@ -124,35 +126,43 @@ def _segment_percentile(values: np.ndarray, seg: np.ndarray, nseg: int, q: float
     return out
 
 
+def _fb_stats(pts: np.ndarray, tau: np.ndarray, b: np.ndarray, q: float, assignment: str, threads: int):
+    """(percentiles (B,), points per box (B,)) of validated inputs."""
+    from . import _core
+
+    nb = len(b)
+    if nb == 0:
+        return np.zeros(0), np.zeros(0, np.int64)
+    if assignment == "first":
+        owner = _core.points_in_boxes(pts, b, threads)
+        inside = owner >= 0
+        seg = owner[inside].astype(np.int64)
+        return _segment_percentile(tau[inside], seg, nb, q), np.bincount(seg, minlength=nb)
+    offsets, idx = _core.box_point_indices(pts, b, threads)
+    counts = np.diff(np.asarray(offsets, np.int64))
+    seg = np.repeat(np.arange(nb), counts)
+    return _segment_percentile(tau[idx], seg, nb, q), counts
+
+
 def fb_percentiles(points, ppscore, boxes, *, percentile=20, assignment: str = "all",
                    num_threads: int | None = None) -> np.ndarray:
     """The `percentile`-th percentile of the PP-scores of the points in each
     box: float64 (B,), NaN for a box with no point.
 
     `assignment`: ``"all"`` -- every box sees every point inside it
-    (overlapping boxes share points); ``"first"`` -- each point counts only
-    for the first box (in the given order) that contains it, as in the
+    (overlapping boxes share points, :func:`rote.boxes.box_point_indices`);
+    ``"first"`` -- each point counts only for the first box (in the given
+    order) that contains it (:func:`rote.boxes.points_in_boxes`), as in the
     authors' code, where boxes come sorted by descending score.
     """
-    from ._validate import as_points
+    from ._validate import as_points, as_threads
 
     pts = as_points(points)
     tau = _as_ppscore(ppscore, len(pts)).astype(np.float64)
     b = as_lidar_boxes(boxes)
     q = _as_percentile(percentile)
     _choice(assignment, ASSIGNMENTS, "assignment")
-    nb = len(b)
-    if nb == 0:
-        return np.zeros(0)
-    if assignment == "first":
-        owner = points_in_boxes(pts, b, num_threads=num_threads)
-        inside = owner >= 0
-        return _segment_percentile(tau[inside], owner[inside].astype(np.int64), nb, q)
-    lists = box_point_indices(pts, b, num_threads=num_threads)
-    counts = np.array([len(x) for x in lists], np.int64)
-    idx = np.concatenate(lists) if counts.sum() else np.zeros(0, np.int64)
-    seg = np.repeat(np.arange(nb), counts)
-    return _segment_percentile(tau[idx], seg, nb, q)
+    return _fb_stats(pts, tau, b, q, assignment, as_threads(num_threads))[0]
 
 
 def fb_filter(points, ppscore, boxes, *, percentile=20, threshold=0.5, assignment="all") -> np.ndarray:
@@ -397,6 +407,7 @@ class PseudoLabels(list):
 
 
 _STATE: dict = {}
+_NPY_HEADER = re.compile(r"\{'descr': '<f4', 'fortran_order': False, 'shape': \((\d+),\), \}")
 
 
 def _init_worker(root: str, ppscore_dir: str, percentile: float, assignment: str, with_fbf: bool, metric: str,
@@ -408,7 +419,31 @@ def _init_worker(root: str, ppscore_dir: str, percentile: float, assignment: str
                   with_fbf=with_fbf, metric=metric, threads=num_threads)
 
 
+def _read_ppscore(path: Path) -> np.ndarray:
+    """A PP-score .npy file: the common case (1-D little-endian float32,
+    version 1 header) read without numpy's slow header parser."""
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read ({exc})") from None
+    if raw[:8] == b"\x93NUMPY\x01\x00" and len(raw) >= 10:
+        hlen = int.from_bytes(raw[8:10], "little")
+        header = raw[10:10 + hlen].decode("latin1")
+        m = _NPY_HEADER.fullmatch(header.strip())
+        if m:
+            n = int(m.group(1))
+            body = raw[10 + hlen:]
+            if len(body) == 4 * n:
+                return np.frombuffer(body, "<f4")
+    try:
+        return np.load(io.BytesIO(raw), allow_pickle=False)
+    except Exception as exc:
+        raise ValueError(f"{path}: not a readable .npy file ({type(exc).__name__}: {exc})") from None
+
+
 def _scan_result(fid: str, boxes: np.ndarray, scores: np.ndarray, names: np.ndarray):
+    from ._validate import as_points, as_threads
+
     st = _STATE
     ds = st["ds"]
     nb = len(boxes)
@@ -420,28 +455,16 @@ def _scan_result(fid: str, boxes: np.ndarray, scores: np.ndarray, names: np.ndar
         if not path.is_file():
             missing = True
         else:
-            pts = ds.points(fid)
-            try:
-                tau = np.load(path, allow_pickle=False)
-            except Exception as exc:
-                raise ValueError(f"{path}: not a readable .npy file ({type(exc).__name__}: {exc})") from None
+            pts = as_points(ds.points(fid), str(ds.path("velodyne", fid)))
+            tau = _read_ppscore(path)
             if tau.ndim != 1 or tau.shape[0] != len(pts):
                 raise ValueError(f"{path} has {tau.shape} PP-scores for a scan of {len(pts)} points "
                                  f"({ds.path('velodyne', fid)}); recompute them with `rote ppscore`")
-            try:
-                _as_ppscore(tau, len(pts), str(path))
-            except ValueError as exc:
-                raise ValueError(str(exc)) from None
+            tau = _as_ppscore(tau, len(pts), str(path)).astype(np.float64)
             if nb:
                 order = np.argsort(-scores, kind="stable")
-                b = boxes[order]
-                p = fb_percentiles(pts, tau, b, percentile=st["percentile"], assignment=st["assignment"],
-                                   num_threads=st["threads"])
-                if st["assignment"] == "first":
-                    owner = points_in_boxes(pts, b, num_threads=st["threads"])
-                    n_in = np.bincount(owner[owner >= 0], minlength=nb)
-                else:
-                    n_in = np.array([len(x) for x in box_point_indices(pts, b, num_threads=st["threads"])])
+                b = as_lidar_boxes(boxes[order])
+                p, n_in = _fb_stats(pts, tau, b, st["percentile"], st["assignment"], as_threads(st["threads"]))
                 pct[order] = p
                 npts[order] = n_in
     gt = None
