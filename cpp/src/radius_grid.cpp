@@ -46,7 +46,7 @@ void GridFrame::check_span() const {
 }
 
 void GridFrame::bounds(const std::vector<PointView>& clouds, std::array<double, 3>& lo,
-                       std::array<double, 3>& hi) {
+                       std::array<double, 3>& hi, int num_threads) {
   float l[3] = {std::numeric_limits<float>::infinity(), std::numeric_limits<float>::infinity(),
                 std::numeric_limits<float>::infinity()};
   float h[3] = {-l[0], -l[1], -l[2]};
@@ -54,7 +54,7 @@ void GridFrame::bounds(const std::vector<PointView>& clouds, std::array<double, 
   for (const PointView& points : clouds) {
     if (points.n == 0) continue;
     any = true;
-#pragma omp parallel for reduction(min : l[:3]) reduction(max : h[:3]) schedule(static)
+#pragma omp parallel for reduction(min : l[:3]) reduction(max : h[:3]) schedule(static) num_threads(resolve_threads(num_threads)) if (points.n > 65536)
     for (std::int64_t i = 0; i < points.n; ++i) {
       const float* p = points[i];
       for (int a = 0; a < 3; ++a) {
@@ -209,7 +209,7 @@ CellIndex::CellIndex(const std::vector<PointView>& sets, double radius, bool kee
   r2_inner_ = static_cast<float>(r2_ * (1.0 - 1e-5));
   r2_outer_ = static_cast<float>(r2_ * (1.0 + 1e-5));
   std::array<double, 3> lo, hi;
-  GridFrame::bounds(sets, lo, hi);
+  GridFrame::bounds(sets, lo, hi, num_threads);
   frame_ = GridFrame(2.0 * radius * (1.0 + kCellMargin), lo, hi);
   groups_ = frame_.halved();
   build(sets, lo, hi, keep_indices, num_threads);

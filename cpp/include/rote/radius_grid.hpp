@@ -110,7 +110,8 @@ class GridFrame {
   }
 
   // Bounding box of the union of clouds; lo = hi = 0 if all are empty.
-  static void bounds(const std::vector<PointView>& clouds, std::array<double, 3>& lo, std::array<double, 3>& hi);
+  static void bounds(const std::vector<PointView>& clouds, std::array<double, 3>& lo, std::array<double, 3>& hi,
+                     int num_threads = 0);
 
  private:
   void check_span() const;
