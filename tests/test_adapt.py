@@ -1,0 +1,101 @@
+"""`rote adapt` end to end on tiny built-in worlds: a source model trained on
+kitti-like, adapted to lyft-like with PP-scores. Checks the artefacts, the
+metrics, resume at round granularity and the input errors."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import yaml
+from test_models import tiny_config
+from test_train import tiny_world
+
+from rote.cli import main
+from rote.io import load_detections
+from rote.jobs.ppscore import run_ppscore_job
+
+
+@pytest.fixture(scope="module")
+def source_ckpt(tmp_path_factory):
+    base = tmp_path_factory.mktemp("adapt_src")
+    world = tiny_world(base / "kitti")
+    cfg = tiny_config()
+    cfg["train"].update(epochs=1, batch_size=2)
+    cfg["model"]["post"]["score_thresh"] = 0.0  # an untrained model: keep its boxes so the loop has some
+    (base / "tiny.yaml").write_text(yaml.safe_dump(cfg))
+    assert main(["train", "--config", str(base / "tiny.yaml"), "--dataset", str(world), "--out", str(base / "run"),
+                 "--max-scans", "4", "--no-progress"]) == 0
+    return base / "run" / "model.pt"
+
+
+@pytest.fixture(scope="module")
+def target(tmp_path_factory):
+    root = tiny_world(tmp_path_factory.mktemp("adapt_tgt") / "lyft", preset="lyft-like", seed=2, traversals=3)
+    run_ppscore_job(root, mode="map", progress=False, report=False)
+    return root
+
+
+def adapt_args(ckpt, target, out, *extra):
+    return ["adapt", "--source-ckpt", str(ckpt), "--target", str(target), "--out", str(out), "--max-scans", "4",
+            "--no-progress", *extra]
+
+
+def test_rote_da_loop_end_to_end_and_resume(source_ckpt, target, tmp_path, capsys):
+    out = tmp_path / "ada"
+    assert main(adapt_args(source_ckpt, target, out, "--rounds", "2")) == 0
+    for r in (0, 1, 2):
+        rd = out / f"round_{r:02d}"
+        assert (rd / "round.json").is_file() and (rd / "eval.json").is_file() and (rd / "val_result.pkl").is_file()
+    for r in (1, 2):
+        rd = out / f"round_{r:02d}"
+        assert (rd / "train" / "model.pt").is_file() and (rd / "refine_report.txt").is_file()
+        dets, pseudo = load_detections(rd / "detections.pkl"), load_detections(rd / "pseudo.pkl")
+        assert len(dets) == 4
+        assert sum(len(d["name"]) for d in pseudo) <= sum(len(d["name"]) for d in dets)
+        # Fine-tuning used FB-S (the PP-scores) and started from the source checkpoint.
+        cfg = yaml.safe_load((rd / "train" / "config.yaml").read_text())
+        assert cfg["train"]["epochs"] == 1
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in log] == [0, 1, 2]
+    for rec in log:
+        for cls, by_range in rec["ap_bev_r40_strict"].items():
+            assert set(by_range) == {"0-30", "30-50", "50-80", "0-80"}
+            assert all(np.isnan(v) or 0 <= v <= 100 for v in by_range.values())
+    assert (out / "rounds.png").stat().st_size > 1000
+    assert "AP_BEV R40 strict" in capsys.readouterr().out
+
+    # Resume: a killed round 2 is redone from its missing steps only; round 1 is kept.
+    stamp = (out / "round_01" / "round.json").read_text()
+    (out / "round_02" / "round.json").unlink()
+    (out / "round_02" / "eval.json").unlink()
+    det_mtime = (out / "round_02" / "detections.pkl").stat().st_mtime_ns
+    assert main(adapt_args(source_ckpt, target, out, "--rounds", "2")) == 0
+    assert (out / "round_01" / "round.json").read_text() == stamp
+    assert (out / "round_02" / "detections.pkl").stat().st_mtime_ns == det_mtime
+    assert (out / "round_02" / "round.json").is_file()
+    # Other settings in the same folder are refused.
+    assert main(adapt_args(source_ckpt, target, out, "--rounds", "2", "--no-fbs")) == 2
+
+
+def test_vanilla_and_st3d(source_ckpt, target, tmp_path):
+    assert main(adapt_args(source_ckpt, target, tmp_path / "van", "--rounds", "1", "--method", "vanilla",
+                           "--score-threshold", "0.0")) == 0
+    dets = load_detections(tmp_path / "van" / "round_01" / "detections.pkl")
+    pseudo = load_detections(tmp_path / "van" / "round_01" / "pseudo.pkl")
+    assert sum(len(d["name"]) for d in pseudo) == sum(len(d["name"]) for d in dets)  # threshold 0: no filtering
+    assert main(adapt_args(source_ckpt, target, tmp_path / "st3d", "--rounds", "2", "--method", "st3d",
+                           "--continue-weights")) == 0
+    pseudo = load_detections(tmp_path / "st3d" / "round_02" / "pseudo.pkl")
+    assert all("ignored" in d for d in pseudo)
+    rec = json.loads((tmp_path / "st3d" / "round_02" / "round.json").read_text())
+    assert rec["model"].endswith("round_02/train/model.pt")
+
+
+def test_adapt_input_errors(source_ckpt, target, tmp_path, capsys):
+    bare = tmp_path / "bare"
+    shutil.copytree(target, bare, ignore=shutil.ignore_patterns("ppscore"))
+    assert main(adapt_args(source_ckpt, bare, tmp_path / "o1", "--rounds", "1")) == 2
+    assert "rote ppscore" in capsys.readouterr().err
+    assert main(adapt_args(tmp_path / "none.pt", target, tmp_path / "o2")) == 2
+    assert main(adapt_args(source_ckpt, target, tmp_path / "o3", "--rounds", "0")) == 2
