@@ -57,8 +57,8 @@ def test_closures_run_serially_and_callbacks_fire(tmp_path):
 def test_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match="unique"):
         run_batch(write_square, [Task("a"), Task("a")], progress=False)
-    with pytest.raises(ValueError, match="unknown batch backend 'ray'"):
-        run_batch(write_square, [Task("a")], backend="ray", progress=False)
+    with pytest.raises(ValueError, match="unknown batch backend 'nope'"):
+        run_batch(write_square, [Task("a")], backend="nope", progress=False)
     with pytest.raises(ValueError, match="workers must be a positive integer"):
         run_batch(write_square, [Task("a")], workers=0, progress=False)
 
