@@ -701,7 +701,9 @@ def refine(detections, dataset, *, fbf=True, pof=True, beta=0.333, percentile=20
                           [out] if out else ()))
     if workers is None and backend is None:
         workers = 1 if len(tasks) <= 1 else (os.cpu_count() or 1)
-    threads = num_threads if num_threads is not None else (1 if (workers or 2) > 1 or backend == "ray" else None)
+    # One thread per scan call: a scan's point-in-box pass is too small for a
+    # parallel region to pay off (parallelism comes from the workers).
+    threads = 1 if num_threads is None else num_threads
     results = {}
     tq = time.perf_counter()
     try:
