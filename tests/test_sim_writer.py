@@ -166,3 +166,22 @@ def test_cli_simulate(tmp_path, capsys):
     assert main(["simulate", "--preset", "kitti-like", "--traversals", "2", "--route-length", "25", "--out",
                  str(out), "--no-progress"]) == 2
     assert "other settings" in capsys.readouterr().err
+
+
+def test_dataset_statistics_measure_the_domain(dataset, tmp_path):
+    from rote.data.stats import _main, aligned_iou, dataset_stats, size_shift
+
+    root, _ = dataset
+    s = dataset_stats(KittiDataset(root))
+    assert s["beams"] == 40 and s["sensor_height"] == pytest.approx(2.0, abs=0.02)
+    assert 0 < s["road_beams_20m"] < 40
+    car = s["box_size"]["Car"]["mean"]
+    assert car[0] == pytest.approx(4.7, abs=0.4) and car[1] == pytest.approx(1.9, abs=0.15)
+    # Co-centred boxes: IoU = smaller volume / larger one when one holds the other.
+    assert aligned_iou([3.9, 1.6, 1.56], [4.7, 1.9, 1.7])[0] == pytest.approx(3.9 * 1.6 * 1.56 / (4.7 * 1.9 * 1.7))
+    assert aligned_iou([4, 2, 1], [2, 4, 1], bev=True)[0] == pytest.approx(4 / 12)
+    same = size_shift([4.0, 1.8, 1.5], [[4.0, 1.8, 1.5]] * 3)
+    assert same["match_3d"] == 1.0 and same["mean_iou_3d"] == pytest.approx(1.0)
+    assert size_shift([3.9, 1.6, 1.56], [[4.7, 1.9, 1.7]])["match_3d"] == 0.0
+    assert _main([str(root), str(root), "--plot", str(tmp_path / "sizes.png")]) == 0
+    assert (tmp_path / "sizes.png").stat().st_size > 5000
