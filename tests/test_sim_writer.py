@@ -145,6 +145,8 @@ def test_other_seed_differs_and_settings_are_checked(dataset, tmp_path):
     (junk / "notes.txt").write_text("x")
     with pytest.raises(ValueError, match="not empty"):
         simulate(junk, tiny_preset(), progress=False)
+    with pytest.raises(ValueError, match="not a folder"):
+        simulate(junk / "notes.txt", tiny_preset(), progress=False)
     with pytest.raises(ValueError, match="seed must be a non-negative integer"):
         simulate(tmp_path / "s", tiny_preset(), seed=-1, progress=False)
     with pytest.raises(ValueError, match="unknown preset"):

@@ -100,17 +100,19 @@ class ScanSimulator:
             if np.linalg.norm(car.xy - pose[:2, 3]) < self.preset.label_range + 5:
                 cand.append((car.instance, car.cls, car.xy, car.heading, car.size,
                              obj.transform(car.mesh, car.xy[0], car.xy[1], car.heading), 0.0))
-        labels, label_ids = self._labels(cand, pose, plan.azimuth_phase[k], hits.instance)
+        labels, label_ids = self._labels(cand, pose, plan.azimuth_phase[k], hits.instance, dirs)
         return ScanData(scan.points, scan.cls, scan.instance, labels, label_ids, pose)
 
     # ------------------------------------------------------------------ labels
-    def _labels(self, cand, pose, phase, first_hit_instance):
+    def _labels(self, cand, pose, phase, first_hit_instance, dirs=None):
         calib, cam = self.calib, self.preset.camera
         inv = np.linalg.inv(pose)
         yaw = np.arctan2(pose[1, 0], pose[0, 0])
         rows, ids = [], []
         az = self.lidar.azimuths(phase)
         el = self.lidar.elevation
+        if dirs is None:
+            dirs = self.lidar.directions(phase)
         for inst, cls, xy, heading, size, mesh, base in cand:
             l, w, h = size
             centre = inv[:3, :3] @ np.array([xy[0], xy[1], base + h / 2]) + inv[:3, 3]
@@ -141,8 +143,7 @@ class ScanSimulator:
             ray_idx = (cols[:, None] * self.lidar.num_beams + beams[None, :]).ravel()
             alone = make_layer(mesh.vertices, mesh.triangles, np.ones(mesh.num_triangles, np.uint16),
                                np.ones(mesh.num_triangles, np.uint16), np.ones(mesh.num_triangles, np.float32))
-            dirs = self.lidar.directions(phase)[ray_idx]
-            own = np.isfinite(self.lidar.cast([alone], pose, dirs, self.nthreads).t)
+            own = np.isfinite(self.lidar.cast([alone], pose, dirs[ray_idx], self.nthreads).t)
             n_alone = int(own.sum())
             n_visible = int((first_hit_instance[ray_idx][own] == inst).sum())
             if n_alone == 0 or n_visible == 0:
@@ -199,11 +200,11 @@ def generator_info(preset: Preset, seed: int) -> dict:
             "settings": json.loads(json.dumps(asdict(preset)))}
 
 
-def plan_frames(world: World) -> list:
-    """[(frame id, traversal, scan index, position xyz)] for every scan."""
+def plan_frames(world: World, plans=None) -> list:
+    """[(frame id, traversal, scan index, position xyz, route position)] for every scan."""
     frames, n = [], 0
     for t in range(world.preset.traversals):
-        plan = world.traversal(t)
+        plan = plans[t] if plans is not None else world.traversal(t)
         for k in range(len(plan)):
             frames.append((f"{n:06d}", t, k, plan.pose(k)[:3, 3], float(plan.s[k])))
             n += 1
@@ -253,6 +254,8 @@ def simulate(out, preset="lyft-like", *, seed: int = 0, traversals: int | None =
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     root = Path(out)
+    if root.exists() and not root.is_dir():
+        raise ValueError(f"{root} exists and is not a folder; choose another --out")
     info = generator_info(preset, seed)
     meta = root / "traversals.json"
     if meta.exists():
@@ -266,7 +269,8 @@ def simulate(out, preset="lyft-like", *, seed: int = 0, traversals: int | None =
 
     t0 = time.perf_counter()
     world = World(preset, seed)
-    frames = plan_frames(world)
+    plans = [world.traversal(t) for t in range(preset.traversals)]
+    frames = plan_frames(world, plans)
     travs = []
     for t in range(preset.traversals):
         mine = [f for f in frames if f[1] == t]
@@ -274,7 +278,7 @@ def simulate(out, preset="lyft-like", *, seed: int = 0, traversals: int | None =
     # Which instance ids are which kind of object, per traversal.
     instances = []
     for t in range(preset.traversals):
-        m = world.traversal(t).movers
+        m = plans[t].movers
         by_cat = {}
         for inst, cat, cls in zip(m.instance.tolist(), m.category, m.cls.tolist()):
             by_cat.setdefault(f"{CLASS_NAMES[cls]}:{cat}", []).append(inst)
