@@ -148,10 +148,12 @@ def compare(roots, names=None, plot=None) -> str:
         import matplotlib.pyplot as plt
 
         fig, axes = plt.subplots(1, 3, figsize=(15, 4))
-        for name, sz in zip(names, sizes):
-            for k, (ax, label) in enumerate(zip(axes, ("length", "width", "height"))):
-                ax.hist(sz[:, k], bins=30, alpha=0.5, density=True, label=name)
-                ax.set_xlabel(f"car {label} (m)")
+        every = np.concatenate(sizes)
+        for k, (ax, label) in enumerate(zip(axes, ("length", "width", "height"))):
+            bins = np.linspace(every[:, k].min(), every[:, k].max(), 25)  # shared bins: comparable bars
+            for name, sz in zip(names, sizes):
+                ax.hist(sz[:, k], bins=bins, alpha=0.5, density=True, label=name)
+            ax.set_xlabel(f"car {label} (m)")
         axes[0].legend()
         fig.suptitle("Car box sizes per domain (labels)")
         fig.tight_layout()
