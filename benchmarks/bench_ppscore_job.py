@@ -3,6 +3,8 @@
     python benchmarks/bench_ppscore_job.py                 # default lyft-like world (5 traversals, ~500 scans)
     python benchmarks/bench_ppscore_job.py --data DIR      # reuse / keep the simulated world in DIR
     python benchmarks/bench_ppscore_job.py --reference-scans 0   # map mode only
+    python benchmarks/bench_ppscore_job.py --route-length 150 --scan-interval 0.2 --reference-scans 60
+                                                           # Lyft-like 2 m scan spacing
 
 Simulates the world (timed; skipped if DIR already holds it), runs the map
 mode on every scan, the reference mode on every scan (or on an even sample
@@ -36,6 +38,9 @@ def main() -> int:
     ap.add_argument("--preset", default="lyft-like")
     ap.add_argument("--traversals", type=int, default=None)
     ap.add_argument("--route-length", type=float, default=None)
+    ap.add_argument("--scan-interval", type=float, default=None,
+                    help="seconds between stored scans (default: the preset's 0.5 s, 4-6 m apart; "
+                         "0.2 s gives Lyft's 2 m spacing)")
     ap.add_argument("--data", default=None, help="folder for the simulated world (kept); default: a temp folder")
     ap.add_argument("--reference-scans", type=int, default=None,
                     help="score this many scans (evenly spread) in reference mode; default all, 0 skips it")
@@ -51,8 +56,9 @@ def main() -> int:
     try:
         print(f"machine: {os.cpu_count()} CPU cores")
         t0 = time.perf_counter()
+        extra = {} if args.scan_interval is None else {"scan_interval": args.scan_interval}
         sim = simulate(root, args.preset, traversals=args.traversals, route_length=args.route_length,
-                       workers=args.workers, progress=True)
+                       workers=args.workers, progress=True, **extra)
         sim_s = time.perf_counter() - t0
         ds = KittiDataset(root)
         n_pts = np.mean([ds.path("velodyne", f).stat().st_size / 16 for f in ds.frame_ids])
@@ -76,9 +82,9 @@ def main() -> int:
             rep = score_report(ds, res.scored, output=output)
             results[mode] = res
             per_scan = job_s / max(1, len(res.scored))
-            extra = ", ".join(f"{k.replace('_s', '')} {v:.1f} s" for k, v in res.timings.items())
+            parts = ", ".join(f"{k.replace('_s', '')} {v:.1f} s" for k, v in res.timings.items())
             print(f"ppscore --mode {mode}: {len(res.scored)} scans in {job_s:.1f} s ({per_scan * 1e3:.0f} ms/scan; "
-                  f"{extra}); {len(res.dropped)} dropped")
+                  f"{parts}); {len(res.dropped)} dropped")
             line = f"  AUROC mobile vs. background {rep['mobile']['auroc']:.4f}"
             for name in ("Car", "Pedestrian", "Cyclist", "Car:moving", "Car:parked", "Car:persistent"):
                 if name in rep["classes"] and rep["classes"][name]["auroc"] is not None:
