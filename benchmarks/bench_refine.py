@@ -79,14 +79,21 @@ def main() -> None:
         for kind in ("velodyne", "ppscore"):
             for p in (tmp / "data" / kind).iterdir():
                 p.read_bytes()
-        t = time.perf_counter()
+        import resource
+
+        def cpu():
+            a, b = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+            return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
+
+        t, c = time.perf_counter(), cpu()
         res = refine(dets, tmp / "data", workers=args.workers, progress=False)
-        elapsed = time.perf_counter() - t
+        elapsed, cpu_s = time.perf_counter() - t, cpu() - c
         rep = res.report
         print(rep.table())
         print(f"refine: {rep.scans:,} scans x {args.per_scan} detections in {elapsed:.1f} s "
               f"(per-scan stage {rep.timings['scans_s']:.1f} s on {args.workers or os.cpu_count()} workers; "
-              f"target < 30 s)")
+              f"target < 30 s); CPU time {cpu_s:.1f} s (workers included), load average now "
+              f"{os.getloadavg()[0]:.1f}")
     finally:
         if not args.keep:
             shutil.rmtree(tmp, ignore_errors=True)
