@@ -180,7 +180,7 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
             save_detections(pseudo, pseudo_path)
             atomic_write_text(rdir / "refine_report.txt", report + "\n")
         labels = _labels_dict(pseudo)
-        ids = [f for f in train_ids if f in labels]
+        ids = [f for f in train_ids if f in labels and (not use_fbs or tgt.path("ppscore", f).is_file())]
         if not ids:
             raise ValueError(f"round {r}: no target scan has pseudo-labels")
         init = prev if continue_weights else source_ckpt

@@ -17,9 +17,14 @@ from rote.jobs.ppscore import run_ppscore_job
 
 
 @pytest.fixture(scope="module")
-def source_ckpt(tmp_path_factory):
-    base = tmp_path_factory.mktemp("adapt_src")
-    world = tiny_world(base / "kitti")
+def source_world(tmp_path_factory):
+    return tiny_world(tmp_path_factory.mktemp("adapt_src") / "kitti")
+
+
+@pytest.fixture(scope="module")
+def source_ckpt(source_world):
+    world = source_world
+    base = world.parent
     cfg = tiny_config()
     cfg["train"].update(epochs=1, batch_size=2)
     cfg["model"]["post"]["score_thresh"] = 0.0  # an untrained model: keep its boxes so the loop has some
@@ -99,3 +104,28 @@ def test_adapt_input_errors(source_ckpt, target, tmp_path, capsys):
     assert "rote ppscore" in capsys.readouterr().err
     assert main(adapt_args(tmp_path / "none.pt", target, tmp_path / "o2")) == 2
     assert main(adapt_args(source_ckpt, target, tmp_path / "o3", "--rounds", "0")) == 2
+
+
+def test_statistical_normalization_moves_source_cars_to_the_target_size(source_world, source_ckpt, target, tmp_path):
+    from rote.training import DetectionDataset, GTDatabase
+    from rote.training.sn import dataset_mean_size, sn_transform
+
+    tf = sn_transform(target, source_world)
+    src, tgt = tf.sizes
+    assert np.allclose(src, dataset_mean_size(source_world)) and np.allclose(tgt, dataset_mean_size(target))
+    assert tgt[0] > src[0] + 0.3  # lyft-like cars are longer
+    cfg = tiny_config()
+    cfg["data"]["augment"].update(flip=False, rotation=0.0, scaling=[1.0, 1.0])
+    data = DetectionDataset(source_world, cfg, split="train", train=True, transform=tf)
+    plain = DetectionDataset(source_world, cfg, split="train", train=True)
+    cars = np.concatenate([data[i]["gt_boxes"] for i in range(len(data))])
+    before = np.concatenate([plain[i]["gt_boxes"] for i in range(len(plain))])
+    cars, before = cars[cars[:, 7] == 1], before[before[:, 7] == 1]
+    assert np.allclose(cars[:, 3:6].mean(0) - before[:, 3:6].mean(0), tgt - src, atol=0.05)
+    from rote.data import KittiDataset
+
+    db = GTDatabase.build(KittiDataset(source_world, "train"), ["Car"], transform=tf, progress=False)
+    assert np.allclose(np.mean([e["box"][3:6] for e in db.entries], axis=0) - src, tgt - src, atol=0.1)
+    assert main(["train", "--config", str(source_world.parent / "tiny.yaml"), "--dataset", str(source_world),
+                 "--out", str(tmp_path / "sn"), "--max-scans", "4", "--sn-target", str(target),
+                 "--no-progress"]) == 0

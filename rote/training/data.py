@@ -87,7 +87,9 @@ class GTDatabase:
 
     @classmethod
     def build(cls, dataset: KittiDataset, classes, *, labels=None, with_ppscore=False, frame_ids=None,
-              progress=True):
+              transform=None, progress=True):
+        """The database of the scans' (pseudo-)labels; `transform` as in
+        :class:`DetectionDataset` (so that SN-resized cars are sampled)."""
         from tqdm import tqdm
 
         entries = []
@@ -98,6 +100,8 @@ class GTDatabase:
                 continue
             pts = dataset.points(fid)
             pps = dataset.ppscore(fid) if with_ppscore else None
+            if transform is not None:
+                pts, boxes = transform(pts, boxes, names, pps)
             for k, idx in enumerate(box_point_indices(pts, boxes)):
                 if len(idx):
                     entries.append({"name": str(names[k]), "box": boxes[k].astype(np.float64),

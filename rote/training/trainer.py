@@ -101,7 +101,7 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
         db_path = out / "gt_database.pkl"
         if db_path.is_file():
             gt_db = GTDatabase.load(db_path)
-            if gt_db.with_ppscore != bool(use_ppscore):
+            if gt_db.with_ppscore != bool(use_ppscore):  # pragma: no cover - a hand-edited run folder
                 raise ValueError(f"{db_path} was built {'with' if gt_db.with_ppscore else 'without'} PP-scores; "
                                  "delete it or use another --out")
         else:
@@ -109,7 +109,7 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
 
             ds = KittiDataset(dataset, split)
             gt_db = GTDatabase.build(ds, cfg["model"]["classes"], labels=labels, with_ppscore=use_ppscore,
-                                     frame_ids=frame_ids, progress=progress)
+                                     frame_ids=frame_ids, transform=transform, progress=progress)
             gt_db.save(db_path)
     data = DetectionDataset(dataset, cfg, split=split, train=True, labels=labels, use_ppscore=use_ppscore,
                             gt_database=gt_db, seed=seed, transform=transform, frame_ids=frame_ids)
