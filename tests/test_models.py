@@ -69,6 +69,11 @@ def test_builtin_configs_load_and_match_schema():
     assert small["train"]["grad_clip"] == 10
 
 
+def test_paper_config_builds_openpcdet_sized_model():
+    n = sum(p.numel() for p in PointRCNN("paper").parameters())
+    assert 3.5e6 < n < 4.5e6  # OpenPCDet's PointRCNN has about 4.0 M parameters
+
+
 def test_config_errors(tmp_path):
     cfg = load_config("small")
     bad = copy.deepcopy(cfg)
