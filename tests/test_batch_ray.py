@@ -18,7 +18,11 @@ import pytest
 
 from rote.batch import BackendUnavailable, run_batch
 
-ROOT = Path(__file__).resolve().parents[1]
+import rote
+
+# Where the imported rote lives (the installed package in CI, the source
+# tree in development): Ray workers and subprocesses must import the same.
+ROOT = Path(rote.__file__).resolve().parents[1]
 
 
 def test_missing_ray_gives_a_clear_message(monkeypatch):
