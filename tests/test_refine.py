@@ -14,7 +14,11 @@ import pytest
 from rote.refine import (KITTI_COUNTS, KITTI_SCENES, class_caps, fb_filter, fb_percentiles, po_filter, po_masks,
                          refine)
 
-ROOT = Path(__file__).resolve().parents[1]
+import rote
+
+# Where the imported rote lives (the installed package in CI): subprocesses
+# must import the same one.
+ROOT = Path(rote.__file__).resolve().parents[1]
 
 
 # --------------------------------------------------------------------------- slow references
