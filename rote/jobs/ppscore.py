@@ -344,12 +344,14 @@ def score_report(ds: KittiDataset, frames, *, output: str = "ppscore", max_point
         cats.append(cat)
     tau = np.concatenate(taus) if taus else np.zeros(0, np.float32)
     cat = np.concatenate(cats) if cats else np.zeros(0, np.int32)
+    total = len(tau)
     if len(tau) > max_points:
         keep = np.sort(np.random.default_rng(seed).choice(len(tau), max_points, replace=False))
         tau, cat = tau[keep], cat[keep]
     code_name = {v: k for k, v in cat_ids.items()}
     bg = cat == 0
-    out = {"points": int(len(tau)), "background_points": int(bg.sum()),
+    out = {"points": int(len(tau)), "total_points": int(total), "sampled": bool(total > len(tau)),
+           "background_points": int(bg.sum()),
            "background_mean_tau": float(tau[bg].mean()) if bg.any() else None, "classes": {}}
 
     def entry(mask):
@@ -378,8 +380,9 @@ def score_report(ds: KittiDataset, frames, *, output: str = "ppscore", max_point
 
 
 def format_report(rep: dict) -> str:
-    lines = [f"  AUROC of 1 - PP-score, object points vs. background ({rep['points']:,} points"
-             f"{', sampled' if rep.get('sampled') else ''}; background mean tau "
+    sample = f"a random {rep['points']:,} of " if rep.get("sampled") else ""
+    lines = [f"  AUROC of 1 - PP-score, object points vs. background ({sample}{rep.get('total_points', rep['points']):,}"
+             f" points; background mean tau "
              f"{rep['background_mean_tau']:.3f}):" if rep.get("background_mean_tau") is not None else
              "  (no background points)"]
     m = rep["mobile"]
