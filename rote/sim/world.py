@@ -26,7 +26,7 @@ Coordinates: world x east, y north, z up; the road surface is z = 0.
 from __future__ import annotations
 
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
