@@ -148,6 +148,11 @@ def test_train_writes_artefacts(trained):
     assert max(lrs) <= 1.5e-3 + 1e-12 and lrs[0] < max(lrs)  # one-cycle warm-up
     ckpt = torch.load(trained / "checkpoints" / "epoch_002.pt", weights_only=False)
     assert ckpt["epoch"] == 2 and {"model", "optimizer", "scheduler", "config"} <= set(ckpt)
+    from rote.models import PointRCNN
+
+    final = PointRCNN.from_checkpoint(trained / "model.pt").state_dict()
+    last = PointRCNN.from_checkpoint(trained / "checkpoints" / "epoch_002.pt").state_dict()
+    assert all(torch.equal(final[k], last[k]) for k in final)
 
 
 def test_resume_after_a_crash_gives_the_same_model(trained, world, tiny_yaml, tmp_path):

@@ -183,7 +183,8 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
                       **{k: sums[k] / n for k in LOSS_KEYS}}
             save_checkpoint(out / "checkpoints" / f"epoch_{epoch + 1:03d}.pt",
                             {"model": model.state_dict(), "optimizer": opt.state_dict(),
-                             "scheduler": sched.state_dict(), "epoch": epoch + 1, "config": cfg})
+                             "scheduler": sched.state_dict(), "epoch": epoch + 1, "config": cfg,
+                             "format": "rote.PointRCNN/1"})  # `rote predict` takes these too
             write(record)
     finally:
         log.close()
