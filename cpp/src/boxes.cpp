@@ -152,7 +152,7 @@ void check_boxes(const double* boxes, std::int64_t n, int cols, int first_extent
 
 void rect_iou_matrix(const double* a, std::int64_t na, const double* b, std::int64_t nb, double* out,
                      int num_threads) {
-#pragma omp parallel for schedule(dynamic, 16) num_threads(resolve_threads(num_threads))
+#pragma omp parallel for schedule(dynamic, 16) num_threads(threads_for(20.0 * na * nb, num_threads))
   for (std::int64_t i = 0; i < na; ++i) {
     const double* p = a + 5 * i;
     const Rect ra{p[0], p[1], p[2], p[3], p[4]};
@@ -165,7 +165,7 @@ void rect_iou_matrix(const double* a, std::int64_t na, const double* b, std::int
 
 void box_iou_matrix(const double* a, std::int64_t na, const double* b, std::int64_t nb, bool three_d, double* out,
                     int num_threads) {
-#pragma omp parallel for schedule(dynamic, 16) num_threads(resolve_threads(num_threads))
+#pragma omp parallel for schedule(dynamic, 16) num_threads(threads_for(20.0 * na * nb, num_threads))
   for (std::int64_t i = 0; i < na; ++i) {
     for (std::int64_t j = 0; j < nb; ++j) out[i * nb + j] = box_iou(a + 7 * i, b + 7 * j, three_d);
   }
@@ -307,7 +307,7 @@ std::vector<std::int32_t> points_in_boxes(const PointView& points, const double*
   const std::vector<PreparedBox> prepared = prepare_all(boxes, num_boxes);
   const BoxGrid grid(prepared);
   std::vector<std::int32_t> out(points.n, -1);
-#pragma omp parallel for schedule(static, 4096) num_threads(resolve_threads(num_threads))
+#pragma omp parallel for schedule(static, 4096) num_threads(threads_for(0.2 * points.n, num_threads))
   for (std::int64_t i = 0; i < points.n; ++i) {
     grid.for_each_containing(points[i], [&](std::int32_t k) {
       out[i] = k;
@@ -322,7 +322,7 @@ NeighborLists box_point_indices(const PointView& points, const double* boxes, st
   if (num_boxes > std::int64_t(INT32_MAX)) throw InvalidArgument("too many boxes (more than 2^31 - 1)");
   const std::vector<PreparedBox> prepared = prepare_all(boxes, num_boxes);
   const BoxGrid grid(prepared);
-  const int threads = resolve_threads(num_threads);
+  const int threads = threads_for(0.2 * points.n, num_threads);
   // Per thread, (box, point) hits of a contiguous range of points; merged
   // by a counting sort on the box, which keeps point indices ascending.
   std::vector<std::vector<std::pair<std::int32_t, std::int64_t>>> hits(threads);

@@ -10,6 +10,8 @@ int resolve_threads(int requested) {
   return requested > 0 ? requested : omp_get_max_threads();
 }
 
+int threads_for(double work, int requested) { return work < 2.0e5 ? 1 : resolve_threads(requested); }
+
 NeighborLists flatten(std::vector<std::vector<std::int64_t>>&& lists, int num_threads) {
   const std::int64_t n = static_cast<std::int64_t>(lists.size());
   NeighborLists result;

@@ -28,11 +28,6 @@ Layout make_layout(const std::int64_t* gt_counts, const std::int64_t* dt_counts,
 
 namespace {
 
-// Threads worth waking for `work` units (pairs or boxes): small batches run
-// serially, as a parallel region costs more than they do (much more when the
-// machine is oversubscribed).
-int threads_for(std::int64_t work, int requested) { return work < 20000 ? 1 : resolve_threads(requested); }
-
 // Camera box -> the centre-based LiDAR-style layout box_iou expects: BEV
 // rectangle (x, z, l, w) rotated by -rotation_y (a camera box's length axis
 // is (cos ry, -sin ry) in the x-z plane), vertical centre y - h/2.
@@ -51,7 +46,7 @@ void camera_to_centre(const double* c, double* out) {
 void camera_box_overlaps(const Layout& layout, const double* gt, const double* dt, double* bev, double* iou3d,
                          int num_threads) {
   const std::int64_t S = layout.num_scans();
-#pragma omp parallel for schedule(dynamic, 8) num_threads(threads_for(layout.pair[S], num_threads))
+#pragma omp parallel for schedule(dynamic, 8) num_threads(threads_for(10.0 * layout.pair[S], num_threads))
   for (std::int64_t s = 0; s < S; ++s) {
     const std::int64_t g0 = layout.gt[s], ng = layout.gt[s + 1] - g0;
     const std::int64_t d0 = layout.dt[s], nd = layout.dt[s + 1] - d0;
@@ -91,7 +86,7 @@ void camera_box_overlaps(const Layout& layout, const double* gt, const double* d
 void image_box_overlaps(const Layout& layout, const double* gt, const double* dt, double* iou, double* over_dt,
                         int num_threads) {
   const std::int64_t S = layout.num_scans();
-#pragma omp parallel for schedule(dynamic, 8) num_threads(threads_for(layout.pair[S] / 8, num_threads))
+#pragma omp parallel for schedule(dynamic, 8) num_threads(threads_for(1.25 * layout.pair[S], num_threads))
   for (std::int64_t s = 0; s < S; ++s) {
     const std::int64_t g0 = layout.gt[s], ng = layout.gt[s + 1] - g0;
     const std::int64_t d0 = layout.dt[s], nd = layout.dt[s + 1] - d0;
@@ -191,7 +186,7 @@ struct Counts {
 Curve compute_curve(const CurveInput& in, int num_threads) {
   const Layout& L = *in.layout;
   const std::int64_t S = L.num_scans();
-  const int threads = threads_for(L.gt[S] + L.dt[S], num_threads);
+  const int threads = threads_for(10.0 * (L.gt[S] + L.dt[S]), num_threads);
   if (in.num_sample_pts < 2) throw InvalidArgument("num_sample_pts must be at least 2");
   Curve curve;
   for (std::int64_t k = 0; k < L.gt[S]; ++k) curve.num_valid_gt += in.gt_status[k] == kValid;
@@ -315,7 +310,7 @@ std::vector<std::uint8_t> distance_match(const Layout& layout, const double* gt_
                                          const double* dt_score, double threshold, int num_threads) {
   const std::int64_t S = layout.num_scans();
   std::vector<std::uint8_t> matched(layout.dt[S], 0);
-#pragma omp parallel num_threads(threads_for(layout.pair[S], num_threads))
+#pragma omp parallel num_threads(threads_for(10.0 * layout.pair[S], num_threads))
   {
     std::vector<std::int64_t> order;
     std::vector<char> taken;

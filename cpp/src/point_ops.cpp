@@ -29,12 +29,6 @@ void check_cloud_sizes(std::int64_t batch, std::int64_t n, const char* what) {
 
 PointView cloud(const float* data, std::int64_t b, std::int64_t n) { return PointView{data + b * n * 3, n, 3}; }
 
-// Threads worth using for about `work` elementary steps (distance tests,
-// point visits). A parallel region costs microseconds on an idle machine but
-// up to a scheduler time slice (milliseconds) on a busy one, so problems of
-// well under a millisecond run on the calling thread.
-constexpr double kSerialWork = 2.0e5;
-int threads_for(double work, int threads) { return work < kSerialWork ? 1 : threads; }
 
 // Throws naming the first [cloud, point] whose coordinates are NaN or inf.
 void require_finite(const float* xyz, std::int64_t batch, std::int64_t n, const char* what, int threads) {

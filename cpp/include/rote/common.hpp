@@ -38,6 +38,12 @@ class InvalidArgument : public std::invalid_argument {
 // Number of OpenMP threads to use: `requested` if positive, else all cores.
 int resolve_threads(int requested);
 
+// Threads for a loop of about `work` elementary steps (distance tests, point
+// visits): a parallel region costs microseconds on an idle machine but up to
+// a scheduler time slice on a busy one, so work of well under a millisecond
+// (2e5 steps) runs on the calling thread.
+int threads_for(double work, int requested);
+
 // Throws InvalidArgument naming `what` if any coordinate is NaN or infinite.
 void check_finite(const PointView& points, const std::string& what);
 
