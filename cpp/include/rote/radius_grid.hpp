@@ -282,7 +282,7 @@ template <typename Visit>
 void CellIndex::for_each_query(const PointView& queries, int num_threads, Visit&& visit) const {
   const QueryGroups groups = group_queries(queries, groups_);
   const std::int64_t ngroups = static_cast<std::int64_t>(groups.cells.size());
-#pragma omp parallel num_threads(resolve_threads(num_threads))
+#pragma omp parallel num_threads(threads_for(100.0 * queries.n, num_threads))
   {
     // Consecutive groups are neighbours and share cells: a small
     // direct-mapped cache of recent look-ups avoids most hash-table misses.
