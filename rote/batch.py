@@ -9,7 +9,9 @@ so a crash never leaves a half-written output that would later be mistaken
 for a finished one.
 
 Backends are plain functions registered in :data:`BACKENDS` under a name:
-``"serial"`` (in this process; any callable) and ``"process"`` (a local
+``"serial"`` (in this process; any callable), ``"thread"`` (a thread pool
+in this process, for tasks whose heavy part releases the GIL, as rote's C++
+core does; any callable), ``"process"`` (a local
 process pool; the task function and its arguments must be picklable, i.e.
 module-level functions) and ``"ray"`` (actors on a Ray cluster, or on a
 local Ray instance started for the batch; Ray is the optional extra
@@ -281,7 +283,32 @@ def _ray(fn, tasks, workers, initializer, initargs, on_done, address=None) -> No
             ray.shutdown()
 
 
+def _threads(fn, tasks, workers, initializer, initargs, on_done) -> None:
+    # For tasks whose heavy part releases the GIL (rote's C++ core does):
+    # they share this process's memory (one big index, say) at no cost.
+    if initializer is not None:
+        initializer(*initargs)
+    finished = 0
+    with cf.ThreadPoolExecutor(max_workers=workers) as pool:
+        futures = {pool.submit(fn, *task.args): task for task in tasks}
+        try:
+            for fut in cf.as_completed(futures):
+                task = futures[fut]
+                try:
+                    result = fut.result()
+                except Exception as exc:
+                    details = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
+                    raise BatchError(task.key, exc, details, finished) from exc
+                finished += 1
+                on_done(task, result)
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
+
+
 register_backend("serial", _serial)
+register_backend("thread", _threads)
 register_backend("process", _process)
 register_backend("ray", _ray)
 
@@ -329,7 +356,7 @@ def run_batch(fn: Callable[..., Any], tasks: Iterable[Task], *, workers: int | N
     if backend not in BACKENDS:
         raise ValueError(f"unknown batch backend {backend!r}; known: {', '.join(sorted(BACKENDS))}")
     options = dict(backend_options or {})
-    if options and backend in ("serial", "process"):
+    if options and backend in ("serial", "process", "thread"):
         raise ValueError(f"backend options ({', '.join(sorted(options))}) apply to the ray backend only, "
                          f"not {backend!r}")
     if backend == "ray":

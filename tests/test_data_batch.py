@@ -21,27 +21,28 @@ def tasks_for(tmp_path, n, fail_at=None):
     return [Task(f"t{i}", (str(tmp_path / f"{i}.txt"), i, i == fail_at), [tmp_path / f"{i}.txt"]) for i in range(n)]
 
 
-@pytest.mark.parametrize("workers", [1, 2])
-def test_runs_all_then_skips_finished(tmp_path, workers):
-    res = run_batch(write_square, tasks_for(tmp_path, 6), workers=workers, progress=False)
+@pytest.mark.parametrize("workers,backend", [(1, None), (2, None), (2, "thread")])
+def test_runs_all_then_skips_finished(tmp_path, workers, backend):
+    res = run_batch(write_square, tasks_for(tmp_path, 6), workers=workers, backend=backend, progress=False)
     assert sorted(res.ran) == [f"t{i}" for i in range(6)] and res.skipped == []
     assert res.results["t4"] == 16
     assert [(tmp_path / f"{i}.txt").read_text() for i in range(6)] == [str(i * i) for i in range(6)]
     (tmp_path / "2.txt").unlink()
-    again = run_batch(write_square, tasks_for(tmp_path, 6), workers=workers, progress=False)
+    again = run_batch(write_square, tasks_for(tmp_path, 6), workers=workers, backend=backend, progress=False)
     assert again.ran == ["t2"] and len(again.skipped) == 5
 
 
-@pytest.mark.parametrize("workers", [1, 2])
-def test_failure_keeps_finished_work_and_resumes(tmp_path, workers):
+@pytest.mark.parametrize("workers,backend", [(1, None), (2, None), (2, "thread")])
+def test_failure_keeps_finished_work_and_resumes(tmp_path, workers, backend):
     with pytest.raises(BatchError, match=r"task 't3' failed: RuntimeError: boom at 3") as err:
-        run_batch(write_square, tasks_for(tmp_path, 5, fail_at=3), workers=workers, progress=False)
+        run_batch(write_square, tasks_for(tmp_path, 5, fail_at=3), workers=workers, backend=backend,
+                  progress=False)
     assert "run again to resume" in str(err.value)
     assert not (tmp_path / "3.txt").exists()
     if workers == 1:  # serial: everything before the failure is on disk
         assert all((tmp_path / f"{i}.txt").exists() for i in range(3))
     done_before = {i for i in range(5) if (tmp_path / f"{i}.txt").exists()}
-    res = run_batch(write_square, tasks_for(tmp_path, 5), workers=workers, progress=False)
+    res = run_batch(write_square, tasks_for(tmp_path, 5), workers=workers, backend=backend, progress=False)
     assert set(res.ran) == {f"t{i}" for i in range(5) if i not in done_before}
     assert all((tmp_path / f"{i}.txt").read_text() == str(i * i) for i in range(5))
     assert not [p for p in os.listdir(tmp_path) if p.endswith(".tmp")]

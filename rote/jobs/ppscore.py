@@ -175,9 +175,15 @@ def run_ppscore_job(root, *, mode: str = "map", radius: float = 0.3, split: str 
             index = _build_map(ctx, radius, num_threads, progress)
             timings["build_s"] = time.perf_counter() - tb
 
+            # Scans in parallel threads, one core each (the C++ core releases
+            # the GIL): no idle cores while a scan is read or saved.
+            if workers is None:
+                workers = os.cpu_count() or 1
+            per_scan = 1 if num_threads is None else num_threads
+
             def score(plan: ScanPlan) -> int:
                 q = _to_world(ds.points(plan.frame_id), ctx.poses[plan.frame_id])
-                counts = index.counts(q, num_threads=num_threads)
+                counts = index.counts(q, num_threads=per_scan)
                 # The scan's own traversal (and any that never comes near)
                 # is left out of the entropy (SPEC 1).
                 tau = pp.entropy_score(np.ascontiguousarray(counts[:, plan.others]))
@@ -185,7 +191,8 @@ def run_ppscore_job(root, *, mode: str = "map", radius: float = 0.3, split: str 
                 return len(tau)
 
             tq = time.perf_counter()
-            res = run_batch(score, tasks, workers=1, desc="ppscore (map)", progress=progress)
+            res = run_batch(score, tasks, workers=workers, backend="thread", desc="ppscore (map)",
+                            progress=progress)
             timings["query_s"] = time.perf_counter() - tq
             del index
         else:
