@@ -1,0 +1,147 @@
+"""`rote demo` in a shortened form: tiny worlds, a tiny detector, 1 epoch,
+1 self-training round on 4 target scans. Checks the report (every table,
+numbers in range, figures), that a second run recomputes nothing, that a
+changed setting recomputes only the stages that depend on it, resume of an
+interrupted stage, and the input errors."""
+
+import json
+import re
+
+import pytest
+from test_models import tiny_config
+
+from rote.cli import main
+from rote.demo import ADAPT_RUNS, demo_settings, run_demo, stage_keys, stages_of
+
+WORLD = {"traversals": 2, "route_length": 100.0, "azimuth_steps": 500, "val_fraction": 0.3, "split_gap": 20.0}
+
+
+def tiny_settings(**kw):
+    cfg = tiny_config()
+    cfg["train"].update(batch_size=2)
+    cfg["model"]["post"]["score_thresh"] = 0.0  # an untrained model: keep its boxes so that the loop has some
+    base = dict(source={"preset": "kitti-like", **WORLD, "split": "trainval"},
+                target={"preset": "lyft-like", **WORLD, "traversals": 3}, config=cfg, source_epochs=1,
+                in_domain_epochs=1, sn_epochs=1, rounds=1, max_target_scans=4, max_source_scans=6)
+    base.update(kw)
+    return demo_settings("small", **base)
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "out"
+    res = run_demo(out, tiny_settings(), progress=False)
+    return out, res
+
+
+def _table(md: str, title: str) -> list:
+    """The data rows (cells) of the first markdown table after `title`."""
+    lines = md.split(title, 1)[1].splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("|"))
+    rows = []
+    for line in lines[start:]:
+        if not line.startswith("|"):
+            break
+        rows.append([c.strip() for c in line.strip().strip("|").split("|")])
+    return rows[2:]  # after the header and the separator
+
+
+def test_report_has_every_table_with_numbers_in_range(demo):
+    out, res = demo
+    assert all(r["status"] == "ran" for r in res["stages"].values())
+    assert set(res["stages"]) == {s.name for s in stages_of(tiny_settings())}
+    md = (out / "report.md").read_text()
+    for title in ("### AP_BEV, strict IoU", "### AP_3D, strict IoU", "### AP_BEV, loose IoU", "### AP_3D, loose IoU"):
+        rows = _table(md, title)
+        assert [r[0] for r in rows] == ["No Adaptation", "In Domain", "SN", "Vanilla ST", "ST3D", "Rote-DA"]
+        for r in rows:
+            vals = [float(v) for v in r[1:]]
+            assert len(vals) == 12 and all(0 <= v <= 100 for v in vals)
+    abl = _table(md, "## Table 3: ablation")
+    assert [r[:3] for r in abl[:6]] == [["", "", ""], ["x", "", ""], ["", "x", "x"], ["x", "", "x"], ["x", "x", ""],
+                                        ["x", "x", "x"]]
+    assert abl[6][0] == "No Adaptation" and all(0 <= float(v) <= 100 for r in abl for v in r[3:] if v)
+    # Table 1's Rote-DA row is the last round of the rote-da stage, its No Adaptation row the source model.
+    rep = json.loads((out / "report.json").read_text())
+    last = json.loads(next((out / "cache").glob("adapt-rote-da-*/run/round_01/eval.json")).read_text())
+    assert rep["evals"]["adapt-rote-da"] == last
+    rote_row = _table(md, "### AP_BEV, strict IoU")[-1]
+    assert float(rote_row[4]) == pytest.approx(last["ap"]["R40"]["strict"]["bev"]["Car"]["0-80"], abs=0.051)
+    targets = _table(md, "## The targets")
+    assert [r[0] for r in targets] == ["Car", "Pedestrian", "Cyclist"] and all(r[4] in ("yes", "no") for r in targets)
+    auroc = _table(md, "## PP-score quality")
+    assert auroc[0][0] == "mobile objects (all)" and 0.5 < float(auroc[0][1]) <= 1
+    pl = _table(md, "## Pseudo-label precision and recall per round")
+    assert len(pl) == len(ADAPT_RUNS)  # one round per run
+    for r in pl:
+        for cell in r[2:]:
+            p, rec = re.match(r"(\S+) / (\S+) \(\d+\)", cell).groups()
+            assert all(v == "-" or 0 <= float(v) <= 100 for v in (p, rec))
+    times = _table(md, "## Time per stage")
+    assert len(times) == len(res["stages"]) + 1 and all(float(r[2]) >= 0 and float(r[3]) >= 0 for r in times)
+    assert "| torch |" in md and "| cores |" in md
+    for png in ("rounds", "pr_curves", "bev_detections", "bev_filters", "stage_times"):
+        assert (out / "figures" / f"{png}.png").stat().st_size > 5000
+        assert f"figures/{png}.png" in md
+
+
+def test_second_run_reuses_everything(demo, capsys):
+    out, _ = demo
+    stamps = {p: p.stat().st_mtime_ns for p in (out / "cache").glob("*/stage.json")}
+    res = run_demo(out, tiny_settings(), progress=False)
+    assert all(r["status"] == "reused" for r in res["stages"].values())
+    assert {p: p.stat().st_mtime_ns for p in (out / "cache").glob("*/stage.json")} == stamps
+    assert "Table 1" in capsys.readouterr().out  # the tables are printed again
+
+
+def test_changed_setting_recomputes_only_dependents(demo):
+    out, _ = demo
+    base = stage_keys(stages_of(tiny_settings()))
+    # A PP-score setting changes the PP-scores and every self-training run, nothing else.
+    changed = stage_keys(stages_of(tiny_settings(ppscore={"mode": "map", "radius": 0.4})))
+    assert {n for n in base if base[n] != changed[n]} == {"ppscore"} | {f"adapt-{r}" for r in ADAPT_RUNS}
+    changed = stage_keys(stages_of(tiny_settings(seed=1)))
+    assert all(base[n] != changed[n] for n in base)
+    # Run one: SN's epochs.
+    res = run_demo(out, tiny_settings(sn_epochs=2), progress=False)
+    ran = {n for n, r in res["stages"].items() if r["status"] == "ran"}
+    assert ran == {"sn"}
+    # Back to the first settings: everything is still there.
+    res = run_demo(out, tiny_settings(), progress=False)
+    assert all(r["status"] == "reused" for r in res["stages"].values())
+
+
+def test_interrupted_stage_resumes_from_its_finished_parts(demo):
+    out, _ = demo
+    folder = next((out / "cache").glob("adapt-pof-*"))
+    model = folder / "run" / "round_01" / "train" / "model.pt"
+    mtime = model.stat().st_mtime_ns
+    (folder / "stage.json").unlink()  # as if killed after training, before the stage was marked done
+    (folder / "run" / "round_01" / "round.json").unlink()
+    res = run_demo(out, tiny_settings(), progress=False)
+    assert {n for n, r in res["stages"].items() if r["status"] == "ran"} == {"adapt-pof"}
+    assert model.stat().st_mtime_ns == mtime and (folder / "stage.json").is_file()
+
+
+def test_only_some_stages(tmp_path):
+    res = run_demo(tmp_path / "o", tiny_settings(), only=["ppscore"], progress=False)
+    assert set(res["stages"]) == {"target", "ppscore"} and res["report"] is None
+    assert not (tmp_path / "o" / "report.md").exists()
+
+
+def test_bad_input(tmp_path, capsys):
+    with pytest.raises(ValueError, match="unknown demo preset"):
+        demo_settings("medium")
+    with pytest.raises(ValueError, match="rounds must be a positive integer"):
+        tiny_settings(rounds=0)
+    with pytest.raises(ValueError, match="unknown self-training run"):
+        tiny_settings(runs=["rote-da", "magic"])
+    with pytest.raises(ValueError, match="unknown stage"):
+        run_demo(tmp_path / "o", tiny_settings(), only=["nope"], progress=False)
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ValueError, match="not a folder"):
+        run_demo(tmp_path / "file", tiny_settings(), progress=False)
+    assert main(["demo", "--out", str(tmp_path / "o"), "--rounds", "0"]) == 2
+    assert "rounds must be a positive integer" in capsys.readouterr().err
+    assert main(["demo", "--out", str(tmp_path / "o"), "--stages", "source,bogus"]) == 2
+    assert "unknown stage 'bogus'" in capsys.readouterr().err
