@@ -23,7 +23,8 @@ def register(subparsers) -> None:
                    help="a traversal counts for a scan if one of its poses is this close, metres (default 3)")
     p.add_argument("--horizon", type=float, default=70.0, help="reference mode: metres ahead (default 70)")
     p.add_argument("--step", type=float, default=2.0, help="reference mode: one frame every STEP metres (default 2)")
-    p.add_argument("--workers", type=int, default=None, help="reference mode: worker processes (default: CPU count)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="scans in parallel: threads in map mode, processes in reference mode (default: CPU count)")
     p.add_argument("--plot", metavar="DIR", default=None,
                    help="write a bird's-eye PNG of one scan coloured by PP-score next to its ground truth into DIR")
     p.add_argument("--plot-frame", default=None, help="frame id to plot (default: a busy scan of the first traversal)")
