@@ -34,7 +34,8 @@ def register(subparsers) -> None:
     p.add_argument("--out", default="rote-out", help="output folder for the example's picture (default: rote-out)")
     p.add_argument("--radius", type=float, default=0.3, help="neighbourhood radius in metres (default 0.3)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--num-threads", type=int, default=None, help="threads of the C++ core (default: every core)")
+    p.add_argument("--num-threads", type=int, default=None,
+                   help="threads per C++ call (default: 1 per scan worker; --example: every core)")
     p.set_defaults(func=run)
 
 

@@ -12,8 +12,9 @@ Two modes:
   coordinates once, over the whole route, as one column of a single
   :class:`rote.TraversalIndex`; every scan is moved into world coordinates
   and counted against it, and the entropy uses the columns of the other
-  traversals that pass within `match_distance` of it (never its own). Much
-  faster; it differs from the reference in which frames are counted: all of
+  traversals that pass within `match_distance` of it (never its own).
+  Scans run in parallel threads. Faster (2.5x on the built-in world); it
+  differs from the reference in which frames are counted: all of
   each traversal's frames (also those behind the scan and farther than the
   horizon), not the 0-70 m ahead, so the counts are larger and far or
   backward-facing places are covered better.
