@@ -212,7 +212,9 @@ def test_kitti_dataset_flat_layout(tmp_path):
     np.testing.assert_allclose(np.cos(frame.boxes[:, 6] - boxes["000002"][:2, 6]), 1, atol=1e-3)
     np.testing.assert_array_equal(frame.pose, np.eye(4))
     assert frame.point_labels is None
-    assert ds["000000"].frame_id == "000000"
+    assert ds["000000"].frame_id == "000000" and ds[-1].frame_id == "000002"
+    with pytest.raises(IndexError, match="out of range"):
+        ds[2]
     with pytest.raises(KeyError, match="not in split"):
         ds["000001"]
     assert len(KittiDataset(tmp_path)) == 3

@@ -86,7 +86,7 @@ class KittiDataset:
 
     def _fid(self, frame_id) -> str:
         if isinstance(frame_id, (int, np.integer)) and not isinstance(frame_id, bool):
-            if not 0 <= frame_id < len(self.frame_ids):
+            if not -len(self.frame_ids) <= frame_id < len(self.frame_ids):
                 raise IndexError(f"scan index {frame_id} out of range (the split has {len(self.frame_ids)})")
             return self.frame_ids[frame_id]
         return str(frame_id)
