@@ -15,7 +15,7 @@ def register(subparsers) -> None:
                     "it reports the AUROC of 1 - PP-score for mobile objects vs. background.")
     p.add_argument("dataset", nargs="?", help="dataset folder (KITTI layout)")
     p.add_argument("--mode", choices=("map", "reference"), default="map",
-                   help="map: one index per traversal over the whole route, built once (default, fast); "
+                   help="map: every traversal over its whole route in one index, built once (default, faster); "
                         "reference: the authors' Lyft rule, frames 0-70 m ahead re-aggregated for each scan")
     p.add_argument("--split", default=None, help="only the scans of ImageSets/SPLIT.txt (default: every scan)")
     p.add_argument("--output", default="ppscore", help="folder name inside the dataset (default ppscore)")
