@@ -144,3 +144,29 @@ def test_killed_ray_job_redoes_only_unfinished_tasks(cluster, tmp_path):
     assert len(res["ran"]) + len(res["skipped"]) == 24 and len(res["ran"]) <= 24 - len(done_before)
     for i in range(24):
         np.testing.assert_array_equal(np.load(out / f"{i:03d}.npy"), np.full(1000, i))
+
+
+def test_ppscore_reference_mode_on_ray_matches_the_process_pool(cluster, world, tmp_path):
+    import shutil
+
+    from rote.jobs.ppscore import run_ppscore_job
+
+    ds, _ = world
+    copies = {}
+    for name, backend, options in (("pool", "process", None), ("ray", "ray", {"address": cluster})):
+        root = tmp_path / name
+        shutil.copytree(ds.root, root, ignore=shutil.ignore_patterns("ppscore*"))
+        run_ppscore_job(root, mode="reference", workers=2, progress=False, report=False, backend=backend,
+                        backend_options=options)
+        copies[name] = {p.name: np.load(p) for p in sorted((root / "ppscore").glob("*.npy"))}
+    assert copies["pool"] and copies["pool"].keys() == copies["ray"].keys()
+    for key in copies["pool"]:
+        assert np.array_equal(copies["pool"][key], copies["ray"][key]), key
+
+
+def test_ppscore_map_mode_refuses_a_backend(world):
+    from rote.jobs.ppscore import run_ppscore_job
+
+    ds, _ = world
+    with pytest.raises(ValueError, match="map mode runs in this process"):
+        run_ppscore_job(ds.root, mode="map", backend="ray", progress=False)

@@ -7,6 +7,8 @@ from pathlib import Path
 
 
 def register(subparsers) -> None:
+    from ..batch import add_backend_arguments
+
     p = subparsers.add_parser(
         "ppscore", help="compute PP-scores (persistency priors)",
         description="Compute the PP-score of every point of every scan of DATASET (KITTI layout with poses/ and "
@@ -23,8 +25,8 @@ def register(subparsers) -> None:
                    help="a traversal counts for a scan if one of its poses is this close, metres (default 3)")
     p.add_argument("--horizon", type=float, default=70.0, help="reference mode: metres ahead (default 70)")
     p.add_argument("--step", type=float, default=2.0, help="reference mode: one frame every STEP metres (default 2)")
-    p.add_argument("--workers", type=int, default=None,
-                   help="scans in parallel: threads in map mode, processes in reference mode (default: CPU count)")
+    add_backend_arguments(p, workers_help="scans in parallel: threads in map mode, workers in reference mode "
+                                          "(default: CPU count)")
     p.add_argument("--plot", metavar="DIR", default=None,
                    help="write a bird's-eye PNG of one scan coloured by PP-score next to its ground truth into DIR")
     p.add_argument("--plot-frame", default=None, help="frame id to plot (default: a busy scan of the first traversal)")
@@ -54,7 +56,8 @@ def run_dataset(args) -> int:
 
     res = run_ppscore_job(args.dataset, mode=args.mode, radius=args.radius, split=args.split, output=args.output,
                           match_distance=args.match_distance, horizon=args.horizon, step=args.step,
-                          workers=args.workers, num_threads=args.num_threads, progress=not args.no_progress)
+                          workers=args.workers, num_threads=args.num_threads, progress=not args.no_progress,
+                          backend=args.backend, backend_options={"address": args.address} if args.address else None)
     done = len(res.scored) - len(res.computed)
     print(f"ppscore ({res.mode} mode, r = {args.radius} m): {len(res.scored)} scans scored"
           f"{f' ({done} already done)' if done else ''} in {res.seconds:.1f} s -> {res.output}")

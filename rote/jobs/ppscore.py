@@ -124,15 +124,23 @@ def _check_settings(out: Path, params: dict) -> None:
 def run_ppscore_job(root, *, mode: str = "map", radius: float = 0.3, split: str | None = None, frames=None,
                     output: str = "ppscore", match_distance: float = 3.0, horizon: float = 70.0, step: float = 2.0,
                     workers: int | None = None, num_threads: int | None = None, progress: bool = True,
-                    report: bool = True) -> JobResult:
+                    report: bool = True, backend: str | None = None, backend_options: dict | None = None) -> JobResult:
     """Compute and store the PP-scores of the scans of `root` (all scans in
     traversals.json, or those of ImageSets/`split`, or the frame ids in
     `frames`). Every traversal of the dataset serves as history, whatever
-    the selection. Resumable: scans with a score file are skipped."""
+    the selection. Resumable: scans with a score file are skipped.
+
+    Reference mode runs its scans on a batch backend (`backend`: process
+    pool by default, ``"ray"`` for a Ray cluster whose workers see the
+    dataset at the same path, ``"serial"``); map mode shares one in-memory
+    index between threads of this process and takes no backend."""
     from .._validate import as_radius, as_threads
 
     if mode not in MODES:
         raise ValueError(f"unknown PP-score mode {mode!r}; choose one of {', '.join(MODES)}")
+    if mode == "map" and (backend not in (None, "thread") or backend_options):
+        raise ValueError("map mode runs in this process (one shared index, scans on threads); "
+                         "use --mode reference to run on another backend such as a Ray cluster")
     radius = as_radius(radius)
     match_distance = as_radius(match_distance, "match_distance")
     horizon = as_radius(horizon, "horizon")
@@ -204,8 +212,10 @@ def run_ppscore_job(root, *, mode: str = "map", radius: float = 0.3, split: str 
         threads = num_threads if num_threads is not None else (1 if workers > 1 else None)
         tq = time.perf_counter()
         res = run_batch(_reference_task, tasks, workers=workers, initializer=_init_reference,
-                        initargs=(str(ds.root), split, match_distance, radius, horizon, step, str(out), threads),
-                        desc="ppscore (reference)", progress=progress)
+                        initargs=(str(ds.root.resolve()), split, match_distance, radius, horizon, step,
+                                  str(out.resolve()), threads),
+                        desc="ppscore (reference)", progress=progress, backend=backend,
+                        backend_options=backend_options)
         timings["query_s"] = time.perf_counter() - tq
     scored = [t.key for t in tasks]
     result = JobResult(out, mode, scored, res.ran, dropped, time.perf_counter() - t0, timings)
