@@ -37,6 +37,13 @@ def timed(fn):
     return out, time.perf_counter() - t0
 
 
+def cpu_timed(fn):
+    """(result, wall seconds, CPU seconds of this process, all threads)."""
+    c0, t0 = time.process_time(), time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t0, time.process_time() - c0
+
+
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
@@ -45,8 +52,8 @@ def run_rote(travs, scan, r, threads):
     index, t_build = timed(lambda: rote.TraversalIndex(travs, r, num_threads=threads))
     counts, t_query = timed(lambda: index.counts(scan, num_threads=threads))
     tau, t_score = timed(lambda: index.ppscore(scan, num_threads=threads))
-    _, t_total = timed(lambda: rote.compute_ppscore(scan, travs, r, num_threads=threads))
-    return counts, tau, t_build, t_query, t_score, t_total, index.memory_bytes
+    _, t_total, cpu = cpu_timed(lambda: rote.compute_ppscore(scan, travs, r, num_threads=threads))
+    return counts, tau, t_build, t_query, t_score, t_total, cpu, index.memory_bytes
 
 
 def run_scipy(travs, scan, r, workers):
@@ -116,21 +123,21 @@ def main() -> None:
     input_bytes = sum(t.nbytes for t in travs)
     print(f"  generated in {dt:.1f} s; peak RSS after generation {peak_rss_mb():.0f} MB")
 
-    rc, tau, rb, rq, rs, rt, mem = run_rote(travs, scan, args.radius, args.threads)
-    rows = [("rote (grid, OpenMP)", rb, rq, rt)]
+    rc, tau, rb, rq, rs, rt, rcpu, mem = run_rote(travs, scan, args.radius, args.threads)
+    rows = [("rote (grid, OpenMP)", rb, rq, rt, rcpu)]
     print(f"  rote: counts in {rq:.3f} s, counts + PP-score in {rs:.3f} s; compute_ppscore end to end {rt:.3f} s")
     print(f"  rote index memory: {mem / 1e6:.1f} MB = {mem / n_ref:.2f} bytes per reference point "
           f"(input: {input_bytes / n_ref:.0f} bytes per point, not counted)")
 
     results = {}
     for workers in (1, -1):
-        c, b, q = run_scipy(travs, scan, args.radius, workers)
+        (c, b, q), _, cpu = cpu_timed(lambda: run_scipy(travs, scan, args.radius, workers))
         results[f"scipy cKDTree workers={workers}"] = c
-        rows.append((f"scipy cKDTree workers={workers}", b, q, b + q))
+        rows.append((f"scipy cKDTree workers={workers}", b, q, b + q, cpu))
     if not args.skip_open3d:
-        c, b, q = run_open3d(travs, scan, args.radius)
+        (c, b, q), _, cpu = cpu_timed(lambda: run_open3d(travs, scan, args.radius))
         results["open3d NearestNeighborSearch"] = c
-        rows.append(("open3d NearestNeighborSearch", b, q, b + q))
+        rows.append(("open3d NearestNeighborSearch", b, q, b + q, cpu))
 
     for name, c in results.items():
         if np.array_equal(c, rc):
@@ -140,9 +147,13 @@ def main() -> None:
         print(f"  counts identical to rote: {name}: NO, {len(qi)} of {c.size} differ; {explain(travs, scan, args.radius, qi, ti)}")
 
     print()
-    print(f"{'method':32s} {'build s':>9s} {'query s':>9s} {'total s':>9s} {'total / rote':>13s}")
-    for name, b, q, t in rows:
-        print(f"{name:32s} {b:9.3f} {q:9.3f} {t:9.3f} {t / rt:13.1f}x")
+    print(f"{'method':32s} {'build s':>9s} {'query s':>9s} {'total s':>9s} {'total / rote':>13s} "
+          f"{'CPU s':>8s} {'CPU / rote':>11s}")
+    for name, b, q, t, cpu in rows:
+        print(f"{name:32s} {b:9.3f} {q:9.3f} {t:9.3f} {t / rt:12.1f}x {cpu:8.3f} {cpu / rcpu:10.1f}x")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"(load average {load:.1f} on {os.cpu_count()} cores during the run: on a busy machine the wall-time "
+          "ratios of the multi-threaded methods shrink; CPU seconds are the work done)")
     print(f"\n(rote total = compute_ppscore end to end: index build + counts + score.) "
           f"Peak RSS of this process: {peak_rss_mb():.0f} MB")
     scipy_total = rows[1][3]
