@@ -8,6 +8,7 @@ void bind_ppscore(py::module_& m);
 void bind_boxes(py::module_& m);
 void bind_eval(py::module_& m);
 void bind_point_ops(py::module_& m);
+void bind_sparse(py::module_& m);
 }  // namespace rote::bindings
 
 PYBIND11_MODULE(_core, m) {
@@ -18,4 +19,5 @@ PYBIND11_MODULE(_core, m) {
   rote::bindings::bind_boxes(m);
   rote::bindings::bind_eval(m);
   rote::bindings::bind_point_ops(m);
+  rote::bindings::bind_sparse(m);
 }
