@@ -33,6 +33,7 @@ import shutil
 import sys
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Callable
 
@@ -204,8 +205,8 @@ def stages_of(s: dict) -> list[Stage]:
     adapt_common = {"rounds": s["rounds"], "epochs_per_round": s["epochs_per_round"],
                     "max_scans": s["max_target_scans"]}
     out = [
-        Stage("source", (), {"world": s["source"], "seed": seed}, _run_world),
-        Stage("target", (), {"world": s["target"], "seed": seed}, _run_world),
+        Stage("source", (), {"world": s["source"], "seed": seed}, partial(_run_world, "source")),
+        Stage("target", (), {"world": s["target"], "seed": seed}, partial(_run_world, "target")),
         Stage("ppscore", ("target",), dict(s["ppscore"]), _run_ppscore),
         Stage("source_model", ("source",), {"config": cfg, "epochs": s["source_epochs"],
                                             "max_scans": s["max_source_scans"], "split": s["source"].get("split", "train")},
@@ -217,7 +218,7 @@ def stages_of(s: dict) -> list[Stage]:
     ]
     for run in s["runs"]:
         out.append(Stage(f"adapt-{run}", ("source_model", "ppscore", "no_adaptation"),
-                         {**ADAPT_RUNS[run], **adapt_common}, _run_adapt))
+                         {**ADAPT_RUNS[run], **adapt_common}, partial(_run_adapt, run)))
     return out
 
 
@@ -317,10 +318,9 @@ def _default_device() -> str:
 # --------------------------------------------------------------------------- stage functions
 
 
-def _run_world(ctx: Context, folder: Path) -> dict:
+def _run_world(side: str, ctx: Context, folder: Path) -> dict:
     from .sim import get_preset, simulate
 
-    side = "source" if folder.name.startswith("source") else "target"
     w = ctx.settings[side]
     preset = get_preset(w["preset"], **_world_overrides(w))
     res = simulate(folder / "data", preset, seed=ctx.settings["seed"], progress=ctx.progress)
@@ -347,7 +347,7 @@ def _run_ppscore(ctx: Context, folder: Path) -> dict:
     return {"scored": len(res.scored), "dropped": len(res.dropped)}
 
 
-def _eval(dets, root, split, folder: Path, name: str) -> dict:
+def _eval(dets, root, split, folder: Path) -> dict:
     """AP by depth range of `dets` on split `split` of `root`: eval.json
     (RangeResult.to_dict) and eval.txt in `folder`."""
     from .data import KittiDataset
@@ -412,7 +412,7 @@ def _run_no_adaptation(ctx: Context, folder: Path) -> dict:
     target = ctx.data("target")
     val = _predict_to(ckpt, target, "val", folder / "val_result.pkl", ctx)
     _predict_to(ckpt, target, "train", folder / "train_detections.pkl", ctx, frame_ids=_target_train_ids(ctx))
-    return {"ap_bev_0_80": _eval(val, target, "val", folder, "No Adaptation")}
+    return {"ap_bev_0_80": _eval(val, target, "val", folder)}
 
 
 def _run_in_domain(ctx: Context, folder: Path) -> dict:
@@ -423,7 +423,7 @@ def _run_in_domain(ctx: Context, folder: Path) -> dict:
     path = train(model_config(s), target, folder / "train", split="train", epochs=s["in_domain_epochs"],
                  device=ctx.device, progress=ctx.progress)
     val = _predict_to(path, target, "val", folder / "val_result.pkl", ctx)
-    return {"ap_bev_0_80": _eval(val, target, "val", folder, "In Domain")}
+    return {"ap_bev_0_80": _eval(val, target, "val", folder)}
 
 
 def _run_sn(ctx: Context, folder: Path) -> dict:
@@ -439,14 +439,13 @@ def _run_sn(ctx: Context, folder: Path) -> dict:
                  device=ctx.device, progress=ctx.progress, transform=transform,
                  frame_ids=_source_ids(ctx, split, s["max_source_scans"]))
     val = _predict_to(path, target, "val", folder / "val_result.pkl", ctx)
-    return {"ap_bev_0_80": _eval(val, target, "val", folder, "SN"),
+    return {"ap_bev_0_80": _eval(val, target, "val", folder),
             "source_car_size": [float(x) for x in src_size], "target_car_size": [float(x) for x in tgt_size]}
 
 
-def _run_adapt(ctx: Context, folder: Path) -> dict:
+def _run_adapt(name: str, ctx: Context, folder: Path) -> dict:
     from .adapt import adapt
 
-    name = folder.name.split("-", 1)[1].rsplit("-", 1)[0]
     run = ADAPT_RUNS[name]
     s = ctx.settings
     runs = folder / "run"

@@ -135,6 +135,8 @@ def pseudo_label_quality(pseudo, dataset, thresholds=STRICT_BEV) -> dict:
 def plot_rounds(curves: dict, baselines: dict, path: Path) -> Path:
     """Figure 3: AP_BEV (strict, 0-80 m) per round for each run, one panel per class."""
     plt = _plt()
+    from matplotlib.ticker import MaxNLocator
+
     fig, axes = plt.subplots(1, len(CLASSES), figsize=(5 * len(CLASSES), 4), squeeze=False)
     for ax, c in zip(axes[0], CLASSES):
         for run, recs in curves.items():
@@ -144,6 +146,7 @@ def plot_rounds(curves: dict, baselines: dict, path: Path) -> Path:
             if v is not None and v.get(c) is not None:
                 ax.axhline(v[c], ls=style[1:], c="k", lw=1, label=label)
         ax.set_title(c)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_xlabel("self-training round (0 = source model)")
         ax.set_ylabel("AP_BEV R40, strict IoU, 0-80 m (%)")
         ax.grid(alpha=0.3)
