@@ -131,7 +131,9 @@ def voxel_grid_shape(voxel_size, point_range) -> tuple[int, int, int]:
     return (int(nz), int(ny), int(nx))
 
 
-def voxelize(points, voxel_size, point_range, *, max_points_per_voxel: int, max_voxels: int, num_threads=None) -> Voxels:
+def voxelize(
+    points, voxel_size, point_range, *, max_points_per_voxel: int, max_voxels: int, num_threads=None
+) -> Voxels:
     """Group points (N, 3+) into voxels; returns :class:`Voxels` of CPU tensors.
 
     ``voxel_size`` is (vx, vy, vz) and ``point_range`` (x0, y0, z0, x1, y1,
@@ -356,7 +358,8 @@ class _SparseConvBase(nn.Module):
         return SparseTensor._trusted(feats, out_indices.to(dev), out_shape, x.batch_size, x.rules)
 
     def extra_repr(self) -> str:
-        return f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, indice_key={self.indice_key!r}"
+        k = f"kernel_size={self.kernel_size}, indice_key={self.indice_key!r}"
+        return f"{self.in_channels}, {self.out_channels}, {k}"
 
 
 class SubMConv3d(_SparseConvBase):
@@ -394,7 +397,8 @@ class SparseConv3d(_SparseConvBase):
         r = self._cached(
             x,
             lambda: _strided_rules(x, self.kernel_size, self.stride, self.padding),
-            lambda e: e.kind == "conv" and (e.kernel, e.stride, e.padding) == (self.kernel_size, self.stride, self.padding)
+            lambda e: e.kind == "conv"
+            and (e.kernel, e.stride, e.padding) == (self.kernel_size, self.stride, self.padding)
             and e.in_shape == x.spatial_shape and _same_sites(e.in_indices, x.indices),
         )  # fmt: skip
         return self._run(x, r, r.in_rows, r.out_rows, r.out_indices, r.out_shape)
