@@ -5,18 +5,25 @@ from __future__ import annotations
 import numpy as np
 
 
-def as_points(array, name: str = "points", *, allow_empty: bool = True) -> np.ndarray:
-    """Return `array` as a C-contiguous float32 (N, 3+) array, or raise ValueError.
-
-    Accepts anything numpy converts to a real-valued (N, k >= 3) array; the
-    coordinates must be finite. Extra columns are kept (the core skips them).
-    """
+def as_real_array(array, name: str) -> np.ndarray:
+    """`array` as a numpy array of real numbers (integers or floats), or a
+    ValueError naming `name` (ragged lists, strings, objects, complex)."""
     try:
         arr = np.asarray(array)
     except Exception as exc:  # ragged lists and the like
         raise ValueError(f"{name} could not be converted to an array: {exc}") from None
     if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
         raise ValueError(f"{name} must hold real numbers, got dtype {arr.dtype}")
+    return arr
+
+
+def as_points(array, name: str = "points", *, allow_empty: bool = True) -> np.ndarray:
+    """Return `array` as a C-contiguous float32 (N, 3+) array, or raise ValueError.
+
+    Accepts anything numpy converts to a real-valued (N, k >= 3) array; the
+    coordinates must be finite. Extra columns are kept (the core skips them).
+    """
+    arr = as_real_array(array, name)
     if arr.ndim != 2 or arr.shape[1] < 3:
         raise ValueError(f"{name} must have shape (N, 3) or (N, 3+), got {arr.shape}")
     if arr.shape[0] == 0 and not allow_empty:

@@ -18,18 +18,13 @@ from __future__ import annotations
 import numpy as np
 
 from . import _core
-from ._validate import as_points, as_threads
+from ._validate import as_points, as_real_array, as_threads
 
 __all__ = ["points_in_boxes", "box_point_indices", "iou_bev", "iou_3d", "rotated_iou_2d", "nms"]
 
 
 def _as_boxes(array, name: str, cols: int, extents: slice) -> np.ndarray:
-    try:
-        arr = np.asarray(array)
-    except Exception as exc:  # ragged lists and the like
-        raise ValueError(f"{name} could not be converted to an array: {exc}") from None
-    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
-        raise ValueError(f"{name} must hold real numbers, got dtype {arr.dtype}")
+    arr = as_real_array(array, name)
     if arr.ndim == 1 and arr.size == 0:
         arr = arr.reshape(0, cols)
     if arr.ndim != 2 or arr.shape[1] != cols:

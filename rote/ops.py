@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from . import _core
-from ._validate import as_threads
+from ._validate import as_radius, as_threads
 from .boxes import as_lidar_boxes
 from .boxes import nms as _boxes_nms
 
@@ -96,16 +96,6 @@ def _as_count(value, name: str, minimum: int = 1) -> int:
     return v
 
 
-def _positive(value, name: str) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {value!r}") from None
-    if not np.isfinite(v) or v <= 0:
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-    return v
-
-
 def _same_batching(a: bool, b: bool, names: str) -> None:
     if a != b:
         raise ValueError(f"{names} must both be batched (B, N, 3) or both unbatched (N, 3)")
@@ -159,7 +149,7 @@ def ball_query(xyz, new_xyz, radius, nsample, *, num_threads: int | None = None)
     _same_batching(unbatched, q_unbatched, "xyz and new_xyz")
     if pts.shape[0] != queries.shape[0]:
         raise ValueError(f"xyz and new_xyz have different batch sizes ({pts.shape[0]} vs {queries.shape[0]})")
-    r = _positive(radius, "radius")
+    r = as_radius(radius, "radius")
     k = _as_count(nsample, "nsample")
     idx, found = _core.ball_query(pts, queries, r, k, as_threads(num_threads))
     return _result(idx, device, unbatched), _result(found, device, unbatched)
