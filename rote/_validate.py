@@ -39,6 +39,17 @@ def as_points(array, name: str = "points", *, allow_empty: bool = True) -> np.nd
     return np.ascontiguousarray(arr, dtype=np.float32)
 
 
+def as_finite(value, name: str) -> float:
+    """`value` as a finite float, or a ValueError naming `name`."""
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    if not np.isfinite(f):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return f
+
+
 def as_radius(radius, name: str = "radius") -> float:
     try:
         value = float(radius)

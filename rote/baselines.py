@@ -20,6 +20,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from ._validate import as_finite
 from .boxes import as_lidar_boxes, iou_3d, iou_bev, points_in_boxes
 from .io import check_detections, frame_key, num_boxes, select_boxes
 
@@ -122,13 +123,7 @@ def _thresholds(value, name) -> dict | float:
 
 
 def _score(v, name) -> float:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {v!r}") from None
-    if not math.isfinite(f):
-        raise ValueError(f"{name} must be finite, got {v!r}")
-    return f
+    return as_finite(v, name)
 
 
 def _per_box(thr, names: np.ndarray, default: float | None, name: str) -> np.ndarray:

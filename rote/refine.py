@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._validate import as_finite, as_real_array
 from .boxes import as_lidar_boxes, iou_3d, iou_bev
 from .io import check_detections, frame_key, num_boxes, select_boxes
 
@@ -57,12 +58,7 @@ _MIN_IOU = min(_LOOSE.values())
 
 
 def _as_ppscore(ppscore, n: int, name: str = "ppscore") -> np.ndarray:
-    try:
-        tau = np.asarray(ppscore)
-    except Exception:
-        raise ValueError(f"{name} could not be converted to an array") from None
-    if tau.dtype == object or not (np.issubdtype(tau.dtype, np.floating) or np.issubdtype(tau.dtype, np.integer)):
-        raise ValueError(f"{name} must hold real numbers, got dtype {tau.dtype}")
+    tau = as_real_array(ppscore, name)
     if tau.ndim != 1 or tau.shape[0] != n:
         raise ValueError(f"{name} must have shape ({n},), one PP-score per point, got {tau.shape}")
     bad = ~np.isfinite(tau)
@@ -84,13 +80,7 @@ def _as_percentile(percentile) -> float:
 
 
 def _as_threshold(threshold, name: str = "threshold") -> float:
-    try:
-        t = float(threshold)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {threshold!r}") from None
-    if not math.isfinite(t):
-        raise ValueError(f"{name} must be finite, got {threshold!r}")
-    return t
+    return as_finite(threshold, name)
 
 
 def _choice(value, allowed, name):
