@@ -10,8 +10,10 @@ import pytest
 import torch
 
 from rote.boxes import iou_bev
-from rote.models.pvrcnn import LOSS_KEYS, PVRCNN, load_pvrcnn_config
+from rote.models import PVRCNN, load_pvrcnn_config
+from rote.models.pvrcnn import LOSS_KEYS
 from rote.models.pvrcnn_anchor import ResidualCoder, assign_class, make_anchors
+from rote.models.pvrcnn_parts import bev_interpolate, roi_grid_points, voxel_centres
 
 
 def tiny_config():
@@ -36,7 +38,7 @@ def tiny_config():
     return cfg
 
 
-def scene(batch=2, n=1200, seed=0):
+def scene(batch=2, n=720, seed=0):
     """Ground clutter plus two cars and a pedestrian made of points (B, n, 3)."""
     g = torch.Generator().manual_seed(seed)
     boxes = torch.tensor([[10.0, 2.0, -0.9, 3.9, 1.6, 1.5, 0.4, 1], [18.0, -6.0, -0.9, 4.2, 1.7, 1.6, -1.2, 1],
@@ -180,6 +182,30 @@ def test_residual_coder_round_trip_and_direction():
     assert diff.abs().max() < 1e-4
 
 
+# --------------------------------------------------------------------------- geometry
+
+
+def test_bev_interpolation_voxel_centres_and_grid_points():
+    rng = [0.0, -4.0, -3.0, 8.0, 4.0, 1.0]
+    size = [0.5, 0.5, 0.25]
+    h, w = 4, 4  # stride 4: 2 m cells
+    yy, xx = torch.meshgrid(torch.arange(h).float(), torch.arange(w).float(), indexing="ij")
+    bev = torch.stack([xx, yy])  # channel 0 = column, channel 1 = row
+    centres = torch.tensor([[1.0, -3.0], [3.0, 1.0], [4.0, 2.0], [7.0, 3.0]])  # cell centres, a midpoint, a corner
+    out = bev_interpolate(bev, centres, 4, size, rng)
+    torch.testing.assert_close(out, torch.tensor([[0.0, 0.0], [1.0, 2.0], [1.5, 2.5], [3.0, 3.0]]))
+    idx = torch.tensor([[0, 0, 0, 0], [0, 3, 2, 1]], dtype=torch.int32)  # (batch, z, y, x)
+    torch.testing.assert_close(voxel_centres(idx, 2, size, rng),
+                               torch.tensor([[0.5, -3.5, -2.75], [1.5, -1.5, -1.25]]))
+    roi = torch.tensor([[5.0, 1.0, 0.0, 4.0, 2.0, 1.0, math.pi / 2]])
+    grid = roi_grid_points(roi, 2)[0]
+    assert grid.shape == (8, 3)
+    # Rotated by 90 degrees: x spans the RoI's width (2 m), y its length (4 m).
+    torch.testing.assert_close(grid[:, 0].unique(), torch.tensor([4.5, 5.5]))
+    torch.testing.assert_close(grid[:, 1].unique(), torch.tensor([0.0, 2.0]), atol=1e-6, rtol=0)
+    torch.testing.assert_close(grid[:, 2].unique(), torch.tensor([-0.25, 0.25]))
+
+
 # --------------------------------------------------------------------------- forward
 
 
@@ -243,3 +269,9 @@ def test_eval_outputs():
     with torch.no_grad():
         out = model(scene())
     assert all(len(d["boxes"]) > 0 for d in out)
+    # A scan without points in the range still gets an answer.
+    batch = scene()
+    batch["points"][1, :, 0] = -5.0
+    with torch.no_grad():
+        out = model(batch)
+    assert len(out) == 2 and out[1]["boxes"].shape[1:] == (7,)

@@ -213,7 +213,7 @@ class PVRCNN(nn.Module):
         raw_index = torch.nonzero(inside)[:, 0]
         feats, before = self.vsa(keypoints, flat[:, :3], flat[:, 3:], stages, spatial, self.bev_stride, raw_index)
         point_logits = self.point_head(before).squeeze(-1)  # (B, K)
-        weighted = feats * torch.sigmoid(point_logits.detach())[..., None]
+        weighted = feats * torch.sigmoid(point_logits)[..., None]  # not detached, as OpenPCDet
 
         if not self.training:
             cls, codes = self.roi_head(keypoints, weighted, rois, index)

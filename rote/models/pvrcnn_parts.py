@@ -148,7 +148,9 @@ class GroupPool(nn.Module):
         self.out_channels = sum(m[-1] for m in mlps)
 
     def forward(self, xyz, features, centres):
-        """xyz (N, 3), features (N, C), centres (M, 3) -> (M, C')."""
+        """xyz (N, 3), features (N, C), centres (M, 3) -> (M, C'); zeros when there are no source points."""
+        if not len(xyz):
+            return features.new_zeros(len(centres), self.out_channels)
         outs = []
         for radius, nsample, mlp in zip(self.radii, self.nsamples, self.mlps):
             idx, found = ball_query(xyz[None], centres[None], radius, nsample)
