@@ -155,6 +155,29 @@ def test_anchor_assignment_matches_direct_implementation():
             assert (fast[0] == 1).sum() >= 1
 
 
+def test_head_targets_per_class_match_direct_implementation():
+    head = PVRCNN(tiny_config()).anchor_head
+    rng = np.random.default_rng(5)
+    k = 6
+    gt = np.column_stack([rng.uniform(0, 25, k), rng.uniform(-12, 12, k), rng.uniform(-1.5, -0.5, k),
+                          rng.uniform(0.6, 4.5, k), rng.uniform(0.5, 2.0, k), rng.uniform(1, 2, k),
+                          rng.uniform(-np.pi, np.pi, k), [1, 1, 2, 3, 3, 0]])  # the last row is padding
+    labels, targets, matched = head.assign_targets(torch.tensor(gt[None], dtype=torch.float32))
+    anchors = head.anchors.reshape(-1, 7)
+    cls_of = head.anchor_class().numpy()
+    for c, acfg in enumerate(head.anchor_cfgs):
+        sel = np.nonzero(cls_of == c)[0]
+        boxes = gt[gt[:, 7] == c + 1, :7].astype(np.float32).astype(np.float64)
+        lab, idx = slow_assign(anchors[sel].double().numpy(), boxes, acfg["matched"], acfg["unmatched"])
+        np.testing.assert_array_equal(labels[0, sel].numpy(), np.where(lab > 0, c + 1, lab))
+        fg = lab > 0
+        assert fg.any()
+        np.testing.assert_allclose(matched[0, sel[fg]].numpy(), boxes[idx[fg]], atol=1e-5)
+        decoded = ResidualCoder.decode(targets[0, sel[fg]], anchors[sel[fg]])
+        np.testing.assert_allclose(decoded.numpy(), boxes[idx[fg]], atol=1e-4)
+    assert (targets[labels <= 0] == 0).all()
+
+
 def test_residual_coder_round_trip_and_direction():
     rng = np.random.default_rng(0)
     anchors = torch.tensor(np.column_stack([rng.uniform(0, 10, (20, 3)), rng.uniform(0.5, 4, (20, 3)),
