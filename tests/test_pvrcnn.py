@@ -256,7 +256,7 @@ def test_train_forward_losses_and_gradients():
 def test_loss_decreases_on_one_scene():
     torch.manual_seed(0)
     model = PVRCNN(tiny_config()).train()
-    batch = scene(batch=1, seed=1)
+    batch = scene(batch=1, n=480, seed=1)
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     history = []
     for step in range(20):
