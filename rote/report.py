@@ -318,10 +318,11 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
            f"AP in %, KITTI metric, 40 recall points, depth ranges by camera z (Rote-DA's convention). "
            f"Self-training rows are the last round (R{rounds}).", ""]
     num_gt = evals["no_adaptation"]["num_gt"]
+    empty = [f"{c} {r}" for c in CLASSES for r in RANGES if num_gt[c][r] == 0]
     md += ["Ground-truth objects in target val: "
-           + ", ".join(f"{c} {num_gt[c]['0-80']}" for c in CLASSES) + " (0-80 m). A cell of a class without "
-           "ground truth in that range is 0, as in the KITTI devkit: " + "; ".join(
-               f"{c} {r}" for c in CLASSES for r in RANGES if num_gt[c][r] == 0) + ".", ""]
+           + ", ".join(f"{c} {num_gt[c]['0-80']}" for c in CLASSES) + " (0-80 m)."
+           + (" Cells without ground truth score 0, as in the KITTI devkit: " + "; ".join(empty) + "." if empty
+              else ""), ""]
 
     # Table 1 and its variants.
     md += ["## Table 1: adaptation kitti-like -> lyft-like", ""]

@@ -145,3 +145,19 @@ def test_bad_input(tmp_path, capsys):
     assert "rounds must be a positive integer" in capsys.readouterr().err
     assert main(["demo", "--out", str(tmp_path / "o"), "--stages", "source,bogus"]) == 2
     assert "unknown stage 'bogus'" in capsys.readouterr().err
+
+
+def test_report_without_the_ablation(demo, tmp_path):
+    from rote.demo import ABLATION_RUNS, MAIN_RUNS
+    from rote.report import write_report
+
+    out, res = demo
+    skip = {f"adapt-{r}" for r in ABLATION_RUNS}
+    records = {n: r for n, r in res["stages"].items() if n not in skip}
+    folders = {n: out / "cache" / r["folder"] for n, r in records.items()}
+    write_report(tmp_path, tiny_settings(runs=list(MAIN_RUNS)), folders, records, echo=False)
+    md = (tmp_path / "report.md").read_text()
+    assert "(not run: the demo ran without the ablation)" in md
+    assert [r[0] for r in _table(md, "### AP_BEV, strict IoU")][-1] == "Rote-DA"
+    assert len(_table(md, "## Pseudo-label precision and recall per round")) == len(MAIN_RUNS)
+    assert (tmp_path / "figures" / "pr_curves.png").stat().st_size > 5000
