@@ -92,9 +92,13 @@ def _settings(**kw) -> dict:
 def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, pof=True, fbs=True,
           continue_weights=False, epochs_per_round=1, train_split="train", val_split="val", beta=0.333,
           percentile=20, threshold=0.5, score_threshold=0.6, max_scans=None, device=None, progress=True,
-          batch_size=4) -> list[dict]:
+          batch_size=4, source_counts=None, source_scenes=None) -> list[dict]:
     """Run (or resume) the self-training loop; returns one record per round
-    (round 0 is the source model). See the module docstring for the files."""
+    (round 0 is the source model). See the module docstring for the files.
+
+    `source_counts` / `source_scenes`: the source domain's ground-truth
+    objects per class and number of scans for PO-F's caps (SPEC 3.2; see
+    :func:`rote.refine.source_statistics`); default: KITTI's train split."""
     from .data import KittiDataset
     from .io import load_detections, save_detections
     from .models import PointRCNN, load_checkpoint
@@ -119,6 +123,8 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
                          epochs_per_round=int(epochs_per_round), train_split=train_split, val_split=val_split,
                          beta=beta, percentile=percentile, threshold=threshold, score_threshold=score_threshold,
                          max_scans=max_scans)
+    if source_counts is not None or source_scenes is not None:
+        settings.update(source_counts=dict(source_counts or {}), source_scenes=source_scenes)
     out.mkdir(parents=True, exist_ok=True)
     spath = out / "adapt.json"
     if spath.is_file():
@@ -168,7 +174,7 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
                 from .refine import refine
 
                 pseudo = refine(dets, tgt, fbf=fbf, pof=pof, beta=beta, percentile=percentile, threshold=threshold,
-                                progress=progress)
+                                source_counts=source_counts, source_scenes=source_scenes, progress=progress)
                 report = str(pseudo.report)
                 pseudo = list(pseudo)
             elif method == "vanilla":

@@ -217,7 +217,7 @@ def stages_of(s: dict) -> list[Stage]:
                                                            "split": s["source"].get("split", "train")}, _run_sn),
     ]
     for run in s["runs"]:
-        out.append(Stage(f"adapt-{run}", ("source_model", "ppscore", "no_adaptation"),
+        out.append(Stage(f"adapt-{run}", ("source", "source_model", "ppscore", "no_adaptation"),
                          {**ADAPT_RUNS[run], **adapt_common}, partial(_run_adapt, run)))
     return out
 
@@ -460,9 +460,13 @@ def _run_adapt(name: str, ctx: Context, folder: Path) -> dict:
             tmp = dst.with_name(f".{dst.name}.tmp")
             shutil.copyfile(src, tmp)
             os.replace(tmp, dst)
+    from .refine import source_statistics
+
+    # PO-F's caps from the built-in source's own class rates, not KITTI's.
+    counts, scenes = source_statistics(ctx.data("source"), s["source"].get("split", "train"))
     records = adapt(_source_ckpt(ctx), ctx.data("ppscore"), runs, rounds=s["rounds"], method=run["method"],
                     fbf=run.get("fbf", True), pof=run.get("pof", True), fbs=run.get("fbs", True),
                     epochs_per_round=s["epochs_per_round"], max_scans=s["max_target_scans"], device=ctx.device,
-                    progress=ctx.progress)
+                    progress=ctx.progress, source_counts=counts, source_scenes=scenes)
     return {"rounds": len(records) - 1, "ap_bev_0_80_last": {c: v["0-80"] for c, v in
                                                                records[-1]["ap_bev_r40_strict"].items()}}

@@ -183,6 +183,22 @@ def _as_count(value, name: str, *, positive: bool = False) -> float:
     return v
 
 
+def source_statistics(dataset, split: str | None = "train", classes=("Car", "Pedestrian", "Cyclist")) -> tuple:
+    """(counts, scenes) of a labelled source dataset for :func:`class_caps`:
+    ground-truth objects per class over the scans of `split`, and the number
+    of scans. Use it when the source is not KITTI itself (e.g. the built-in
+    kitti-like world), whose per-scan class rates differ from KITTI's."""
+    from .data import KittiDataset
+
+    ds = dataset if isinstance(dataset, KittiDataset) else KittiDataset(dataset, split)
+    counts = {c: 0 for c in classes}
+    for fid in ds.frame_ids:
+        names = ds.labels(fid).names
+        for c in classes:
+            counts[c] += int(np.count_nonzero(names == c))
+    return counts, len(ds.frame_ids)
+
+
 def class_caps(source_counts=None, source_scenes=None, target_scenes=None, beta=0.333) -> dict:
     """Per-class caps of PO-F (SPEC 3.2): ``k_c = int(beta * N_c^S /
     N_scenes^S * N_scenes^T)`` (rounded down, as in the authors' code).

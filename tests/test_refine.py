@@ -401,3 +401,15 @@ def test_cli_refine(world, tmp_path):
     assert not any(p.name.endswith(".work") for p in tmp_path.iterdir())  # partial results cleaned up
     r = subprocess.run(cmd[:-2] + ["--beta", "-2"], capture_output=True, text=True, env=env, timeout=120)
     assert r.returncode == 2 and "beta" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_source_statistics_count_the_labels(world):
+    from rote.refine import source_statistics
+
+    ds = world[0] if isinstance(world, tuple) else world
+    counts, scenes = source_statistics(ds)
+    assert scenes == len(ds.frame_ids)
+    direct = {c: sum(int((ds.labels(f).names == c).sum()) for f in ds.frame_ids) for c in counts}
+    assert counts == direct and counts["Car"] > 0
+    caps = class_caps(counts, scenes, target_scenes=100, beta=0.5)
+    assert caps["Car"] == pytest.approx(0.5 * counts["Car"] / scenes * 100, abs=1)

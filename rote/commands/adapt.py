@@ -28,6 +28,9 @@ def register(subparsers) -> None:
     p.add_argument("--percentile", type=float, default=20, help="FB-F percentile (default 20)")
     p.add_argument("--threshold", type=float, default=0.5, help="FB-F PP-score threshold (default 0.5)")
     p.add_argument("--score-threshold", type=float, default=0.6, help="vanilla: minimum detection score (default 0.6)")
+    p.add_argument("--source-dataset", default=None,
+                   help="labelled source dataset whose class rates set PO-F's caps (default: KITTI's train statistics)")
+    p.add_argument("--source-split", default="train", help="split of --source-dataset (default train)")
     p.add_argument("--train-split", default="train")
     p.add_argument("--val-split", default="val")
     p.add_argument("--max-scans", type=int, default=None, help="use the first N target train scans only")
@@ -43,12 +46,18 @@ def run(args) -> int:
         raise ValueError("--epochs-per-round must be positive")
     if args.max_scans is not None and args.max_scans < 1:
         raise ValueError("--max-scans must be positive")
+    counts = scenes = None
+    if args.source_dataset:
+        from ..refine import source_statistics
+
+        counts, scenes = source_statistics(args.source_dataset, args.source_split)
     records = adapt(args.source_ckpt, args.target, args.out, rounds=args.rounds, method=args.method,
                     fbf=not args.no_fbf, pof=not args.no_pof, fbs=not args.no_fbs,
                     continue_weights=args.continue_weights, epochs_per_round=args.epochs_per_round,
                     train_split=args.train_split, val_split=args.val_split, beta=args.beta,
                     percentile=args.percentile, threshold=args.threshold, score_threshold=args.score_threshold,
-                    max_scans=args.max_scans, device=args.device, progress=not args.no_progress)
+                    max_scans=args.max_scans, device=args.device, progress=not args.no_progress,
+                    source_counts=counts, source_scenes=scenes)
     print("\nround  " + "  ".join(f"{c:>10}" for c in records[0]["ap_bev_r40_strict"]) + "   (AP_BEV R40 strict, 0-80 m)")
     for rec in records:
         aps = rec["ap_bev_r40_strict"]
