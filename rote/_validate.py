@@ -39,6 +39,22 @@ def as_points(array, name: str = "points", *, allow_empty: bool = True) -> np.nd
     return np.ascontiguousarray(arr, dtype=np.float32)
 
 
+def as_count(value, name: str, minimum: int = 1) -> int:
+    """`value` as an int >= minimum (ints, numpy/torch integer scalars; not
+    bools or floats), or a ValueError naming `name`."""
+    import operator
+
+    if isinstance(value, bool):
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    try:
+        v = operator.index(value)
+    except TypeError:
+        raise ValueError(f"{name} must be an integer, got {value!r}") from None
+    if v < minimum:
+        raise ValueError(f"{name} must be at least {minimum}, got {v}")
+    return int(v)
+
+
 def as_finite(value, name: str) -> float:
     """`value` as a finite float, or a ValueError naming `name`."""
     try:

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from . import _core
-from ._validate import as_radius, as_threads
+from ._validate import as_count, as_radius, as_threads
 from .boxes import as_lidar_boxes
 from .boxes import nms as _boxes_nms
 
@@ -83,17 +83,9 @@ def _as_cloud(x, name: str) -> tuple[np.ndarray, torch.device, bool]:
 
 
 def _as_count(value, name: str, minimum: int = 1) -> int:
-    if isinstance(value, bool):
-        raise ValueError(f"{name} must be an integer, got {value!r}")
     if isinstance(value, torch.Tensor) and value.numel() == 1 and not value.dtype.is_floating_point:
         value = value.item()
-    try:
-        v = operator.index(value)
-    except TypeError:
-        raise ValueError(f"{name} must be an integer, got {value!r}") from None
-    if v < minimum:
-        raise ValueError(f"{name} must be at least {minimum}, got {v}")
-    return v
+    return as_count(value, name, minimum)
 
 
 def _same_batching(a: bool, b: bool, names: str) -> None:

@@ -36,7 +36,6 @@ so a GPU forward pays one device-to-host copy of the indices per new key.
 from __future__ import annotations
 
 import math
-import operator
 from typing import NamedTuple
 
 import numpy as np
@@ -44,7 +43,7 @@ import torch
 from torch import nn
 
 from . import _core
-from ._validate import as_points, as_threads
+from ._validate import as_count, as_points, as_threads
 
 __all__ = [
     "Voxels",
@@ -62,15 +61,7 @@ __all__ = [
 
 
 def _as_int(value, name: str, *, minimum: int) -> int:
-    if isinstance(value, bool):
-        raise ValueError(f"{name} must be an integer, got {value!r}")
-    try:
-        out = operator.index(value)
-    except TypeError:
-        raise ValueError(f"{name} must be an integer, got {value!r}") from None
-    if out < minimum:
-        raise ValueError(f"{name} must be at least {minimum}, got {out}")
-    return int(out)
+    return as_count(value, name, minimum)
 
 
 def _triple(value, name: str, *, minimum: int) -> tuple[int, int, int]:
