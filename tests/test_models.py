@@ -11,6 +11,7 @@ import torch
 from rote.models import PointRCNN, load_config
 from rote.models.box_coding import PointResidualCoder, RoIResidualCoder, box_corners, to_canonical
 from rote.models.pointnet2 import FeaturePropagation, SetAbstraction
+from _scenes import toy_scene
 
 
 def tiny_config():
@@ -39,21 +40,8 @@ def tiny_config():
 
 def scene(batch=2, n=512, seed=0):
     """Random ground clutter plus two cars and a pedestrian made of points."""
-    g = torch.Generator().manual_seed(seed)
-    boxes = torch.tensor([[12.0, 2.0, -0.9, 3.9, 1.6, 1.5, 0.4, 1], [25.0, -6.0, -0.9, 4.2, 1.7, 1.6, -1.2, 1],
-                          [8.0, -3.0, -0.8, 0.8, 0.6, 1.7, 0.0, 2]])
-    pts = []
-    for b in range(batch):
-        clutter = torch.rand(n // 2, 3, generator=g) * torch.tensor([40.0, 30.0, 0.2]) + torch.tensor([0, -15, -1.7])
-        objs = []
-        for box in boxes:
-            local = (torch.rand(n // 6, 3, generator=g) - 0.5) * box[3:6] * 0.95
-            c, s = math.cos(box[6]), math.sin(box[6])
-            xy = torch.stack([local[:, 0] * c - local[:, 1] * s, local[:, 0] * s + local[:, 1] * c], 1)
-            objs.append(torch.cat([xy + box[:2], local[:, 2:] + box[2]], 1))
-        p = torch.cat([clutter] + objs)
-        pts.append(p[:n])
-    return {"points": torch.stack(pts), "gt_boxes": boxes[None].repeat(batch, 1, 1)}
+    return toy_scene([[12.0, 2.0, -0.9, 3.9, 1.6, 1.5, 0.4, 1], [25.0, -6.0, -0.9, 4.2, 1.7, 1.6, -1.2, 1],
+                      [8.0, -3.0, -0.8, 0.8, 0.6, 1.7, 0.0, 2]], [40.0, 30.0, 0.2], [0.0, -15.0, -1.7], batch, n, seed)
 
 
 # --------------------------------------------------------------------------- configs

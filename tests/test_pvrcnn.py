@@ -14,6 +14,7 @@ from rote.models import PVRCNN, load_pvrcnn_config
 from rote.models.pvrcnn import LOSS_KEYS
 from rote.models.pvrcnn_anchor import ResidualCoder, assign_class, make_anchors
 from rote.models.pvrcnn_parts import bev_interpolate, roi_grid_points, voxel_centres
+from _scenes import toy_scene
 
 
 def tiny_config():
@@ -40,20 +41,8 @@ def tiny_config():
 
 def scene(batch=2, n=720, seed=0):
     """Ground clutter plus two cars and a pedestrian made of points (B, n, 3)."""
-    g = torch.Generator().manual_seed(seed)
-    boxes = torch.tensor([[10.0, 2.0, -0.9, 3.9, 1.6, 1.5, 0.4, 1], [18.0, -6.0, -0.9, 4.2, 1.7, 1.6, -1.2, 1],
-                          [6.0, -3.0, -0.8, 0.8, 0.6, 1.7, 0.0, 2]])
-    pts = []
-    for _ in range(batch):
-        clutter = torch.rand(n // 2, 3, generator=g) * torch.tensor([25.0, 25.0, 0.2]) + torch.tensor([0, -12.5, -1.7])
-        objs = []
-        for box in boxes:
-            local = (torch.rand(n // 6, 3, generator=g) - 0.5) * box[3:6] * 0.95
-            c, s = math.cos(box[6]), math.sin(box[6])
-            xy = torch.stack([local[:, 0] * c - local[:, 1] * s, local[:, 0] * s + local[:, 1] * c], 1)
-            objs.append(torch.cat([xy + box[:2], local[:, 2:] + box[2]], 1))
-        pts.append(torch.cat([clutter] + objs)[:n])
-    return {"points": torch.stack(pts), "gt_boxes": boxes[None].repeat(batch, 1, 1)}
+    return toy_scene([[10.0, 2.0, -0.9, 3.9, 1.6, 1.5, 0.4, 1], [18.0, -6.0, -0.9, 4.2, 1.7, 1.6, -1.2, 1],
+                      [6.0, -3.0, -0.8, 0.8, 0.6, 1.7, 0.0, 2]], [25.0, 25.0, 0.2], [0.0, -12.5, -1.7], batch, n, seed)
 
 
 # --------------------------------------------------------------------------- configs
