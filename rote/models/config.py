@@ -108,25 +108,32 @@ def _check_values(cfg: dict) -> None:
         raise ValueError("config: model.point_head.fbs.preset must be 'paper' or 'reference'")
 
 
-def load_config(spec="small") -> dict:
-    """A validated config dict from a built-in name, a YAML path or a dict."""
-    reference = _read_yaml(CONFIG_DIR / BUILTIN["paper"])
+def load_validated(spec, builtin: dict, check_values) -> dict:
+    """A config dict from a built-in name (a key of `builtin`), a YAML path
+    or a dict, checked key by key against the built-in ``paper`` config and
+    then by `check_values`; errors name the source."""
+    reference = _read_yaml(CONFIG_DIR / builtin["paper"])
     if isinstance(spec, dict):
         cfg = copy.deepcopy(spec)
         source = "the given config"
     else:
         name = os.fspath(spec)
-        if name in BUILTIN:
-            path = CONFIG_DIR / BUILTIN[name]
+        if name in builtin:
+            path = CONFIG_DIR / builtin[name]
         elif name.endswith((".yaml", ".yml")) or os.path.sep in name or os.path.exists(name):
             path = Path(name)
         else:
-            raise ValueError(f"unknown config {name!r}: use {' or '.join(BUILTIN)}, or a path to a YAML file")
+            raise ValueError(f"unknown config {name!r}: use {' or '.join(builtin)}, or a path to a YAML file")
         cfg = _read_yaml(path)
         source = str(path)
     try:
         _check(cfg, reference, "")
-        _check_values(cfg)
+        check_values(cfg)
     except ValueError as exc:
         raise ValueError(f"{source}: {exc}") from None
     return cfg
+
+
+def load_config(spec="small") -> dict:
+    """A validated config dict from a built-in name, a YAML path or a dict."""
+    return load_validated(spec, BUILTIN, _check_values)

@@ -26,16 +26,12 @@ keys of ``rote/configs/pvrcnn_paper.yaml``.
 
 from __future__ import annotations
 
-import copy
-import os
-from pathlib import Path
-
 import numpy as np
 import torch
 from torch import nn
 
 from ..sparse import SparseTensor, mean_voxel_features, voxel_grid_shape, voxelize
-from .config import CONFIG_DIR, _check, _read_yaml
+from .config import load_validated
 from .point_head import fc_layers
 from .pointnet2 import _ops
 from .pointrcnn import PointRCNN
@@ -78,24 +74,7 @@ def _check_pvrcnn_values(cfg: dict) -> None:
 
 def load_pvrcnn_config(spec="small") -> dict:
     """A validated PV-RCNN config dict from ``paper``, ``small``, a YAML path or a dict."""
-    reference = _read_yaml(CONFIG_DIR / PVRCNN_BUILTIN["paper"])
-    if isinstance(spec, dict):
-        cfg, source = copy.deepcopy(spec), "the given config"
-    else:
-        name = os.fspath(spec)
-        if name in PVRCNN_BUILTIN:
-            path = CONFIG_DIR / PVRCNN_BUILTIN[name]
-        elif name.endswith((".yaml", ".yml")) or os.path.sep in name or os.path.exists(name):
-            path = Path(name)
-        else:
-            raise ValueError(f"unknown config {name!r}: use paper or small, or a path to a YAML file")
-        cfg, source = _read_yaml(path), str(path)
-    try:
-        _check(cfg, reference, "")
-        _check_pvrcnn_values(cfg)
-    except ValueError as exc:
-        raise ValueError(f"{source}: {exc}") from None
-    return cfg
+    return load_validated(spec, PVRCNN_BUILTIN, _check_pvrcnn_values)
 
 
 # ---------------------------------------------------------------- model
