@@ -31,6 +31,24 @@ from .pointnet2 import PointNet2MSG, _ops
 from .roi_head import RoIHead
 
 
+def nms_proposals(boxes_of, scores, labels, cfg):
+    """Per scan b: the `nms_pre` top-scoring candidates, whose boxes
+    ``boxes_of(b, top)`` gives, through rotated BEV NMS, at most `nms_post`
+    kept. Returns rois (R, 7), labels (R,) 1-based, scores (R,), batch index (R,)."""
+    rois, roi_labels, roi_scores, index = [], [], [], []
+    for b in range(scores.shape[0]):
+        s = scores[b]
+        top = torch.topk(s, min(cfg["nms_pre"], len(s))).indices
+        boxes = boxes_of(b, top)
+        keep = _ops().nms(boxes.detach().cpu().double(), s[top].detach().cpu().double(), cfg["nms_thresh"])
+        keep = torch.as_tensor(keep, dtype=torch.int64)[: cfg["nms_post"]].to(boxes.device)
+        rois.append(boxes[keep])
+        roi_labels.append(labels[b, top][keep] + 1)
+        roi_scores.append(s[top][keep])
+        index.append(torch.full((len(keep),), b, dtype=torch.int64, device=boxes.device))
+    return torch.cat(rois), torch.cat(roi_labels), torch.cat(roi_scores), torch.cat(index)
+
+
 class PointRCNN(nn.Module):
     def __init__(self, config="small"):
         super().__init__()
@@ -56,18 +74,9 @@ class PointRCNN(nn.Module):
         Returns rois (R, 7), labels (R,) 1-based, scores (R,), batch index (R,)."""
         cfg = self.config["model"]["proposal"]["train" if self.training else "test"]
         scores, labels = torch.sigmoid(cls_logits).max(dim=2)
-        rois, roi_labels, roi_scores, index = [], [], [], []
-        for b in range(xyz.shape[0]):
-            s = scores[b]
-            top = torch.topk(s, min(cfg["nms_pre"], len(s))).indices
-            boxes = self.point_head.coder.decode(box_codes[b, top].float(), xyz[b, top], labels[b, top])
-            keep = _ops().nms(boxes.detach().cpu().double(), s[top].detach().cpu().double(), cfg["nms_thresh"])
-            keep = torch.as_tensor(keep, dtype=torch.int64)[: cfg["nms_post"]].to(xyz.device)
-            rois.append(boxes[keep])
-            roi_labels.append(labels[b, top][keep] + 1)
-            roi_scores.append(s[top][keep])
-            index.append(torch.full((len(keep),), b, dtype=torch.int64, device=xyz.device))
-        return torch.cat(rois), torch.cat(roi_labels), torch.cat(roi_scores), torch.cat(index)
+        return nms_proposals(
+            lambda b, top: self.point_head.coder.decode(box_codes[b, top].float(), xyz[b, top], labels[b, top]),
+            scores, labels, cfg)
 
     # ------------------------------------------------------------------ forward
     def forward(self, batch: dict):

@@ -34,7 +34,7 @@ from ..sparse import SparseTensor, mean_voxel_features, voxel_grid_shape, voxeli
 from .config import load_validated
 from .point_head import fc_layers
 from .pointnet2 import _ops
-from .pointrcnn import PointRCNN
+from .pointrcnn import PointRCNN, nms_proposals
 from .pvrcnn_anchor import AnchorHead
 from .pvrcnn_parts import BEVBackbone, Backbone3D, RoIGridHead, VoxelSetAbstraction, height_compression, keypoint_labels
 
@@ -154,20 +154,12 @@ class PVRCNN(nn.Module):
         Returns rois (R, 7), labels (R,) 1-based, scores (R,), batch index (R,)."""
         cfg = self.config["model"]["proposal"]["train" if self.training else "test"]
         scores, labels = torch.sigmoid(cls_logits).max(dim=2)
-        ops = _ops()
-        rois, roi_labels, roi_scores, index = [], [], [], []
-        for b in range(cls_logits.shape[0]):
-            s = scores[b]
-            top = torch.topk(s, min(cfg["nms_pre"], len(s))).indices
+
+        def boxes_of(b, top):
             bx = boxes[b, top].float()
-            bx = torch.cat([bx[:, :3], bx[:, 3:6].clamp(min=1e-3), bx[:, 6:]], dim=1)
-            keep = ops.nms(bx.cpu().double(), s[top].cpu().double(), cfg["nms_thresh"])[: cfg["nms_post"]]
-            keep = keep.to(bx.device)
-            rois.append(bx[keep])
-            roi_labels.append(labels[b, top][keep] + 1)
-            roi_scores.append(s[top][keep])
-            index.append(torch.full((len(keep),), b, dtype=torch.int64, device=bx.device))
-        return torch.cat(rois), torch.cat(roi_labels), torch.cat(roi_scores), torch.cat(index)
+            return torch.cat([bx[:, :3], bx[:, 3:6].clamp(min=1e-3), bx[:, 6:]], dim=1)
+
+        return nms_proposals(boxes_of, scores, labels, cfg)
 
     # ---------------------------------------------------------------- forward
     def forward(self, batch: dict):
