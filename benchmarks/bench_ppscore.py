@@ -11,8 +11,12 @@ build and query for
 
 checks that every method gives the same counts (SciPy counts distance <= r,
 so it gets np.nextafter(r, 0)), and prints seconds, ratios and memory.
+Every method is run --repeat times (default 3) and its fastest run is
+reported: the first run of a process also pays one-off costs (the kernel
+handing out fresh memory, thread start-up) that a job scoring thousands of
+scans pays once.
 
-    python benchmarks/bench_ppscore.py [--points 1500000] [--scan 120000] [--threads N]
+    python benchmarks/bench_ppscore.py [--points 1500000] [--scan 120000] [--threads N] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -42,6 +46,12 @@ def cpu_timed(fn):
     c0, t0 = time.process_time(), time.perf_counter()
     out = fn()
     return out, time.perf_counter() - t0, time.process_time() - c0
+
+
+def fastest(repeat, fn, total):
+    """The result of the fastest of `repeat` calls of fn, by total(result)."""
+    runs = [fn() for _ in range(max(1, repeat))]
+    return min(runs, key=total)
 
 
 def peak_rss_mb() -> float:
@@ -114,6 +124,7 @@ def main() -> None:
     ap.add_argument("--radius", type=float, default=0.3)
     ap.add_argument("--threads", type=int, default=None, help="rote threads (default: all cores)")
     ap.add_argument("--skip-open3d", action="store_true")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per method; the fastest is reported")
     args = ap.parse_args()
 
     print(f"workload: {args.traversals} traversals x {args.points:,} points, scan {args.scan:,} points, "
@@ -123,7 +134,8 @@ def main() -> None:
     input_bytes = sum(t.nbytes for t in travs)
     print(f"  generated in {dt:.1f} s; peak RSS after generation {peak_rss_mb():.0f} MB")
 
-    rc, tau, rb, rq, rs, rt, rcpu, mem = run_rote(travs, scan, args.radius, args.threads)
+    rc, tau, rb, rq, rs, rt, rcpu, mem = fastest(args.repeat, lambda: run_rote(travs, scan, args.radius, args.threads),
+                                                 lambda run: run[5])
     rows = [("rote (grid, OpenMP)", rb, rq, rt, rcpu)]
     print(f"  rote: counts in {rq:.3f} s, counts + PP-score in {rs:.3f} s; compute_ppscore end to end {rt:.3f} s")
     print(f"  rote index memory: {mem / 1e6:.1f} MB = {mem / n_ref:.2f} bytes per reference point "
@@ -131,11 +143,13 @@ def main() -> None:
 
     results = {}
     for workers in (1, -1):
-        (c, b, q), _, cpu = cpu_timed(lambda: run_scipy(travs, scan, args.radius, workers))
+        (c, b, q), _, cpu = fastest(args.repeat, lambda: cpu_timed(lambda: run_scipy(travs, scan, args.radius, workers)),
+                                    lambda run: run[0][1] + run[0][2])
         results[f"scipy cKDTree workers={workers}"] = c
         rows.append((f"scipy cKDTree workers={workers}", b, q, b + q, cpu))
     if not args.skip_open3d:
-        (c, b, q), _, cpu = cpu_timed(lambda: run_open3d(travs, scan, args.radius))
+        (c, b, q), _, cpu = fastest(args.repeat, lambda: cpu_timed(lambda: run_open3d(travs, scan, args.radius)),
+                                    lambda run: run[0][1] + run[0][2])
         results["open3d NearestNeighborSearch"] = c
         rows.append(("open3d NearestNeighborSearch", b, q, b + q, cpu))
 
@@ -154,7 +168,8 @@ def main() -> None:
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"(load average {load:.1f} on {os.cpu_count()} cores during the run: on a busy machine the wall-time "
           "ratios of the multi-threaded methods shrink; CPU seconds are the work done)")
-    print(f"\n(rote total = compute_ppscore end to end: index build + counts + score.) "
+    print(f"\n(rote total = compute_ppscore end to end: index build + counts + score; fastest of {args.repeat} runs "
+          "for every method.) "
           f"Peak RSS of this process: {peak_rss_mb():.0f} MB")
     scipy_total = rows[1][3]
     print(f"A Lyft-sized target set (12,000 scans), each scored against a fresh index of this size: "

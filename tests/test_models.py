@@ -126,6 +126,23 @@ def test_point_residual_coder_round_trip():
         PointResidualCoder([[1, 2]])
 
 
+def test_point_residual_coder_axis_heading_ignores_the_front():
+    coder = PointResidualCoder([[3.9, 1.6, 1.56], [0.8, 0.6, 1.73]], heading_code="axis")
+    boxes = random_boxes(60, 3)
+    pts = boxes[:, :3] + torch.randn(60, 3) * 0.5
+    labels = torch.randint(0, 2, (60,))
+    codes = coder.encode(boxes, pts, labels)
+    turned = boxes.clone()
+    turned[:, 6] += math.pi  # the same box facing the other way
+    assert torch.allclose(coder.encode(turned, pts, labels), codes, atol=1e-5)
+    back = coder.decode(codes, pts, labels)
+    assert torch.allclose(back[:, :6], boxes[:, :6], atol=1e-4)
+    assert (back[:, 6] >= -math.pi / 2).all() and (back[:, 6] < math.pi / 2).all()
+    assert torch.allclose(torch.sin(back[:, 6] - boxes[:, 6]), torch.zeros(60), atol=1e-5)  # same axis
+    with pytest.raises(ValueError, match="heading_code"):
+        PointResidualCoder([[1, 2, 3]], heading_code="bins")
+
+
 def test_roi_coder_round_trip_and_canonical_frame():
     rois, boxes = random_boxes(40, 1), random_boxes(40, 2)
     boxes[:, :3] = rois[:, :3] + torch.randn(40, 3) * 0.3

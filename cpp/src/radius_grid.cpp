@@ -4,9 +4,26 @@
 #include <limits>
 #include <memory>
 #include <numeric>
+#include <new>
 #include <omp.h>
+#include <stdlib.h>
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
 
 namespace rote {
+
+void* allocate_large(std::size_t bytes) {
+  constexpr std::size_t kHugePage = std::size_t(2) << 20;
+  void* p = nullptr;
+  if (posix_memalign(&p, kHugePage, bytes) != 0) throw std::bad_alloc();
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+  madvise(p, bytes / kHugePage * kHugePage, MADV_HUGEPAGE);  // a hint: failure only costs speed
+#endif
+  return p;
+}
+
+void free_large(void* p) noexcept { free(p); }
 
 namespace {
 // Cells are 2r (1 + margin): rounding in the cell computation can then never

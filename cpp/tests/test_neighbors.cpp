@@ -55,6 +55,20 @@ TEST(RadiusGrid, MatchesBruteForceOnRandomClouds) {
   }
 }
 
+TEST(RadiusGrid, LargeCloudOnHugePageBlocks) {
+  // 400,000 points: the index arrays exceed kLargeBlock and take the
+  // 2 MiB-aligned allocation path; counts must not care.
+  std::mt19937 rng(7);
+  const Cloud pts = random_cloud(400000, 40.0f, rng);
+  const Cloud queries = random_cloud(300, 40.0f, rng);
+  rote::RadiusGrid grid(view(pts), 0.5, /*keep_indices=*/true);
+  std::vector<std::int32_t> got(queries.size() / 3);
+  grid.count(view(queries), got.data());
+  for (std::size_t i = 0; i < got.size(); ++i) ASSERT_EQ(got[i], brute_count(pts, &queries[3 * i], 0.5)) << i;
+  rote::UninitializedVector<float> block(rote::kLargeBlock / sizeof(float) + 1);
+  EXPECT_EQ(reinterpret_cast<std::uintptr_t>(block.data()) % (std::uintptr_t(2) << 20), 0u);
+}
+
 TEST(RadiusGrid, FarFromOriginAndDuplicates) {
   std::mt19937 rng(2);
   Cloud pts = random_cloud(2000, 3.0f, rng, 1.0e4f);

@@ -18,6 +18,7 @@ model:
     cls_fc: [64, 64]
     reg_fc: [64, 64]
     gt_extra_width: [0.2, 0.2, 0.2]   # metres added to each box size; points in the margin are ignored
+    heading_code: axis          # axis: (cos 2t, sin 2t), front-blind; direction: (cos t, sin t) as OpenPCDet
     focal_alpha: 0.25
     focal_gamma: 2.0
     cls_weight: 1.0

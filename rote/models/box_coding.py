@@ -34,18 +34,31 @@ def box_corners(boxes: torch.Tensor) -> torch.Tensor:
     return rotate_z(local, boxes[..., 6]) + boxes[..., None, 0:3]
 
 
+HEADING_CODES = ("direction", "axis")
+
+
 class PointResidualCoder:
     """Boxes relative to a point and a class mean size (OpenPCDet's
     PointResidualCoder with mean sizes): centre offsets over the anchor's
-    diagonal (z over its height), log size ratios, cos and sin of the
-    heading. 8 numbers per box."""
+    diagonal (z over its height), log size ratios, and the heading as cos
+    and sin. 8 numbers per box.
+
+    ``heading_code="direction"`` codes (cos t, sin t), as OpenPCDet does;
+    ``"axis"`` codes (cos 2t, sin 2t), the box's axis without its front: a
+    point that cannot tell a car's front from its back (one side seen, a
+    symmetric shape) then has one right answer instead of two opposite ones
+    whose average is no heading at all. Box overlap, and so AP, does not
+    depend on the front; decoded headings lie in [-pi/2, pi/2)."""
 
     code_size = 8
 
-    def __init__(self, mean_sizes):
+    def __init__(self, mean_sizes, heading_code: str = "direction"):
         self.mean_sizes = torch.as_tensor(mean_sizes, dtype=torch.float32)
         if self.mean_sizes.ndim != 2 or self.mean_sizes.shape[1] != 3 or (self.mean_sizes <= 0).any():
             raise ValueError(f"mean_sizes must be one positive (dx, dy, dz) per class, got {mean_sizes}")
+        if heading_code not in HEADING_CODES:
+            raise ValueError(f"heading_code must be one of {', '.join(HEADING_CODES)}, got {heading_code!r}")
+        self.heading_factor = 2.0 if heading_code == "axis" else 1.0
 
     def _anchor(self, labels, like):
         return self.mean_sizes.to(like.device, like.dtype)[labels]
@@ -57,14 +70,18 @@ class PointResidualCoder:
         d = boxes[:, 0:3] - points[:, 0:3]
         return torch.stack([d[:, 0] / diag, d[:, 1] / diag, d[:, 2] / a[:, 2],
                             torch.log(boxes[:, 3] / a[:, 0]), torch.log(boxes[:, 4] / a[:, 1]),
-                            torch.log(boxes[:, 5] / a[:, 2]), torch.cos(boxes[:, 6]), torch.sin(boxes[:, 6])], dim=1)
+                            torch.log(boxes[:, 5] / a[:, 2]), torch.cos(self.heading_factor * boxes[:, 6]),
+                            torch.sin(self.heading_factor * boxes[:, 6])], dim=1)
 
     def decode(self, codes, points, labels):
         a = self._anchor(labels, codes)
         diag = torch.sqrt(a[:, 0] ** 2 + a[:, 1] ** 2)
         xyz = points[:, 0:3] + torch.stack([codes[:, 0] * diag, codes[:, 1] * diag, codes[:, 2] * a[:, 2]], dim=1)
         size = torch.exp(codes[:, 3:6].clamp(max=6.0)) * a
-        return torch.cat([xyz, size, torch.atan2(codes[:, 7], codes[:, 6])[:, None]], dim=1)
+        heading = torch.atan2(codes[:, 7], codes[:, 6]) / self.heading_factor
+        if self.heading_factor != 1.0:
+            heading = limit_period(heading, 0.5, math.pi)  # atan2's +pi/2 end folds to -pi/2
+        return torch.cat([xyz, size, heading[:, None]], dim=1)
 
 
 class RoIResidualCoder:

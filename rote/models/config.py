@@ -104,6 +104,8 @@ def _check_values(cfg: dict) -> None:
         if unknown:
             raise ValueError(f"config: data.augment.gt_sampling.{key} names unknown class {unknown[0]!r} "
                              f"(model.classes: {', '.join(m['classes'])})")
+    if m["point_head"]["heading_code"] not in ("direction", "axis"):
+        raise ValueError("config: model.point_head.heading_code must be 'direction' or 'axis'")
     if m["point_head"]["fbs"]["preset"] not in ("paper", "reference"):
         raise ValueError("config: model.point_head.fbs.preset must be 'paper' or 'reference'")
 

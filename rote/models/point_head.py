@@ -48,7 +48,7 @@ class PointHead(nn.Module):
         super().__init__()
         self.num_classes = num_classes
         self.cfg = cfg
-        self.coder = PointResidualCoder(mean_sizes)
+        self.coder = PointResidualCoder(mean_sizes, cfg["heading_code"])
         self.cls_layers = fc_layers(in_channels, cfg["cls_fc"], num_classes)
         self.reg_layers = fc_layers(in_channels, cfg["reg_fc"], self.coder.code_size)
         # Start with a low foreground probability (focal loss convention).

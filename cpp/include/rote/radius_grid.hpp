@@ -30,6 +30,14 @@ namespace rote {
 
 using Cell = std::array<std::int64_t, 3>;
 
+// Large blocks (index arrays of tens of megabytes) on 2 MiB boundaries,
+// with transparent huge pages requested where the kernel offers them: the
+// first write to a fresh array then takes one page fault per 2 MiB instead
+// of one per 4 KiB, which was a visible part of building a large index.
+void* allocate_large(std::size_t bytes);
+void free_large(void* p) noexcept;
+constexpr std::size_t kLargeBlock = std::size_t(4) << 20;
+
 // std::allocator whose resize() leaves new elements uninitialised: index
 // arrays of hundreds of megabytes are written right after, so zeroing them
 // first would only cost time.
@@ -43,6 +51,17 @@ struct UninitializedAllocator : std::allocator<T> {
   UninitializedAllocator() = default;
   template <typename U>
   UninitializedAllocator(const UninitializedAllocator<U>&) noexcept {}
+  T* allocate(std::size_t n) {
+    if (n * sizeof(T) < kLargeBlock) return std::allocator<T>::allocate(n);
+    return static_cast<T*>(allocate_large(n * sizeof(T)));
+  }
+  void deallocate(T* p, std::size_t n) noexcept {
+    if (n * sizeof(T) < kLargeBlock) {
+      std::allocator<T>::deallocate(p, n);
+    } else {
+      free_large(p);
+    }
+  }
   template <typename U>
   void construct(U* p) noexcept {
     ::new (static_cast<void*>(p)) U;
