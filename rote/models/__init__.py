@@ -1,9 +1,14 @@
-"""3D detectors on rote's core: PointRCNN (:class:`PointRCNN`), its PointNet++
-blocks (:mod:`rote.models.pointnet2`), box coding and the YAML configs
-(:func:`load_config`; ``paper`` and ``small`` ship in ``rote/configs/``)."""
+"""3D detectors on rote's core: PointRCNN (:class:`PointRCNN`, configs from
+:func:`load_config`) and PV-RCNN (:class:`PVRCNN`, :func:`load_pvrcnn_config`),
+their building blocks, and :mod:`rote.models.detectors`, which maps a detector
+name (``pointrcnn``, ``pvrcnn``) to its class and config loader and reads any
+rote checkpoint (:func:`load_checkpoint`, :func:`load_model`). The ``paper``
+and ``small`` configs of each ship in ``rote/configs/``."""
 
 from .config import BUILTIN, CONFIG_DIR, load_config
-from .pointrcnn import PointRCNN, load_checkpoint
-from .pvrcnn import PVRCNN, load_pvrcnn_config  # noqa: F401 (PV-RCNN, rote/configs/pvrcnn_*.yaml)
+from .detectors import DETECTORS, Detector, get_detector, load_checkpoint, load_model
+from .pointrcnn import PointRCNN
+from .pvrcnn import PVRCNN, load_pvrcnn_config
 
-__all__ = ["BUILTIN", "CONFIG_DIR", "PointRCNN", "load_checkpoint", "load_config"]
+__all__ = ["BUILTIN", "CONFIG_DIR", "DETECTORS", "Detector", "PVRCNN", "PointRCNN", "get_detector", "load_checkpoint",
+           "load_config", "load_model", "load_pvrcnn_config"]

@@ -131,19 +131,22 @@ class PointRCNN(nn.Module):
 
     # ------------------------------------------------------------------ checkpoints
     def checkpoint(self) -> dict:
-        return {"config": copy.deepcopy(self.config), "model": self.state_dict(), "format": "rote.PointRCNN/1"}
+        return {"config": copy.deepcopy(self.config), "model": self.state_dict(), "format": FORMAT}
 
     @classmethod
     def from_checkpoint(cls, ckpt, map_location="cpu") -> "PointRCNN":
         """A model from a checkpoint dict or file (``rote train`` writes them)."""
-        if not isinstance(ckpt, dict):
-            ckpt = load_checkpoint(ckpt, map_location)
+        ckpt = checkpoint_of_format(ckpt, FORMAT, map_location)
         model = cls(ckpt["config"])
         model.load_state_dict(ckpt["model"])
         return model
 
 
-def load_checkpoint(path, map_location="cpu") -> dict:
+FORMAT = "rote.PointRCNN/1"
+
+
+def read_checkpoint(path, map_location="cpu") -> dict:
+    """The dict of a checkpoint file, of whichever rote detector (its ``format`` says which)."""
     import os
 
     path = os.fspath(path)
@@ -153,6 +156,25 @@ def load_checkpoint(path, map_location="cpu") -> dict:
         ckpt = torch.load(path, map_location=map_location, weights_only=False)
     except Exception as exc:
         raise ValueError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != "rote.PointRCNN/1":
-        raise ValueError(f"{path} is not a rote PointRCNN checkpoint")
+    if not isinstance(ckpt, dict):
+        raise ValueError(f"{path} is not a rote checkpoint (it holds a {type(ckpt).__name__}, not a dict)")
     return ckpt
+
+
+def checkpoint_of_format(ckpt, fmt: str, map_location="cpu") -> dict:
+    """`ckpt` (a dict or a file) when its ``format`` is `fmt`, else a ValueError
+    naming the format it has (a PV-RCNN file given to PointRCNN, say)."""
+    source = "the checkpoint" if isinstance(ckpt, dict) else str(ckpt)
+    if not isinstance(ckpt, dict):
+        ckpt = read_checkpoint(ckpt, map_location)
+    found = ckpt.get("format")
+    if found != fmt:
+        name = fmt.split(".", 1)[1].split("/", 1)[0]
+        what = f"a {found} checkpoint" if isinstance(found, str) and found.startswith("rote.") else "not a rote checkpoint"
+        raise ValueError(f"{source} is not a rote {name} checkpoint ({what}; rote.models.load_model reads any)")
+    return ckpt
+
+
+def load_checkpoint(path, map_location="cpu") -> dict:
+    """The dict of a PointRCNN checkpoint file (:func:`rote.models.load_checkpoint` takes any detector's)."""
+    return checkpoint_of_format(path, FORMAT, map_location)
