@@ -7,12 +7,14 @@ Methods:
 
 * ``rote-da``: pseudo-labels refined by PO-F and FB-F (:func:`rote.refine.refine`),
   fine-tuning with FB-S on the point head (``fbf``, ``pof``, ``fbs`` switch
-  each part off, for the paper's ablation);
+  each part off, for the paper's ablation). PV-RCNN has no point
+  classification stage for FB-S: there rote-da is PO-F + FB-F (SPEC 5);
 * ``vanilla``: every detection scoring at least ``score_threshold``, no filtering;
 * ``st3d``: ST3D's pseudo-label machinery (score thresholds and the memory
   bank with consistency ensembling, :mod:`rote.baselines`).
 
-Fine-tuning starts from the source checkpoint every round (the authors'
+The detector (PointRCNN or PV-RCNN) is the source checkpoint's. Fine-tuning
+starts from the source checkpoint every round (the authors'
 code: only the pseudo-labels carry progress) or, with ``continue_weights``,
 from the previous round's model.
 
@@ -51,7 +53,7 @@ def _eval_round(model_path, target, split, out_dir: Path, *, device, progress, b
     from .eval import io as eval_io
     from .eval.kitti import evaluate_by_range
     from .io import load_detections, save_detections
-    from .models import PointRCNN
+    from .models import load_model
     from .training import predict
 
     res_path = out_dir / "val_result.pkl"
@@ -59,7 +61,7 @@ def _eval_round(model_path, target, split, out_dir: Path, *, device, progress, b
     if res_path.is_file():
         dets = load_detections(res_path)
     else:
-        model = PointRCNN.from_checkpoint(model_path, map_location=device or "cpu")
+        model = load_model(model_path, map_location=device or "cpu")
         dets = predict(model, ds, batch_size=batch_size, device=device, progress=progress)
         save_detections(dets, res_path)
     gt = eval_io.read_label_dir(ds.data_dir / "label_2", [str(d["frame_id"]) for d in dets])
@@ -89,19 +91,25 @@ def _settings(**kw) -> dict:
     return {k: (str(v) if isinstance(v, Path) else v) for k, v in kw.items()}
 
 
-def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, pof=True, fbs=True,
+def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, pof=True, fbs=None,
           continue_weights=False, epochs_per_round=1, train_split="train", val_split="val", beta=0.333,
           percentile=20, threshold=0.5, score_threshold=0.6, max_scans=None, device=None, progress=True,
-          batch_size=4, source_counts=None, source_scenes=None) -> list[dict]:
+          batch_size=4, source_counts=None, source_scenes=None, detector=None) -> list[dict]:
     """Run (or resume) the self-training loop; returns one record per round
     (round 0 is the source model). See the module docstring for the files.
+
+    `detector`: ``"pointrcnn"`` or ``"pvrcnn"``, checked against the source
+    checkpoint (default: the checkpoint's). `fbs`: FB-S in rote-da's
+    fine-tuning; None means on where the detector has it (PointRCNN) and off
+    otherwise; True with PV-RCNN is a ValueError.
 
     `source_counts` / `source_scenes`: the source domain's ground-truth
     objects per class and number of scans for PO-F's caps (SPEC 3.2; see
     :func:`rote.refine.source_statistics`); default: KITTI's train split."""
     from .data import KittiDataset
     from .io import load_detections, save_detections
-    from .models import PointRCNN, load_checkpoint
+    from .models import load_model
+    from .models.detectors import load_checkpoint, resolve_detector
     from .training import predict, train
 
     if method not in METHODS:
@@ -109,26 +117,31 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
     if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1:
         raise ValueError(f"rounds must be a positive integer, got {rounds!r}")
     source_ckpt = Path(source_ckpt)
-    load_checkpoint(source_ckpt)  # a clear error now rather than after the first prediction
+    # Read now: a clear error before any work, and the detector it holds.
+    det = resolve_detector(detector, ckpt=load_checkpoint(source_ckpt))
+    if fbs and not det.has_fbs:
+        raise ValueError(f"FB-S needs PointRCNN's point classification stage; {det.label()} has none "
+                         "(rote-da adapts it with PO-F and FB-F only: leave FB-S out)")
     out = Path(out)
-    use_fbs = method == "rote-da" and bool(fbs)
+    use_fbs = method == "rote-da" and (det.has_fbs if fbs is None else bool(fbs))
     tgt = KittiDataset(target, train_split)
     KittiDataset(target, val_split).check(("velodyne", "calib", "label_2"))
     train_ids = tgt.frame_ids[:max_scans] if max_scans else list(tgt.frame_ids)
-    if method == "rote-da" and (fbf or fbs) and not tgt.has("ppscore"):
+    if method == "rote-da" and (fbf or use_fbs) and not tgt.has("ppscore"):
         raise FileNotFoundError(f"{tgt.data_dir / 'ppscore'} not found: rote-da needs the target's PP-scores "
                                 f"(run `rote ppscore {target}` first, or turn FB-F and FB-S off)")
-    settings = _settings(source_ckpt=source_ckpt.resolve(), target=Path(target).resolve(), method=method,
-                         fbf=bool(fbf), pof=bool(pof), fbs=use_fbs, continue_weights=bool(continue_weights),
-                         epochs_per_round=int(epochs_per_round), train_split=train_split, val_split=val_split,
-                         beta=beta, percentile=percentile, threshold=threshold, score_threshold=score_threshold,
-                         max_scans=max_scans)
+    settings = _settings(source_ckpt=source_ckpt.resolve(), target=Path(target).resolve(), detector=det.name,
+                         method=method, fbf=bool(fbf), pof=bool(pof), fbs=use_fbs,
+                         continue_weights=bool(continue_weights), epochs_per_round=int(epochs_per_round),
+                         train_split=train_split, val_split=val_split, beta=beta, percentile=percentile,
+                         threshold=threshold, score_threshold=score_threshold, max_scans=max_scans)
     if source_counts is not None or source_scenes is not None:
         settings.update(source_counts=dict(source_counts or {}), source_scenes=source_scenes)
     out.mkdir(parents=True, exist_ok=True)
     spath = out / "adapt.json"
     if spath.is_file():
         old = json.loads(spath.read_text())
+        old.setdefault("detector", "pointrcnn")  # runs from before PV-RCNN could be adapted
         if old != settings:
             diff = sorted(k for k in settings if old.get(k) != settings[k])
             raise ValueError(f"{out} holds an adaptation run with other settings ({', '.join(diff)}); "
@@ -162,7 +175,7 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
         if det_path.is_file():
             dets = load_detections(det_path)
         else:
-            model = PointRCNN.from_checkpoint(prev, map_location=device or "cpu")
+            model = load_model(prev, map_location=device or "cpu")
             dets = predict(model, tgt, frame_ids=train_ids, batch_size=batch_size, device=device, progress=progress)
             save_detections(dets, det_path)
         pseudo_path = rdir / "pseudo.pkl"
@@ -192,7 +205,7 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
         init = prev if continue_weights else source_ckpt
         model_path = train(None, target, rdir / "train", split=train_split, labels=labels, init=init,
                            use_ppscore=use_fbs, epochs=epochs_per_round, device=device, progress=progress,
-                           frame_ids=ids)
+                           frame_ids=ids, detector=det.name)
         ev = _eval_round(model_path, target, val_split, rdir, device=device, progress=progress,
                          batch_size=batch_size)
         n_pseudo = int(sum(len(d["name"]) for d in pseudo))

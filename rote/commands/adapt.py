@@ -5,22 +5,30 @@ from __future__ import annotations
 
 def register(subparsers) -> None:
     from ..adapt import METHODS
+    from ..models.detectors import DETECTORS
 
     p = subparsers.add_parser(
         "adapt", help="adapt a detector to a target domain by self-training (Rote-DA, vanilla, ST3D)",
         description="Self-training (SPEC section 5): each round predicts on the target train scans, makes "
                     "pseudo-labels (rote-da: PO-F + FB-F, then FB-S in fine-tuning; vanilla: a score threshold; "
                     "st3d: ST3D's memory bank), fine-tunes, and evaluates on the target val scans by depth range. "
-                    "Resumable per round. For Statistical Normalization, train the source model with "
+                    "Resumable per round. The detector (PointRCNN or PV-RCNN) is the source checkpoint's; "
+                    "PV-RCNN has no point classification stage, so its rote-da is PO-F + FB-F without FB-S. "
+                    "For Statistical Normalization, train the source model with "
                     "`rote train --sn-target TARGET` and adapt that checkpoint.")
     p.add_argument("--source-ckpt", required=True, help="source-domain checkpoint (model.pt of `rote train`)")
     p.add_argument("--target", required=True, help="target KITTI-layout dataset (with ppscore/ for rote-da)")
     p.add_argument("--out", required=True, help="run folder")
     p.add_argument("--rounds", type=int, default=10, help="self-training rounds (default 10)")
+    p.add_argument("--detector", choices=sorted(DETECTORS), default=None,
+                   help="pointrcnn or pvrcnn; must match the source checkpoint (default: the checkpoint's)")
     p.add_argument("--method", choices=METHODS, default="rote-da")
     p.add_argument("--no-fbf", action="store_true", help="rote-da without FB-F")
     p.add_argument("--no-pof", action="store_true", help="rote-da without PO-F")
-    p.add_argument("--no-fbs", action="store_true", help="rote-da without FB-S")
+    fbs = p.add_mutually_exclusive_group()
+    fbs.add_argument("--fbs", dest="fbs", action="store_const", const=True, default=None,
+                     help="rote-da with FB-S (the default for PointRCNN; an error for PV-RCNN)")
+    fbs.add_argument("--no-fbs", dest="fbs", action="store_const", const=False, help="rote-da without FB-S")
     p.add_argument("--continue-weights", action="store_true",
                    help="fine-tune from the previous round's model (default: from the source checkpoint)")
     p.add_argument("--epochs-per-round", type=int, default=1)
@@ -52,7 +60,7 @@ def run(args) -> int:
 
         counts, scenes = source_statistics(args.source_dataset, args.source_split)
     records = adapt(args.source_ckpt, args.target, args.out, rounds=args.rounds, method=args.method,
-                    fbf=not args.no_fbf, pof=not args.no_pof, fbs=not args.no_fbs,
+                    fbf=not args.no_fbf, pof=not args.no_pof, fbs=args.fbs, detector=args.detector,
                     continue_weights=args.continue_weights, epochs_per_round=args.epochs_per_round,
                     train_split=args.train_split, val_split=args.val_split, beta=args.beta,
                     percentile=args.percentile, threshold=args.threshold, score_threshold=args.score_threshold,

@@ -5,10 +5,11 @@ from __future__ import annotations
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "predict", help="detect objects with a trained PointRCNN; writes an OpenPCDet result.pkl",
-        description="Run a checkpoint of `rote train` over the scans of a split and write the detections in "
-                    "OpenPCDet's result.pkl layout (frame_id, name, score, boxes_lidar and the KITTI camera "
-                    "fields), which `rote eval` and `rote refine` read.")
+        "predict", help="detect objects with a trained PointRCNN or PV-RCNN; writes an OpenPCDet result.pkl",
+        description="Run a checkpoint of `rote train` (PointRCNN or PV-RCNN: the checkpoint says which) over "
+                    "the scans of a split and write the detections in OpenPCDet's result.pkl layout (frame_id, "
+                    "name, score, boxes_lidar and the KITTI camera fields), which `rote eval` and `rote refine` "
+                    "read.")
     p.add_argument("--ckpt", required=True, help="checkpoint (model.pt of a `rote train` run)")
     p.add_argument("--dataset", required=True, help="KITTI-layout dataset folder")
     p.add_argument("--split", default="val", help="ImageSets split (default val)")
@@ -21,13 +22,13 @@ def register(subparsers) -> None:
 
 def run(args) -> int:
     from ..io import save_detections
-    from ..models import PointRCNN
+    from ..models import load_model
     from ..training import default_device, predict
 
     if args.batch_size < 1:
         raise ValueError("--batch-size must be positive")
     device = args.device or default_device()
-    model = PointRCNN.from_checkpoint(args.ckpt, map_location=device)
+    model = load_model(args.ckpt, map_location=device)
     stats = {}
     dets = predict(model, args.dataset, split=args.split, batch_size=args.batch_size, device=device,
                    progress=not args.no_progress, stats=stats)

@@ -1,22 +1,30 @@
-"""`rote train`: train PointRCNN on a KITTI-layout dataset."""
+"""`rote train`: train PointRCNN or PV-RCNN on a KITTI-layout dataset."""
 
 from __future__ import annotations
 
 
 def register(subparsers) -> None:
+    from ..models.detectors import DETECTORS
+
     p = subparsers.add_parser(
-        "train", help="train a PointRCNN detector (resumable; CUDA when available)",
-        description="Train PointRCNN with Adam and a one-cycle schedule on the labelled scans of a KITTI-layout "
-                    "dataset. A checkpoint is written after every epoch; rerunning the same command resumes from "
-                    "the last one. The run folder gets config.yaml, log.jsonl, losses.png and model.pt.")
+        "train", help="train a PointRCNN or PV-RCNN detector (resumable; CUDA when available)",
+        description="Train PointRCNN (default) or PV-RCNN (--detector pvrcnn) with Adam and a one-cycle "
+                    "schedule on the labelled scans of a KITTI-layout dataset. A checkpoint is written after "
+                    "every epoch; rerunning the same command resumes from the last one. The run folder gets "
+                    "config.yaml, log.jsonl, losses.png and model.pt.")
+    p.add_argument("--detector", choices=sorted(DETECTORS), default=None,
+                   help="pointrcnn or pvrcnn (default: the --init checkpoint's or the --config file's, "
+                        "else pointrcnn)")
     p.add_argument("--config", default=None,
-                   help="'small', 'paper' or a YAML file (default small; with --init, the checkpoint's)")
+                   help="the detector's 'small', 'paper' or a YAML file (default small; with --init, the "
+                        "checkpoint's)")
     p.add_argument("--dataset", required=True, help="KITTI-layout dataset folder")
     p.add_argument("--split", default="train", help="ImageSets split to train on (default train)")
     p.add_argument("--out", required=True, help="run folder")
     p.add_argument("--epochs", type=int, default=None, help="override train.epochs of the config")
     p.add_argument("--init", default=None, help="start from the weights of this checkpoint (fine-tuning)")
-    p.add_argument("--fbs", action="store_true", help="FB-S: pass point targets through the PP-scores (ppscore/)")
+    p.add_argument("--fbs", action="store_true",
+                   help="FB-S: pass point targets through the PP-scores (ppscore/; PointRCNN only)")
     p.add_argument("--sn-target", default=None, metavar="DIR",
                    help="Statistical Normalization: scale the source cars to the mean Car size of this "
                         "dataset's labels (split train)")
@@ -48,6 +56,6 @@ def run(args) -> int:
     config = args.config if args.config is not None or args.init is not None else "small"
     path = train(config, args.dataset, args.out,
                  split=args.split, init=args.init, use_ppscore=args.fbs, epochs=args.epochs, device=args.device,
-                 progress=not args.no_progress, frame_ids=ids, transform=transform)
+                 progress=not args.no_progress, frame_ids=ids, transform=transform, detector=args.detector)
     print(f"train: model written to {path}")
     return 0

@@ -6,7 +6,11 @@ points (points beyond ``far_depth`` first, as OpenPCDet does) with its
 PP-scores and per-point labels carried along, and in training augmented:
 ground-truth sampling from a :class:`GTDatabase`, a random flip of y, a
 rotation about z and a global scaling. :func:`collate` stacks samples into
-the batch :class:`rote.models.PointRCNN` takes.
+the batch :class:`rote.models.PointRCNN` and :class:`rote.models.PVRCNN` take.
+
+PV-RCNN's configs describe the network only; :func:`pipeline_config` fills
+in the data and training settings they leave out (:data:`VOXEL_PIPELINE`:
+OpenPCDet's PV-RCNN KITTI settings, every in-range point kept).
 
 Boxes come from ``label_2`` or, for self-training, from pseudo-labels
 (``labels={frame_id: (boxes (K, 7), names (K,)[, ignored (K,) bool])}``;
@@ -16,6 +20,7 @@ are no training target otherwise).
 
 from __future__ import annotations
 
+import copy
 import pickle
 from pathlib import Path
 
@@ -26,6 +31,41 @@ from ..batch import atomic_write_bytes
 from ..boxes import box_point_indices, iou_bev, points_in_boxes
 from ..data import KittiDataset
 from ..data.kitti import POINT_CLASS_IDS
+
+
+# The pipeline settings of a config without them (PV-RCNN's): OpenPCDet's
+# pv_rcnn.yaml augmentations, and no point sampling, as voxels need none.
+VOXEL_PIPELINE = {
+    "data": {
+        "num_points": None,  # keep every point; collate pads the batch (PAD_COORDINATE)
+        "front_view": True,
+        "far_depth": 40.0,  # unused without sampling
+        "augment": {"flip": True, "rotation": 0.785398, "scaling": [0.95, 1.05],
+                    "gt_sampling": {"enabled": True, "per_class": {"Car": 15, "Pedestrian": 10, "Cyclist": 10},
+                                    "min_points": {"Car": 5, "Pedestrian": 5, "Cyclist": 5}}},
+    },
+    "train": {"workers": 0, "log_every": 10},
+}
+# Where collate puts the points that pad a short scan: outside every point
+# range, so that the voxel detector (the only one given scans of unequal
+# length) drops them.
+PAD_COORDINATE = -1.0e4
+
+
+def pipeline_config(config: dict) -> dict:
+    """A copy of a validated detector config with every ``data`` and ``train``
+    key that :class:`DetectionDataset` and the trainer read: a PointRCNN
+    config has them all; a PV-RCNN config gets :data:`VOXEL_PIPELINE`'s
+    (ground-truth sampling only of its own classes)."""
+    cfg = copy.deepcopy(config)
+    for section, defaults in VOXEL_PIPELINE.items():
+        for key, value in defaults.items():
+            cfg[section].setdefault(key, copy.deepcopy(value))
+    if "augment" not in config["data"]:  # the defaults name all three KITTI classes
+        gt = cfg["data"]["augment"]["gt_sampling"]
+        for key in ("per_class", "min_points"):
+            gt[key] = {c: n for c, n in gt[key].items() if c in cfg["model"]["classes"]}
+    return cfg
 
 
 def _rng(seed: int, epoch: int, index: int) -> np.random.Generator:
@@ -188,9 +228,11 @@ class DetectionDataset(torch.utils.data.Dataset):
     """Samples of one split for training (``train=True``: labels required,
     augmented) or inference (deterministic sampling, no labels needed).
 
-    `use_ppscore`: carry the PP-scores (``ppscore/NNNNNN.npy``) along so the
-    model applies FB-S. `gt_database`: a :class:`GTDatabase` (training only,
-    when the config enables ground-truth sampling). `transform`: an optional
+    `config`: a validated detector config (:func:`pipeline_config` fills in
+    what a PV-RCNN config leaves out). `use_ppscore`: carry the PP-scores
+    (``ppscore/NNNNNN.npy``) along so the model applies FB-S. `gt_database`:
+    a :class:`GTDatabase` (training only, when the config enables
+    ground-truth sampling). `transform`: an optional
     ``f(points, boxes, names, ppscore) -> (points, boxes)`` run on the raw
     scan before cropping (Statistical Normalization uses it).
     """
@@ -198,7 +240,7 @@ class DetectionDataset(torch.utils.data.Dataset):
     def __init__(self, dataset, config: dict, *, split=None, train: bool, labels=None, use_ppscore=False,
                  gt_database: GTDatabase | None = None, seed: int = 0, transform=None, frame_ids=None):
         self.ds = dataset if isinstance(dataset, KittiDataset) else KittiDataset(dataset, split)
-        self.cfg = config
+        self.cfg = pipeline_config(config)
         self.classes = list(config["model"]["classes"])
         self.train = train
         self.labels = labels
@@ -260,7 +302,12 @@ class DetectionDataset(torch.utils.data.Dataset):
         extras = {k: None if v is None else v[keep] for k, v in extras.items()}
         in_range = range_mask(boxes, d["point_range"]) if len(boxes) else np.zeros(0, bool)
         boxes, names, ignored = boxes[in_range], names[in_range], ignored[in_range]
-        idx = sample_indices(pts, d["num_points"], d["far_depth"], rng)
+        if d["num_points"] is None:  # every point, shuffled (voxel detectors)
+            if not len(pts):
+                raise ValueError(f"scan {fid} has no point left after cropping")
+            idx = rng.permutation(len(pts))
+        else:
+            idx = sample_indices(pts, d["num_points"], d["far_depth"], rng)
         # 1-based class; negative for an ignored box (ST3D's uncertain pseudo-labels).
         cls = np.array([self.classes.index(n) + 1 for n in names], dtype=np.float64) * np.where(ignored, -1, 1)
         return {
@@ -297,20 +344,33 @@ def augment(points, boxes, cfg, rng):
     return points.astype(np.float32), boxes
 
 
+def _pad(arrays: list[np.ndarray], length: int, value) -> np.ndarray:
+    out = []
+    for a in arrays:
+        pad = np.full((length - len(a),) + a.shape[1:], value, a.dtype)
+        out.append(np.concatenate([a, pad]) if len(pad) else a)
+    return np.stack(out)
+
+
 def collate(samples: list[dict]) -> dict:
     """Stack samples: points (B, N, C), gt_boxes (B, K, 8) padded with zero
     rows (class 0), ppscore (B, N) and point_labels (B, N) when every sample
-    has them, frame_ids."""
+    has them, frame_ids. Scans of unequal length (a PV-RCNN config keeps
+    every point) are padded to the longest: points at :data:`PAD_COORDINATE`
+    (zero intensity), PP-score 0, point label -1."""
     k = max(len(s["gt_boxes"]) for s in samples)
     gt = np.zeros((len(samples), max(k, 1), 8), np.float32)
     for i, s in enumerate(samples):
         gt[i, : len(s["gt_boxes"])] = s["gt_boxes"]
+    n = max(len(s["points"]) for s in samples)
+    pad_point = np.zeros(samples[0]["points"].shape[1], np.float32)
+    pad_point[:3] = PAD_COORDINATE
     batch = {"frame_ids": [s["frame_id"] for s in samples],
-             "points": torch.from_numpy(np.stack([s["points"] for s in samples])),
+             "points": torch.from_numpy(_pad([s["points"] for s in samples], n, pad_point)),
              "gt_boxes": torch.from_numpy(gt)}
-    for key in ("ppscore", "point_labels"):
+    for key, value in (("ppscore", 0.0), ("point_labels", -1)):
         if all(s[key] is not None for s in samples):
-            batch[key] = torch.from_numpy(np.stack([s[key] for s in samples]))
+            batch[key] = torch.from_numpy(_pad([s[key] for s in samples], n, value))
     return batch
 
 
@@ -318,5 +378,5 @@ def to_device(batch: dict, device) -> dict:
     return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
 
-__all__ = ["DetectionDataset", "GTDatabase", "augment", "collate", "front_view_mask", "range_mask", "sample_indices",
-           "to_device"]
+__all__ = ["DetectionDataset", "GTDatabase", "PAD_COORDINATE", "VOXEL_PIPELINE", "augment", "collate",
+           "front_view_mask", "pipeline_config", "range_mask", "sample_indices", "to_device"]

@@ -1,4 +1,4 @@
-"""Running a trained PointRCNN over a split and writing OpenPCDet's result
+"""Running a trained detector (PointRCNN or PV-RCNN) over a split and writing OpenPCDet's result
 format (one dict per scan: ``frame_id``, ``name``, ``score``,
 ``boxes_lidar`` and the KITTI camera fields ``truncated``, ``occluded``,
 ``alpha``, ``bbox``, ``dimensions`` (l h w), ``location``, ``rotation_y``),
@@ -12,7 +12,6 @@ import numpy as np
 import torch
 
 from ..data import KittiDataset
-from ..models import PointRCNN
 from .data import DetectionDataset, collate, to_device
 
 
@@ -47,11 +46,12 @@ def kitti_fields(boxes: np.ndarray, calib) -> dict:
 
 
 @torch.no_grad()
-def predict(model: PointRCNN, dataset, *, split=None, frame_ids=None, batch_size=4, device=None, progress=True,
+def predict(model: torch.nn.Module, dataset, *, split=None, frame_ids=None, batch_size=4, device=None, progress=True,
             stats: dict | None = None) -> list[dict]:
-    """Detections of `model` on every scan of the split (or `frame_ids`), in
-    OpenPCDet's result layout. ``stats``, if given, receives the scans per
-    second of the forward passes."""
+    """Detections of `model` (a :class:`rote.models.PointRCNN` or
+    :class:`rote.models.PVRCNN`, e.g. from :func:`rote.models.load_model`)
+    on every scan of the split (or `frame_ids`), in OpenPCDet's result layout.
+    ``stats``, if given, receives the scans per second of the forward passes."""
     from tqdm import tqdm
 
     ds = dataset if isinstance(dataset, KittiDataset) else KittiDataset(dataset, split)

@@ -1,5 +1,6 @@
-"""Training PointRCNN: Adam with a one-cycle schedule, gradient clipping,
-a checkpoint per epoch, resume after a crash, fixed seeds, a JSONL log.
+"""Training a detector (PointRCNN or PV-RCNN, :mod:`rote.models.detectors`):
+Adam with a one-cycle schedule, gradient clipping, a checkpoint per epoch,
+resume after a crash, fixed seeds, a JSONL log.
 
 Run folder layout (``out``)::
 
@@ -22,10 +23,8 @@ import numpy as np
 import torch
 
 from ..batch import atomic_open, atomic_write_text
-from ..models import PointRCNN, load_checkpoint, load_config
-from .data import DetectionDataset, GTDatabase, collate, to_device
-
-LOSS_KEYS = ("loss", "point_cls", "point_box", "rcnn_cls", "rcnn_box", "rcnn_corner")
+from ..models.detectors import get_detector, load_checkpoint, resolve_detector
+from .data import DetectionDataset, GTDatabase, collate, pipeline_config, to_device
 
 
 def default_device() -> torch.device:
@@ -57,17 +56,27 @@ def latest_checkpoint(out) -> Path | None:
 
 
 def train(config, dataset, out, *, split="train", labels=None, init=None, use_ppscore=False, epochs=None,
-          device=None, progress=True, frame_ids=None, transform=None, gt_labels_for_db=True) -> Path:
-    """Train (or fine-tune, with `init` a checkpoint) PointRCNN; returns the
+          device=None, progress=True, frame_ids=None, transform=None, gt_labels_for_db=True,
+          detector=None) -> Path:
+    """Train (or fine-tune, with `init` a checkpoint) a detector; returns the
     path of ``out/model.pt``. Rerunning with the same arguments after a crash
     resumes from the last finished epoch; a finished run returns at once.
 
-    * `config`: a name, YAML path or dict (:func:`rote.models.load_config`);
+    * `config`: a name, YAML path or dict of the detector's configs
+      (:func:`rote.models.load_config`, :func:`rote.models.load_pvrcnn_config`);
       ignored when `init` is given and `config` is None (the checkpoint's).
+    * `detector`: ``"pointrcnn"`` or ``"pvrcnn"``; by default the `init`
+      checkpoint's, else the one a config dict / YAML file is for, else
+      PointRCNN (so ``"small"`` alone is PointRCNN's small config).
     * `dataset`: a KITTI-layout folder, `split` its ImageSets list.
     * `labels`: pseudo-labels ``{frame_id: (boxes, names)}`` instead of label_2.
-    * `use_ppscore`: FB-S on the point head's targets (needs ``ppscore/``).
+    * `use_ppscore`: FB-S on the point head's targets (needs ``ppscore/``;
+      PointRCNN only).
     * `epochs`: overrides ``train.epochs``.
+
+    A PV-RCNN config describes the network only: the data pipeline and the
+    ``train.workers`` / ``train.log_every`` settings come from
+    :data:`rote.training.data.VOXEL_PIPELINE`.
     """
     from tqdm import tqdm
 
@@ -77,12 +86,17 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
         if init_ckpt is None:
             raise ValueError("train: give a config or a checkpoint to start from")
         config = init_ckpt["config"]
-    cfg = load_config(config)
+    det = resolve_detector(detector, config=config, ckpt=init_ckpt)
+    if use_ppscore and not det.has_fbs:
+        raise ValueError(f"FB-S (use_ppscore) needs PointRCNN's point classification stage; {det.label()} has "
+                         "none to apply it to (SPEC 5 adapts PV-RCNN with PO-F and FB-F only)")
+    cfg = det.load_config(config)
     if epochs is not None:
         if int(epochs) < 1:
             raise ValueError(f"epochs must be positive, got {epochs}")
         cfg["train"]["epochs"] = int(epochs)
-    t = cfg["train"]
+    pipe = pipeline_config(cfg)  # cfg plus the data/train settings a PV-RCNN config leaves out
+    t = pipe["train"]
     device = torch.device(device) if device is not None else default_device()
     out.mkdir(parents=True, exist_ok=True)
     cfg_path = out / "config.yaml"
@@ -97,7 +111,7 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
     seed = int(t["seed"])
     seed_everything(seed)
     gt_db = None
-    if cfg["data"]["augment"]["gt_sampling"]["enabled"]:
+    if pipe["data"]["augment"]["gt_sampling"]["enabled"]:
         db_path = out / "gt_database.pkl"
         if db_path.is_file():
             gt_db = GTDatabase.load(db_path)
@@ -116,7 +130,7 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
     if len(data) < t["batch_size"]:
         raise ValueError(f"{len(data)} training scans is fewer than one batch of {t['batch_size']}")
 
-    model = PointRCNN(cfg).to(device)
+    model = det.model_class(cfg).to(device)
     if init_ckpt is not None:
         model.load_state_dict(init_ckpt["model"])
     steps_per_epoch = len(data) // t["batch_size"]
@@ -141,7 +155,9 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
         log.write(json.dumps(record) + "\n")
         log.flush()
 
-    write({"event": "start", "epoch": start, "device": str(device), "scans": len(data), "time": time.time()})
+    loss_keys = det.loss_keys
+    write({"event": "start", "epoch": start, "detector": det.name, "device": str(device), "scans": len(data),
+           "time": time.time()})
     skipped = 0
     try:
         for epoch in range(start, t["epochs"]):
@@ -151,7 +167,7 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
             loader = torch.utils.data.DataLoader(data, batch_size=t["batch_size"], shuffle=True, drop_last=True,
                                                  collate_fn=collate, num_workers=t["workers"], generator=gen)
             model.train()
-            sums = {k: 0.0 for k in LOSS_KEYS}
+            sums = {k: 0.0 for k in loss_keys}
             t0 = time.perf_counter()
             bar = tqdm(loader, desc=f"epoch {epoch + 1}/{t['epochs']}", disable=not progress, unit="batch")
             for it, batch in enumerate(bar):
@@ -169,28 +185,29 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
                 grad = torch.nn.utils.clip_grad_norm_(model.parameters(), t["grad_clip"])
                 opt.step()
                 sched.step()
-                vals = {k: float(losses[k].detach()) for k in LOSS_KEYS}
-                for k in LOSS_KEYS:
+                vals = {k: float(losses[k].detach()) for k in loss_keys}
+                for k in loss_keys:
                     sums[k] += vals[k]
                 bar.set_postfix(loss=f"{vals['loss']:.3f}")
                 if it % t["log_every"] == 0:
+                    # The model's other outputs are foreground counts (point_fg, roi_fg, ...).
+                    counts = {k: float(v) for k, v in losses.items() if k not in loss_keys}
                     write({"event": "iter", "epoch": epoch + 1, "iter": it, "step": epoch * steps_per_epoch + it,
-                           "lr": sched.get_last_lr()[0], "grad_norm": float(grad),
-                           "point_fg": float(losses["point_fg"]), "roi_fg": float(losses["roi_fg"]), **vals})
+                           "lr": sched.get_last_lr()[0], "grad_norm": float(grad), **counts, **vals})
             n = max(1, steps_per_epoch)
             record = {"event": "epoch", "epoch": epoch + 1, "seconds": time.perf_counter() - t0,
                       "scans_per_s": steps_per_epoch * t["batch_size"] / max(time.perf_counter() - t0, 1e-9),
-                      **{k: sums[k] / n for k in LOSS_KEYS}}
+                      **{k: sums[k] / n for k in loss_keys}}
             save_checkpoint(out / "checkpoints" / f"epoch_{epoch + 1:03d}.pt",
                             {"model": model.state_dict(), "optimizer": opt.state_dict(),
                              "scheduler": sched.state_dict(), "epoch": epoch + 1, "config": cfg,
-                             "format": "rote.PointRCNN/1"})  # `rote predict` takes these too
+                             "format": det.checkpoint_format})  # `rote predict` takes these too
             write(record)
     finally:
         log.close()
     save_checkpoint(final, model.checkpoint())
     try:
-        plot_losses(log_path, out / "losses.png")
+        plot_losses(log_path, out / "losses.png", loss_keys)
     except Exception as exc:  # a plot is a convenience, never a reason to lose a run
         print(f"(no loss plot: {exc})")
     return final
@@ -201,18 +218,24 @@ def read_log(path) -> list[dict]:
         return [json.loads(line) for line in f if line.strip()]
 
 
-def plot_losses(log_path, png) -> Path:
+def plot_losses(log_path, png, loss_keys=None) -> Path:
+    """The loss curves of a run's log; `loss_keys` default to those of the
+    detector its last start record names (PointRCNN for older logs)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    recs = [r for r in read_log(log_path) if r.get("event") == "iter"]
+    log = read_log(log_path)
+    if loss_keys is None:
+        starts = [r for r in log if r.get("event") == "start"]
+        loss_keys = get_detector(starts[-1].get("detector", "pointrcnn") if starts else "pointrcnn").loss_keys
+    recs = [r for r in log if r.get("event") == "iter"]
     if not recs:
         raise ValueError("no iterations logged")
     fig, ax = plt.subplots(figsize=(7, 4))
     steps = [r["step"] for r in recs]
-    for k in LOSS_KEYS:
+    for k in loss_keys:
         ax.plot(steps, [r[k] for r in recs], label=k, lw=1.5 if k == "loss" else 1)
     ax.set_xlabel("iteration")
     ax.set_ylabel("loss")
