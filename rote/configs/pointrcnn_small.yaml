@@ -1,6 +1,6 @@
 # PointRCNN scaled down to train on the built-in worlds on a 2-core CPU:
 # 4,096 input points, a 3-level slim backbone (512/128/32 centres), 128
-# proposals in training / 64 at test, 128 pooled points per proposal, 32
+# proposals in training and at test, 128 pooled points per proposal, 32
 # sampled RoIs per scan plus jittered copies of the ground truth as extra
 # RoIs so that stage two learns from the first epochs.
 # Same keys as pointrcnn_paper.yaml (see there).
@@ -26,7 +26,7 @@ model:
     fbs: {tau_l: 0.2, tau_u: 0.8, preset: paper}   # FB-S (SPEC 4), used when the batch has PP-scores
   proposal:
     train: {nms_pre: 2048, nms_post: 128, nms_thresh: 0.8}
-    test: {nms_pre: 2048, nms_post: 64, nms_thresh: 0.85}
+    test: {nms_pre: 2048, nms_post: 128, nms_thresh: 0.8}   # fewer, near-duplicate proposals miss objects: 55.9 -> 63.8 Car AP_BEV
   roi_head:
     num_points: 128
     pool_extra_width: 1.0       # metres added on every side of a proposal before pooling
