@@ -10,7 +10,9 @@ it, and a rerun reuses every folder whose key is unchanged):
     ppscore         PP-scores of the target scans (the target linked in, plus ppscore/)
     source_model    PointRCNN trained on the source labels
     no_adaptation   the source model on the target: val (No Adaptation) and train (round 1's detections)
-    in_domain       PointRCNN trained on the target's train labels (the upper reference), on target val
+    in_domain       PointRCNN trained on the target's train labels (the upper reference), on target val;
+                    `small` fine-tunes the source model on them (in_domain_init="source": a CPU
+                    budget), `full` trains from scratch as the paper does
     sn              Statistical Normalization: the source model fine-tuned on source cars scaled to the
                     target's mean car size, on target val
     adapt-<run>     self-training on the target (rote.adapt): rote-da, vanilla, st3d and the ablation
@@ -68,6 +70,7 @@ PRESETS = {
         "source_epochs": 5,
         "max_source_scans": None,
         "in_domain_epochs": 5,
+        "in_domain_init": "source",
         "sn_epochs": 1,
         "rounds": 2,
         "epochs_per_round": 1,
@@ -84,6 +87,7 @@ PRESETS = {
         "source_epochs": None,
         "max_source_scans": None,
         "in_domain_epochs": None,
+        "in_domain_init": "scratch",
         "sn_epochs": 2,
         "rounds": 10,
         "epochs_per_round": 1,
@@ -122,6 +126,8 @@ def check_settings(s: dict) -> None:
     positive_int("sn_epochs")
     for name in ("source_epochs", "in_domain_epochs", "max_source_scans", "max_target_scans"):
         positive_int(name, allow_none=True)
+    if s["in_domain_init"] not in ("source", "scratch"):
+        raise ValueError(f"in_domain_init must be 'source' or 'scratch', got {s['in_domain_init']!r}")
     unknown = [r for r in s["runs"] if r not in ADAPT_RUNS]
     if unknown:
         raise ValueError(f"unknown self-training run(s) {', '.join(unknown)}; known: {', '.join(ADAPT_RUNS)}")
@@ -212,7 +218,8 @@ def stages_of(s: dict) -> list[Stage]:
                                             "max_scans": s["max_source_scans"], "split": s["source"].get("split", "train")},
               _run_source_model),
         Stage("no_adaptation", ("source_model", "target"), {"max_scans": s["max_target_scans"]}, _run_no_adaptation),
-        Stage("in_domain", ("target",), {"config": cfg, "epochs": s["in_domain_epochs"]}, _run_in_domain),
+        Stage("in_domain", ("target", "source_model") if s["in_domain_init"] == "source" else ("target",),
+              {"config": cfg, "epochs": s["in_domain_epochs"], "init": s["in_domain_init"]}, _run_in_domain),
         Stage("sn", ("source", "source_model", "target"), {"epochs": s["sn_epochs"],
                                                            "split": s["source"].get("split", "train")}, _run_sn),
     ]
@@ -420,8 +427,9 @@ def _run_in_domain(ctx: Context, folder: Path) -> dict:
 
     s = ctx.settings
     target = ctx.data("target")
-    path = train(model_config(s), target, folder / "train", split="train", epochs=s["in_domain_epochs"],
-                 device=ctx.device, progress=ctx.progress)
+    init = _source_ckpt(ctx) if s["in_domain_init"] == "source" else None
+    path = train(None if init else model_config(s), target, folder / "train", split="train",
+                 epochs=s["in_domain_epochs"], init=init, device=ctx.device, progress=ctx.progress)
     val = _predict_to(path, target, "val", folder / "val_result.pkl", ctx)
     return {"ap_bev_0_80": _eval(val, target, "val", folder)}
 
