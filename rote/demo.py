@@ -62,14 +62,14 @@ ABLATION_RUNS = ("pof", "fbf_fbs", "pof_fbs", "pof_fbf")
 PRESETS = {
     "small": {
         "seed": 0,
-        "source": {"preset": "kitti-like", "traversals": 2, "route_length": 150.0, "split": "trainval"},
-        "target": {"preset": "lyft-like", "traversals": 3, "route_length": 180.0},
+        "source": {"preset": "kitti-like", "traversals": 3, "route_length": 500.0, "split": "trainval"},
+        "target": {"preset": "lyft-like", "traversals": 3, "route_length": 300.0},
         "ppscore": {"mode": "map", "radius": 0.3},
         "config": "small",
         "config_overrides": {},
-        "source_epochs": 5,
+        "source_epochs": 8,
         "max_source_scans": None,
-        "in_domain_epochs": 5,
+        "in_domain_epochs": 4,
         "in_domain_init": "source",
         "sn_epochs": 1,
         "rounds": 2,
@@ -153,6 +153,14 @@ def _world_overrides(w: dict) -> dict:
     return out
 
 
+def _world_spec(w: dict) -> str:
+    """A digest of the resolved world preset: a change to a preset's sizes,
+    sensor or town in the code gives the world (and what reads it) a new key."""
+    from .sim import get_preset
+
+    return _digest(dataclasses.asdict(get_preset(w["preset"], **_world_overrides(w))))
+
+
 def model_config(s: dict) -> dict:
     """The detector config of the demo: the named config, the overrides
     (nested dicts merged), the demo's seed."""
@@ -211,8 +219,10 @@ def stages_of(s: dict) -> list[Stage]:
     adapt_common = {"rounds": s["rounds"], "epochs_per_round": s["epochs_per_round"],
                     "max_scans": s["max_target_scans"]}
     out = [
-        Stage("source", (), {"world": s["source"], "seed": seed}, partial(_run_world, "source")),
-        Stage("target", (), {"world": s["target"], "seed": seed}, partial(_run_world, "target")),
+        Stage("source", (), {"world": s["source"], "spec": _world_spec(s["source"]), "seed": seed},
+              partial(_run_world, "source")),
+        Stage("target", (), {"world": s["target"], "spec": _world_spec(s["target"]), "seed": seed},
+              partial(_run_world, "target")),
         Stage("ppscore", ("target",), dict(s["ppscore"]), _run_ppscore),
         Stage("source_model", ("source",), {"config": cfg, "epochs": s["source_epochs"],
                                             "max_scans": s["max_source_scans"], "split": s["source"].get("split", "train")},

@@ -111,6 +111,30 @@ def test_changed_setting_recomputes_only_dependents(demo):
     assert all(r["status"] == "reused" for r in res["stages"].values())
 
 
+def test_world_preset_contents_are_part_of_the_keys(monkeypatch):
+    import dataclasses
+
+    from rote.sim import presets
+
+    base = stage_keys(stages_of(tiny_settings()))
+    kitti = presets.PRESETS["kitti-like"]
+    monkeypatch.setitem(presets.PRESETS, "kitti-like",
+                        dataclasses.replace(kitti, car=dataclasses.replace(kitti.car, std=(0.5, 0.2, 0.2))))
+    changed = stage_keys(stages_of(tiny_settings()))
+    assert base["source"] != changed["source"] and base["target"] == changed["target"]
+    assert base["source_model"] != changed["source_model"]
+
+
+def test_in_domain_starts_from_the_source_model_or_from_scratch():
+    by_name = {st.name: st for st in stages_of(tiny_settings())}
+    assert "source_model" in by_name["in_domain"].deps  # small: fine-tuned from the source model
+    by_name = {st.name: st for st in stages_of(tiny_settings(in_domain_init="scratch"))}
+    assert by_name["in_domain"].deps == ("target",)
+    assert demo_settings("full")["in_domain_init"] == "scratch"
+    with pytest.raises(ValueError, match="in_domain_init"):
+        tiny_settings(in_domain_init="imagenet")
+
+
 def test_interrupted_stage_resumes_from_its_finished_parts(demo):
     out, _ = demo
     folder = next((out / "cache").glob("adapt-pof-*"))
