@@ -49,7 +49,27 @@ def nms_proposals(boxes_of, scores, labels, cfg):
     return torch.cat(rois), torch.cat(roi_labels), torch.cat(roi_scores), torch.cat(index)
 
 
-class PointRCNN(nn.Module):
+class Checkpointed:
+    """checkpoint() / from_checkpoint() of a detector whose class names its
+    ``checkpoint_format``: its config, weights and format in one dict."""
+
+    checkpoint_format: str
+
+    def checkpoint(self) -> dict:
+        return {"config": copy.deepcopy(self.config), "model": self.state_dict(), "format": self.checkpoint_format}
+
+    @classmethod
+    def from_checkpoint(cls, ckpt, map_location="cpu"):
+        """A model from a checkpoint dict or file (``rote train`` writes them)."""
+        ckpt = checkpoint_of_format(ckpt, cls.checkpoint_format, map_location)
+        model = cls(ckpt["config"])
+        model.load_state_dict(ckpt["model"])
+        return model
+
+
+class PointRCNN(Checkpointed, nn.Module):
+    checkpoint_format = "rote.PointRCNN/1"
+
     def __init__(self, config="small"):
         super().__init__()
         self.config = load_config(config)
@@ -129,20 +149,8 @@ class PointRCNN(nn.Module):
             out.append({"boxes": bx.detach(), "scores": sc.detach(), "labels": lb.detach()})
         return out
 
-    # ------------------------------------------------------------------ checkpoints
-    def checkpoint(self) -> dict:
-        return {"config": copy.deepcopy(self.config), "model": self.state_dict(), "format": FORMAT}
 
-    @classmethod
-    def from_checkpoint(cls, ckpt, map_location="cpu") -> "PointRCNN":
-        """A model from a checkpoint dict or file (``rote train`` writes them)."""
-        ckpt = checkpoint_of_format(ckpt, FORMAT, map_location)
-        model = cls(ckpt["config"])
-        model.load_state_dict(ckpt["model"])
-        return model
-
-
-FORMAT = "rote.PointRCNN/1"
+FORMAT = PointRCNN.checkpoint_format
 
 
 def read_checkpoint(path, map_location="cpu") -> dict:

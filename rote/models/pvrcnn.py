@@ -26,7 +26,6 @@ keys of ``rote/configs/pvrcnn_paper.yaml``.
 
 from __future__ import annotations
 
-import copy
 
 import numpy as np
 import torch
@@ -36,7 +35,7 @@ from ..sparse import SparseTensor, mean_voxel_features, voxel_grid_shape, voxeli
 from .config import load_validated
 from .point_head import fc_layers
 from .pointnet2 import _ops
-from .pointrcnn import PointRCNN, checkpoint_of_format, nms_proposals
+from .pointrcnn import Checkpointed, PointRCNN, nms_proposals
 from .pvrcnn_anchor import AnchorHead
 from .pvrcnn_parts import BEVBackbone, Backbone3D, RoIGridHead, VoxelSetAbstraction, height_compression, keypoint_labels
 
@@ -83,7 +82,9 @@ def load_pvrcnn_config(spec="small") -> dict:
 # ---------------------------------------------------------------- model
 
 
-class PVRCNN(nn.Module):
+class PVRCNN(Checkpointed, nn.Module):
+    checkpoint_format = FORMAT
+
     def __init__(self, config="small"):
         super().__init__()
         self.config = load_pvrcnn_config(config)
@@ -236,14 +237,3 @@ class PVRCNN(nn.Module):
         return [{"name": classes[p["labels"].cpu().numpy() - 1], "score": p["scores"].cpu().double().numpy(),
                  "boxes_lidar": p["boxes"].cpu().double().numpy()} for p in preds]
 
-    # ---------------------------------------------------------------- checkpoints
-    def checkpoint(self) -> dict:
-        return {"config": copy.deepcopy(self.config), "model": self.state_dict(), "format": FORMAT}
-
-    @classmethod
-    def from_checkpoint(cls, ckpt, map_location="cpu") -> "PVRCNN":
-        """A model from a checkpoint dict or file (``rote train --detector pvrcnn`` writes them)."""
-        ckpt = checkpoint_of_format(ckpt, FORMAT, map_location)
-        model = cls(ckpt["config"])
-        model.load_state_dict(ckpt["model"])
-        return model
