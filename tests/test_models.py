@@ -84,6 +84,10 @@ def test_config_errors(tmp_path):
     bad["model"]["mean_sizes"] = bad["model"]["mean_sizes"][:2]
     with pytest.raises(ValueError, match="mean_sizes"):
         load_config(bad)
+    bad = copy.deepcopy(cfg)
+    bad["model"]["point_head"]["heading_code"] = "bins"
+    with pytest.raises(ValueError, match="heading_code must be one of direction, axis"):
+        load_config(bad)
     with pytest.raises(ValueError, match="unknown config 'tiny'"):
         load_config("tiny")
     with pytest.raises(FileNotFoundError):

@@ -104,8 +104,10 @@ def _check_values(cfg: dict) -> None:
         if unknown:
             raise ValueError(f"config: data.augment.gt_sampling.{key} names unknown class {unknown[0]!r} "
                              f"(model.classes: {', '.join(m['classes'])})")
-    if m["point_head"]["heading_code"] not in ("direction", "axis"):
-        raise ValueError("config: model.point_head.heading_code must be 'direction' or 'axis'")
+    from .box_coding import HEADING_CODES
+
+    if m["point_head"]["heading_code"] not in HEADING_CODES:
+        raise ValueError(f"config: model.point_head.heading_code must be one of {', '.join(HEADING_CODES)}")
     if m["point_head"]["fbs"]["preset"] not in ("paper", "reference"):
         raise ValueError("config: model.point_head.fbs.preset must be 'paper' or 'reference'")
 
