@@ -49,6 +49,17 @@ def nms_proposals(boxes_of, scores, labels, cfg):
     return torch.cat(rois), torch.cat(roi_labels), torch.cat(roi_scores), torch.cat(index)
 
 
+def sample_training_rois(roi_head, rois, roi_labels, index, gt_boxes, generator):
+    """Per scan, the RoIs that train stage two (``roi_head.sample``), joined:
+    rois (S, 7), matched ground truth (S, 7), IoU (S,), batch index (S,)."""
+    sampled = [roi_head.sample(rois[index == b], roi_labels[index == b], gt_boxes[b], generator)
+               for b in range(gt_boxes.shape[0])]
+    s_rois = torch.cat([s[0] for s in sampled])
+    s_index = torch.cat([torch.full((len(s[0]),), b, dtype=torch.int64, device=s_rois.device)
+                         for b, s in enumerate(sampled)])
+    return s_rois, torch.cat([s[2] for s in sampled]), torch.cat([s[3] for s in sampled]), s_index
+
+
 class Checkpointed:
     """checkpoint() / from_checkpoint() of a detector whose class names its
     ``checkpoint_format``: its config, weights and format in one dict."""
@@ -118,14 +129,8 @@ class PointRCNN(Checkpointed, nn.Module):
         gt_boxes = batch["gt_boxes"].to(xyz.device)
         labels, box_targets = self.point_head.assign_targets(xyz, gt_boxes)
         losses = self.point_head.loss(cls_logits, box_codes, labels, box_targets, batch.get("ppscore"))
-        gen = batch.get("generator")
-        sampled = [self.roi_head.sample(rois[index == b], roi_labels[index == b], gt_boxes[b], gen)
-                   for b in range(xyz.shape[0])]
-        s_rois = torch.cat([s[0] for s in sampled])
-        s_matched = torch.cat([s[2] for s in sampled])
-        s_iou = torch.cat([s[3] for s in sampled])
-        s_index = torch.cat([torch.full((len(s[0]),), b, dtype=torch.int64, device=xyz.device)
-                             for b, s in enumerate(sampled)])
+        s_rois, s_matched, s_iou, s_index = sample_training_rois(self.roi_head, rois, roi_labels, index, gt_boxes,
+                                                                 batch.get("generator"))
         cls, codes = self.roi_head(xyz, point_features, point_scores, s_rois, s_index)
         losses.update(self.roi_head.loss(cls, codes, s_rois, s_matched, s_iou))
         fg_point = losses.pop("point_fg")

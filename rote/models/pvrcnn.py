@@ -35,7 +35,7 @@ from ..sparse import SparseTensor, mean_voxel_features, voxel_grid_shape, voxeli
 from .config import load_validated
 from .point_head import fc_layers
 from .pointnet2 import _ops
-from .pointrcnn import Checkpointed, PointRCNN, nms_proposals
+from .pointrcnn import Checkpointed, PointRCNN, nms_proposals, sample_training_rois
 from .pvrcnn_anchor import AnchorHead
 from .pvrcnn_parts import BEVBackbone, Backbone3D, RoIGridHead, VoxelSetAbstraction, height_compression, keypoint_labels
 
@@ -214,14 +214,8 @@ class PVRCNN(Checkpointed, nn.Module):
         losses["point_cls"] = sigmoid_focal_loss(point_logits.reshape(-1, 1), fg.reshape(-1, 1), w.reshape(-1),
                                                  ph["focal_alpha"], ph["focal_gamma"]) * ph["cls_weight"]
 
-        gen = batch.get("generator")
-        sampled = [self.roi_head.sample(rois[index == b], roi_labels[index == b], gt_boxes[b], gen)
-                   for b in range(cls_logits.shape[0])]
-        s_rois = torch.cat([s[0] for s in sampled])
-        s_matched = torch.cat([s[2] for s in sampled])
-        s_iou = torch.cat([s[3] for s in sampled])
-        s_index = torch.cat([torch.full((len(s[0]),), b, dtype=torch.int64, device=s_rois.device)
-                             for b, s in enumerate(sampled)])
+        s_rois, s_matched, s_iou, s_index = sample_training_rois(self.roi_head, rois, roi_labels, index, gt_boxes,
+                                                                 batch.get("generator"))
         cls, codes = self.roi_head(keypoints, weighted, s_rois, s_index)
         losses.update(self.roi_head.loss(cls, codes, s_rois, s_matched, s_iou))
         rpn_fg = losses.pop("rpn_fg")
