@@ -1,5 +1,5 @@
-# PV-RCNN scaled down for a 2-core CPU: 0.2 m voxels in x/y over a
-# 51.2 m x 51.2 m range (a 32 x 32 BEV map), slim channels, 512 keypoints,
+# PV-RCNN scaled down for a 2-core CPU: 0.2 m voxels in x/y over the
+# evaluation's 0-80 m x +-40 m range (a 50 x 50 BEV map), slim channels, 512 keypoints,
 # fewer proposals and RoIs, jittered ground-truth RoIs so that the
 # refinement head learns from the first epochs.
 # Same keys as pvrcnn_paper.yaml (see there).
@@ -78,12 +78,12 @@ model:
     max_boxes: 500
 
 data:
-  point_range: [0.0, -25.6, -3.0, 51.2, 25.6, 1.0]   # xmin ymin zmin xmax ymax zmax, LiDAR frame
+  point_range: [0.0, -40.0, -3.0, 80.0, 40.0, 1.0]   # xmin ymin zmin xmax ymax zmax, LiDAR frame (all of 0-80 m)
   use_intensity: false
 
 train:                                # adam_onecycle
   batch_size: 2
-  epochs: 20
+  epochs: 12                          # Car AP_BEV 62.6 on kitti-like val in 17 min on 2 CPU cores (README)
   lr: 0.003
   weight_decay: 0.01
   div_factor: 10.0
