@@ -1,6 +1,6 @@
-"""Training and inference throughput of PointRCNN (scans per second).
+"""Training and inference throughput of PointRCNN or PV-RCNN (scans per second).
 
-    python benchmarks/bench_train.py [--config small] [--dataset DIR] [--iters 10]
+    python benchmarks/bench_train.py [--detector pointrcnn|pvrcnn] [--config small] [--dataset DIR] [--iters 10]
 
 Times full training steps (data pipeline with augmentation and ground-truth
 sampling, forward, backward, Adam step) and inference (forward and
@@ -23,6 +23,7 @@ import torch
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--detector", default="pointrcnn", choices=("pointrcnn", "pvrcnn"))
     ap.add_argument("--config", default="small")
     ap.add_argument("--dataset", default=None, help="KITTI-layout dataset (default: simulate a kitti-like one)")
     ap.add_argument("--iters", type=int, default=10, help="timed training steps (after 2 warm-up steps)")
@@ -30,9 +31,9 @@ def main() -> None:
     args = ap.parse_args()
 
     from rote.data import KittiDataset
-    from rote.models import PointRCNN
+    from rote.models.detectors import get_detector
     from rote.training import DetectionDataset, GTDatabase, collate
-    from rote.training.data import to_device
+    from rote.training.data import pipeline_config, to_device
     from rote.training.trainer import default_device
 
     tmp = None
@@ -49,9 +50,11 @@ def main() -> None:
         root = Path(args.dataset)
     device = torch.device(args.device) if args.device else default_device()
     ds = KittiDataset(root, "train")
-    model = PointRCNN(args.config).to(device)
+    det = get_detector(args.detector)
+    model = det.model_class(args.config).to(device)
     cfg = model.config
-    bs = cfg["train"]["batch_size"]
+    pipe = pipeline_config(cfg)  # PV-RCNN configs leave the data pipeline out
+    bs = pipe["train"]["batch_size"]
     db = GTDatabase.build(ds, cfg["model"]["classes"], progress=False)
     data = DetectionDataset(ds, cfg, train=True, gt_database=db)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
@@ -89,7 +92,9 @@ def main() -> None:
             torch.cuda.synchronize()
     infer_s = (time.perf_counter() - t0) / (len(batches) * bs)
     where = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
-    print(f"PointRCNN '{args.config}' ({cfg['data']['num_points']} points, batch {bs}) on {where}:")
+    points = pipe["data"]["num_points"]
+    points = "every in-range point" if points is None else f"{points} points"
+    print(f"{det.label()} '{args.config}' ({points}, batch {bs}) on {where}:")
     print(f"  training:  {1 / train_s:6.2f} scans/s  ({train_s:.3f} s/scan, data pipeline included)")
     print(f"  inference: {1 / infer_s:6.2f} scans/s  ({infer_s:.3f} s/scan, model only)")
     if tmp is not None:

@@ -17,6 +17,9 @@ it, and a rerun reuses every folder whose key is unchanged):
                     target's mean car size, on target val
     adapt-<run>     self-training on the target (rote.adapt): rote-da, vanilla, st3d and the ablation
                     variants pof, fbf_fbs, pof_fbs, pof_fbf
+    pvrcnn_*        with `pvrcnn_runs` (the `full` preset, `rote demo --pvrcnn`): PV-RCNN trained on
+                    the source (pvrcnn_source_model), its No Adaptation (pvrcnn_no_adaptation) and
+                    self-training (pvrcnn_adapt-<run>; rote-da is PO-F + FB-F, PV-RCNN has no FB-S)
 
 A stage is finished when its ``stage.json`` exists (written atomically,
 last); an interrupted stage is resumed by the next run (simulation, PP-scores,
@@ -55,6 +58,9 @@ ADAPT_RUNS = {
     "pof_fbf": {"method": "rote-da", "pof": True, "fbf": True, "fbs": False},
 }
 MAIN_RUNS = ("rote-da", "vanilla", "st3d")
+# Self-training runs of PV-RCNN: no point-classification stage, so no FB-S
+# (SPEC 5); its rote-da run is PO-F + FB-F.
+PVRCNN_RUNS = ("rote-da", "vanilla", "st3d")
 ABLATION_RUNS = ("pof", "fbf_fbs", "pof_fbs", "pof_fbf")
 
 # Demo sizes. `small`: a 2-core CPU in about 20 minutes; `full`: the
@@ -76,6 +82,11 @@ PRESETS = {
         "epochs_per_round": 1,
         "max_target_scans": None,
         "runs": list(ADAPT_RUNS),
+        # PV-RCNN rows: off here (its 12 source epochs take ~17 minutes on 2
+        # cores); `rote demo --pvrcnn` adds rote-da and vanilla.
+        "pvrcnn_runs": [],
+        "pvrcnn_config": "small",
+        "pvrcnn_epochs": None,
     },
     "full": {
         "seed": 0,
@@ -93,6 +104,9 @@ PRESETS = {
         "epochs_per_round": 1,
         "max_target_scans": None,
         "runs": list(ADAPT_RUNS),
+        "pvrcnn_runs": ["rote-da", "vanilla"],
+        "pvrcnn_config": "paper",
+        "pvrcnn_epochs": None,
     },
 }
 
@@ -124,7 +138,7 @@ def check_settings(s: dict) -> None:
     positive_int("rounds")
     positive_int("epochs_per_round")
     positive_int("sn_epochs")
-    for name in ("source_epochs", "in_domain_epochs", "max_source_scans", "max_target_scans"):
+    for name in ("source_epochs", "in_domain_epochs", "max_source_scans", "max_target_scans", "pvrcnn_epochs"):
         positive_int(name, allow_none=True)
     if s["in_domain_init"] not in ("source", "scratch"):
         raise ValueError(f"in_domain_init must be 'source' or 'scratch', got {s['in_domain_init']!r}")
@@ -133,6 +147,11 @@ def check_settings(s: dict) -> None:
         raise ValueError(f"unknown self-training run(s) {', '.join(unknown)}; known: {', '.join(ADAPT_RUNS)}")
     if "rote-da" not in s["runs"]:
         raise ValueError("the runs must include rote-da")
+    bad = [r for r in s["pvrcnn_runs"] if r not in PVRCNN_RUNS]
+    if bad:
+        raise ValueError(f"unknown PV-RCNN self-training run(s) {', '.join(bad)}; known: {', '.join(PVRCNN_RUNS)}")
+    if s["pvrcnn_runs"] and "rote-da" not in s["pvrcnn_runs"]:
+        raise ValueError("pvrcnn_runs must include rote-da (or be empty: no PV-RCNN rows)")
     for side in ("source", "target"):
         from .sim import get_preset
 
@@ -180,6 +199,15 @@ def model_config(s: dict) -> dict:
     merge(cfg, s["config_overrides"], "")
     cfg["train"]["seed"] = int(s["seed"])
     return load_config(cfg)
+
+
+def pvrcnn_config(s: dict) -> dict:
+    """The PV-RCNN config of the demo (`pvrcnn_config`) with the demo's seed."""
+    from .models.pvrcnn import load_pvrcnn_config
+
+    cfg = load_pvrcnn_config(s["pvrcnn_config"])
+    cfg["train"]["seed"] = int(s["seed"])
+    return load_pvrcnn_config(cfg)
 
 
 # --------------------------------------------------------------------------- stages
@@ -236,6 +264,16 @@ def stages_of(s: dict) -> list[Stage]:
     for run in s["runs"]:
         out.append(Stage(f"adapt-{run}", ("source", "source_model", "ppscore", "no_adaptation"),
                          {**ADAPT_RUNS[run], **adapt_common}, partial(_run_adapt, run)))
+    if s["pvrcnn_runs"]:
+        pv = "pvrcnn_"
+        out.append(Stage(pv + "source_model", ("source",),
+                         {"config": pvrcnn_config(s), "epochs": s["pvrcnn_epochs"], "max_scans": s["max_source_scans"],
+                          "split": s["source"].get("split", "train")}, partial(_run_source_model, prefix=pv)))
+        out.append(Stage(pv + "no_adaptation", (pv + "source_model", "target"), {"max_scans": s["max_target_scans"]},
+                         partial(_run_no_adaptation, prefix=pv)))
+        for run in s["pvrcnn_runs"]:
+            out.append(Stage(f"{pv}adapt-{run}", ("source", pv + "source_model", "ppscore", pv + "no_adaptation"),
+                             {**ADAPT_RUNS[run], "fbs": False, **adapt_common}, partial(_run_adapt, run, prefix=pv)))
     return out
 
 
@@ -381,12 +419,12 @@ def _eval(dets, root, split, folder: Path) -> dict:
 
 def _predict_to(model_path, root, split, path: Path, ctx: Context, frame_ids=None):
     from .io import load_detections, save_detections
-    from .models import PointRCNN
+    from .models.detectors import load_model
     from .training import predict
 
     if path.is_file():
         return load_detections(path)
-    model = PointRCNN.from_checkpoint(model_path, map_location=ctx.device or "cpu")
+    model = load_model(model_path, map_location=ctx.device or "cpu")  # PointRCNN or PV-RCNN
     from .data import KittiDataset
 
     dets = predict(model, KittiDataset(root, split), frame_ids=frame_ids, batch_size=4, device=ctx.device,
@@ -402,18 +440,22 @@ def _source_ids(ctx: Context, split: str, max_scans):
     return ids[:max_scans] if max_scans else None
 
 
-def _run_source_model(ctx: Context, folder: Path) -> dict:
+def _run_source_model(ctx: Context, folder: Path, prefix: str = "") -> dict:
+    """Train the source model: PointRCNN (prefix "") or PV-RCNN ("pvrcnn_")."""
     from .training import train
 
     s = ctx.settings
+    pv = bool(prefix)
     split = s["source"].get("split", "train")
-    path = train(model_config(s), ctx.data("source"), folder / "train", split=split, epochs=s["source_epochs"],
-                 device=ctx.device, progress=ctx.progress, frame_ids=_source_ids(ctx, split, s["max_source_scans"]))
+    path = train(pvrcnn_config(s) if pv else model_config(s), ctx.data("source"), folder / "train", split=split,
+                 epochs=s["pvrcnn_epochs"] if pv else s["source_epochs"], device=ctx.device, progress=ctx.progress,
+                 frame_ids=_source_ids(ctx, split, s["max_source_scans"]), detector="pvrcnn" if pv else "pointrcnn")
     return {"model": str(path)}
 
 
-def _source_ckpt(ctx: Context) -> Path:
-    return ctx.folders["source_model"] / "train" / "model.pt"
+def _source_ckpt(ctx: Context, prefix: str = "") -> Path:
+    """The source model of the PointRCNN stages (prefix "") or the PV-RCNN ones ("pvrcnn_")."""
+    return ctx.folders[prefix + "source_model"] / "train" / "model.pt"
 
 
 def _target_train_ids(ctx: Context) -> list:
@@ -424,8 +466,8 @@ def _target_train_ids(ctx: Context) -> list:
     return ids[:m] if m else list(ids)
 
 
-def _run_no_adaptation(ctx: Context, folder: Path) -> dict:
-    ckpt = _source_ckpt(ctx)
+def _run_no_adaptation(ctx: Context, folder: Path, prefix: str = "") -> dict:
+    ckpt = _source_ckpt(ctx, prefix)
     target = ctx.data("target")
     val = _predict_to(ckpt, target, "val", folder / "val_result.pkl", ctx)
     _predict_to(ckpt, target, "train", folder / "train_detections.pkl", ctx, frame_ids=_target_train_ids(ctx))
@@ -461,16 +503,17 @@ def _run_sn(ctx: Context, folder: Path) -> dict:
             "source_car_size": [float(x) for x in src_size], "target_car_size": [float(x) for x in tgt_size]}
 
 
-def _run_adapt(name: str, ctx: Context, folder: Path) -> dict:
+def _run_adapt(name: str, ctx: Context, folder: Path, prefix: str = "") -> dict:
     from .adapt import adapt
 
     run = ADAPT_RUNS[name]
+    fbs = run.get("fbs", True) and not prefix  # PV-RCNN (prefix "pvrcnn_") has no FB-S
     s = ctx.settings
     runs = folder / "run"
     # Round 0 (the source model on target val) and round 1's detections (the
     # source model on target train) are the no_adaptation stage's: shared by
     # every run rather than computed again for each.
-    na = ctx.folders["no_adaptation"]
+    na = ctx.folders[prefix + "no_adaptation"]
     for src, dst in ((na / "val_result.pkl", runs / "round_00" / "val_result.pkl"),
                      (na / "train_detections.pkl", runs / "round_01" / "detections.pkl")):
         if not dst.is_file():
@@ -482,8 +525,8 @@ def _run_adapt(name: str, ctx: Context, folder: Path) -> dict:
 
     # PO-F's caps from the built-in source's own class rates, not KITTI's.
     counts, scenes = source_statistics(ctx.data("source"), s["source"].get("split", "train"))
-    records = adapt(_source_ckpt(ctx), ctx.data("ppscore"), runs, rounds=s["rounds"], method=run["method"],
-                    fbf=run.get("fbf", True), pof=run.get("pof", True), fbs=run.get("fbs", True),
+    records = adapt(_source_ckpt(ctx, prefix), ctx.data("ppscore"), runs, rounds=s["rounds"], method=run["method"],
+                    fbf=run.get("fbf", True), pof=run.get("pof", True), fbs=fbs,
                     epochs_per_round=s["epochs_per_round"], max_scans=s["max_target_scans"], device=ctx.device,
                     progress=ctx.progress, source_counts=counts, source_scenes=scenes)
     return {"rounds": len(records) - 1, "ap_bev_0_80_last": {c: v["0-80"] for c, v in

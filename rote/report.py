@@ -24,6 +24,9 @@ RANGES = ("0-30", "30-50", "50-80", "0-80")
 # Table 1 rows: (label, stage).
 TABLE1 = (("No Adaptation", "no_adaptation"), ("In Domain", "in_domain"), ("SN", "sn"),
           ("Vanilla ST", "adapt-vanilla"), ("ST3D", "adapt-st3d"), ("Rote-DA", "adapt-rote-da"))
+# PV-RCNN rows of Table 1, when the demo ran them (`pvrcnn_runs`).
+TABLE1_PVRCNN = (("PV-RCNN No Adaptation", "pvrcnn_no_adaptation"), ("PV-RCNN Vanilla ST", "pvrcnn_adapt-vanilla"),
+                 ("PV-RCNN ST3D", "pvrcnn_adapt-st3d"), ("PV-RCNN Rote-DA (PO-F + FB-F)", "pvrcnn_adapt-rote-da"))
 # Table 3 rows: (PO-F, FB-F, FB-S, stage); no component = vanilla self-training.
 ABLATION = ((False, False, False, "adapt-vanilla"), (True, False, False, "adapt-pof"),
             (False, True, True, "adapt-fbf_fbs"), (True, False, True, "adapt-pof_fbs"),
@@ -61,7 +64,7 @@ def _rounds(folder: Path) -> list[dict]:
 
 
 def _eval_path(stage: str, folder: Path) -> Path:
-    if stage.startswith("adapt-"):
+    if stage.startswith(("adapt-", "pvrcnn_adapt-")):
         last = _rounds(folder)[-1]["round"]
         return folder / "run" / f"round_{last:02d}" / "eval.json"
     return folder / "eval.json"
@@ -307,7 +310,9 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
     rounds = settings["rounds"]
     runs = [s.split("-", 1)[1] for s in folders if s.startswith("adapt-")]
     evals = {st: json.loads(_eval_path(st, folders[st]).read_text()) for st in folders
-             if st in ("no_adaptation", "in_domain", "sn") or st.startswith("adapt-")}
+             if st in ("no_adaptation", "in_domain", "sn", "pvrcnn_no_adaptation")
+             or st.startswith(("adapt-", "pvrcnn_adapt-"))}
+    table1 = TABLE1 + tuple(r for r in TABLE1_PVRCNN if r[1] in evals)
     md = [f"# rote demo: Rote-DA on the built-in worlds (`{settings.get('preset', '?')}`)", ""]
     w_s, w_t = records["source"]["info"], records["target"]["info"]
     md += [f"Source `{settings['source']['preset']}` ({w_s['scans']} scans, trained on split "
@@ -330,7 +335,11 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
                                    ("3d", "strict", "AP_3D, strict IoU (0.7 / 0.5 / 0.5)"),
                                    ("bev", "loose", "AP_BEV, loose IoU (0.5 / 0.25 / 0.25)"),
                                    ("3d", "loose", "AP_3D, loose IoU (0.5 / 0.25 / 0.25)")):
-        md += [f"### {title}", "", _ap_table(evals, TABLE1, metric, overlap, prefix=("Method",)), ""]
+        md += [f"### {title}", "", _ap_table(evals, table1, metric, overlap, prefix=("Method",)), ""]
+    if "pvrcnn_no_adaptation" in evals:
+        md += ["PV-RCNN rows: the same source and target with PV-RCNN (`"
+               + str(settings.get("pvrcnn_config")) + "` config); its Rote-DA is PO-F + FB-F, as PV-RCNN has no "
+               "point classification stage for FB-S (SPEC 5).", ""]
 
     # Table 3.
     md += ["## Table 3: ablation (AP_BEV, strict IoU)", ""]
@@ -346,19 +355,29 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
     def ap080(stage, c):
         return _ap(evals[stage], "bev", "strict", c, "0-80")
 
-    checks = []
-    for c in CLASSES:
-        a, b, v = ap080("adapt-rote-da", c), ap080("no_adaptation", c), ap080("adapt-vanilla", c) \
-            if "adapt-vanilla" in evals else None
-        checks.append({"class": c, "rote_da": a, "no_adaptation": b, "vanilla": v,
-                       "beats_no_adaptation": a > b, "beats_vanilla": None if v is None else a > v})
-    md += ["## The targets (AP_BEV strict, 0-80 m)", "",
-           _md_table(["class", "Rote-DA", "No Adaptation", "Vanilla ST", "Rote-DA > No Adaptation",
-                      "Rote-DA > Vanilla ST"],
-                     [[k["class"], _fmt(k["rote_da"]), _fmt(k["no_adaptation"]), _fmt(k["vanilla"]),
-                       "yes" if k["beats_no_adaptation"] else "no",
-                       "-" if k["beats_vanilla"] is None else ("yes" if k["beats_vanilla"] else "no")]
-                      for k in checks]), ""]
+    def target_checks(prefix):
+        out = []
+        for c in CLASSES:
+            a, b = ap080(prefix + "adapt-rote-da", c), ap080(prefix + "no_adaptation", c)
+            v = ap080(prefix + "adapt-vanilla", c) if prefix + "adapt-vanilla" in evals else None
+            out.append({"class": c, "rote_da": a, "no_adaptation": b, "vanilla": v,
+                        "beats_no_adaptation": a > b, "beats_vanilla": None if v is None else a > v})
+        return out
+
+    def targets_table(rows):
+        return _md_table(["class", "Rote-DA", "No Adaptation", "Vanilla ST", "Rote-DA > No Adaptation",
+                          "Rote-DA > Vanilla ST"],
+                         [[k["class"], _fmt(k["rote_da"]), _fmt(k["no_adaptation"]), _fmt(k["vanilla"]),
+                           "yes" if k["beats_no_adaptation"] else "no",
+                           "-" if k["beats_vanilla"] is None else ("yes" if k["beats_vanilla"] else "no")]
+                          for k in rows])
+
+    checks = target_checks("")
+    md += ["## The targets (AP_BEV strict, 0-80 m)", "", targets_table(checks), ""]
+    checks_pv = None
+    if "pvrcnn_adapt-rote-da" in evals:
+        checks_pv = target_checks("pvrcnn_")
+        md += ["PV-RCNN (Rote-DA = PO-F + FB-F):", "", targets_table(checks_pv), ""]
 
     # Figure 3: rounds.
     curves = {r: _rounds(folders[f"adapt-{r}"]) for r in runs}
@@ -468,7 +487,8 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
     text = "\n".join(md)
     atomic_write_text(out / "report.md", text)
     atomic_write_text(out / "report.json", json.dumps(
-        {"settings": settings, "evals": evals, "targets": checks, "ppscore": pp_rep, "pseudo_labels": quality,
+        {"settings": settings, "evals": evals, "targets": checks, "targets_pvrcnn": checks_pv,
+         "ppscore": pp_rep, "pseudo_labels": quality,
          "rounds": curves, "stages": records, "machine": mach}, indent=1, default=str))
     if echo:
         print("\n".join(line for line in md if not line.startswith("![")), flush=True)

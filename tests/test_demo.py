@@ -185,3 +185,35 @@ def test_report_without_the_ablation(demo, tmp_path):
     assert [r[0] for r in _table(md, "### AP_BEV, strict IoU")][-1] == "Rote-DA"
     assert len(_table(md, "## Pseudo-label precision and recall per round")) == len(MAIN_RUNS)
     assert (tmp_path / "figures" / "pr_curves.png").stat().st_size > 5000
+
+
+def test_pvrcnn_rows(demo, tmp_path):
+    """With pvrcnn_runs the demo adds PV-RCNN's source model, No Adaptation
+    and self-training (rote-da = PO-F + FB-F, no FB-S) and the report gains
+    their rows; the PointRCNN stages are reused."""
+    import shutil
+
+    from test_pvrcnn_train import tiny_config as tiny_pvrcnn_config
+
+    out = tmp_path / "out"
+    shutil.copytree(demo[0], out, symlinks=True)
+    settings = tiny_settings(pvrcnn_runs=["rote-da", "vanilla"], pvrcnn_config=tiny_pvrcnn_config(), pvrcnn_epochs=1)
+    res = run_demo(out, settings, progress=False)
+    ran = {n for n, r in res["stages"].items() if r["status"] == "ran"}
+    assert ran == {"pvrcnn_source_model", "pvrcnn_no_adaptation", "pvrcnn_adapt-rote-da", "pvrcnn_adapt-vanilla"}
+    adapt_json = json.loads((out / "cache" / res["stages"]["pvrcnn_adapt-rote-da"]["folder"] / "run" /
+                             "adapt.json").read_text())
+    assert adapt_json["fbs"] is False and adapt_json["pof"] and adapt_json["fbf"]
+    md = (out / "report.md").read_text()
+    rows = _table(md, "### AP_BEV, strict IoU")
+    assert [r[0] for r in rows][-3:] == ["PV-RCNN No Adaptation", "PV-RCNN Vanilla ST", "PV-RCNN Rote-DA (PO-F + FB-F)"]
+    for r in rows[-3:]:
+        assert all(0 <= float(v) <= 100 for v in r[1:])
+    pv = _table(md, "PV-RCNN (Rote-DA = PO-F + FB-F):")
+    assert [r[0] for r in pv] == ["Car", "Pedestrian", "Cyclist"]
+    rep = json.loads((out / "report.json").read_text())
+    assert [k["class"] for k in rep["targets_pvrcnn"]] == ["Car", "Pedestrian", "Cyclist"]
+    with pytest.raises(ValueError, match="unknown PV-RCNN self-training run"):
+        tiny_settings(pvrcnn_runs=["rote-da", "pof_fbs"])
+    with pytest.raises(ValueError, match="pvrcnn_runs must include rote-da"):
+        tiny_settings(pvrcnn_runs=["vanilla"])

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+
 
 def register(subparsers) -> None:
     from ..demo import ADAPT_RUNS, PRESETS
@@ -22,10 +24,14 @@ def register(subparsers) -> None:
     p.add_argument("--rounds", type=int, default=None, help="self-training rounds (default: the preset's)")
     p.add_argument("--seed", type=int, default=None, help="seed of the worlds and of training (default 0)")
     p.add_argument("--skip-ablation", action="store_true", help="only Rote-DA, vanilla and ST3D self-training")
+    p.add_argument("--pvrcnn", action=argparse.BooleanOptionalAction, default=None,
+                   help="also PV-RCNN: trained on the source, No Adaptation, Rote-DA (PO-F + FB-F) and vanilla "
+                        "self-training rows (default: on in full, off in small, where it adds ~25 minutes on 2 cores)")
     p.add_argument("--stages", default=None, metavar="NAME,...",
                    help="run only these stages (and what they need); no report unless every stage is done. "
                         "Stages: source, target, ppscore, source_model, no_adaptation, in_domain, sn, "
-                        + ", ".join(f"adapt-{r}" for r in ADAPT_RUNS))
+                        + ", ".join(f"adapt-{r}" for r in ADAPT_RUNS)
+                        + "; with --pvrcnn also pvrcnn_source_model, pvrcnn_no_adaptation, pvrcnn_adapt-<run>")
     p.add_argument("--redo", default=None, metavar="NAME,...",
                    help="delete these stages' cached results and compute them again")
     p.add_argument("--device", default=None, help="torch device (default cuda if available, else cpu)")
@@ -47,6 +53,8 @@ def run(args) -> int:
         overrides["seed"] = args.seed
     if args.skip_ablation:
         overrides["runs"] = list(MAIN_RUNS)
+    if args.pvrcnn is not None:
+        overrides["pvrcnn_runs"] = ["rote-da", "vanilla"] if args.pvrcnn else []
     settings = demo_settings(args.preset, **overrides)
     res = run_demo(args.out, settings, only=_names(args.stages) or None, redo=_names(args.redo), device=args.device,
                    progress=not args.no_progress)
