@@ -254,7 +254,7 @@ def stages_of(s: dict) -> list[Stage]:
         Stage("ppscore", ("target",), dict(s["ppscore"]), _run_ppscore),
         Stage("source_model", ("source",), {"config": cfg, "epochs": s["source_epochs"],
                                             "max_scans": s["max_source_scans"], "split": s["source"].get("split", "train")},
-              _run_source_model),
+              partial(_run_source_model, config=cfg, epochs=s["source_epochs"], detector="pointrcnn")),
         Stage("no_adaptation", ("source_model", "target"), {"max_scans": s["max_target_scans"]}, _run_no_adaptation),
         Stage("in_domain", ("target", "source_model") if s["in_domain_init"] == "source" else ("target",),
               {"config": cfg, "epochs": s["in_domain_epochs"], "init": s["in_domain_init"]}, _run_in_domain),
@@ -263,17 +263,19 @@ def stages_of(s: dict) -> list[Stage]:
     ]
     for run in s["runs"]:
         out.append(Stage(f"adapt-{run}", ("source", "source_model", "ppscore", "no_adaptation"),
-                         {**ADAPT_RUNS[run], **adapt_common}, partial(_run_adapt, run)))
+                         {**ADAPT_RUNS[run], **adapt_common}, partial(_run_adapt, ADAPT_RUNS[run])))
     if s["pvrcnn_runs"]:
-        pv = "pvrcnn_"
+        pv, pv_cfg = "pvrcnn_", pvrcnn_config(s)
         out.append(Stage(pv + "source_model", ("source",),
-                         {"config": pvrcnn_config(s), "epochs": s["pvrcnn_epochs"], "max_scans": s["max_source_scans"],
-                          "split": s["source"].get("split", "train")}, partial(_run_source_model, prefix=pv)))
+                         {"config": pv_cfg, "epochs": s["pvrcnn_epochs"], "max_scans": s["max_source_scans"],
+                          "split": s["source"].get("split", "train")},
+                         partial(_run_source_model, config=pv_cfg, epochs=s["pvrcnn_epochs"], detector="pvrcnn")))
         out.append(Stage(pv + "no_adaptation", (pv + "source_model", "target"), {"max_scans": s["max_target_scans"]},
                          partial(_run_no_adaptation, prefix=pv)))
         for run in s["pvrcnn_runs"]:
+            spec = {**ADAPT_RUNS[run], "fbs": False}  # PV-RCNN has no FB-S (SPEC 5)
             out.append(Stage(f"{pv}adapt-{run}", ("source", pv + "source_model", "ppscore", pv + "no_adaptation"),
-                             {**ADAPT_RUNS[run], "fbs": False, **adapt_common}, partial(_run_adapt, run, prefix=pv)))
+                             {**spec, **adapt_common}, partial(_run_adapt, spec, prefix=pv)))
     return out
 
 
@@ -440,16 +442,14 @@ def _source_ids(ctx: Context, split: str, max_scans):
     return ids[:max_scans] if max_scans else None
 
 
-def _run_source_model(ctx: Context, folder: Path, prefix: str = "") -> dict:
-    """Train the source model: PointRCNN (prefix "") or PV-RCNN ("pvrcnn_")."""
+def _run_source_model(ctx: Context, folder: Path, *, config: dict, epochs, detector: str) -> dict:
+    """Train a detector (PointRCNN or PV-RCNN) with `config` on the source."""
     from .training import train
 
     s = ctx.settings
-    pv = bool(prefix)
     split = s["source"].get("split", "train")
-    path = train(pvrcnn_config(s) if pv else model_config(s), ctx.data("source"), folder / "train", split=split,
-                 epochs=s["pvrcnn_epochs"] if pv else s["source_epochs"], device=ctx.device, progress=ctx.progress,
-                 frame_ids=_source_ids(ctx, split, s["max_source_scans"]), detector="pvrcnn" if pv else "pointrcnn")
+    path = train(config, ctx.data("source"), folder / "train", split=split, epochs=epochs, device=ctx.device,
+                 progress=ctx.progress, frame_ids=_source_ids(ctx, split, s["max_source_scans"]), detector=detector)
     return {"model": str(path)}
 
 
@@ -503,11 +503,11 @@ def _run_sn(ctx: Context, folder: Path) -> dict:
             "source_car_size": [float(x) for x in src_size], "target_car_size": [float(x) for x in tgt_size]}
 
 
-def _run_adapt(name: str, ctx: Context, folder: Path, prefix: str = "") -> dict:
+def _run_adapt(run: dict, ctx: Context, folder: Path, prefix: str = "") -> dict:
+    """Self-training with `run` (an ADAPT_RUNS entry) from the source model of
+    the PointRCNN stages (prefix "") or the PV-RCNN ones ("pvrcnn_")."""
     from .adapt import adapt
 
-    run = ADAPT_RUNS[name]
-    fbs = run.get("fbs", True) and not prefix  # PV-RCNN (prefix "pvrcnn_") has no FB-S
     s = ctx.settings
     runs = folder / "run"
     # Round 0 (the source model on target val) and round 1's detections (the
@@ -526,7 +526,7 @@ def _run_adapt(name: str, ctx: Context, folder: Path, prefix: str = "") -> dict:
     # PO-F's caps from the built-in source's own class rates, not KITTI's.
     counts, scenes = source_statistics(ctx.data("source"), s["source"].get("split", "train"))
     records = adapt(_source_ckpt(ctx, prefix), ctx.data("ppscore"), runs, rounds=s["rounds"], method=run["method"],
-                    fbf=run.get("fbf", True), pof=run.get("pof", True), fbs=fbs,
+                    fbf=run.get("fbf", True), pof=run.get("pof", True), fbs=run.get("fbs", True),
                     epochs_per_round=s["epochs_per_round"], max_scans=s["max_target_scans"], device=ctx.device,
                     progress=ctx.progress, source_counts=counts, source_scenes=scenes)
     return {"rounds": len(records) - 1, "ap_bev_0_80_last": {c: v["0-80"] for c, v in

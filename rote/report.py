@@ -63,8 +63,11 @@ def _rounds(folder: Path) -> list[dict]:
     return recs
 
 
+ADAPT_STAGES = ("adapt-", "pvrcnn_adapt-")  # prefixes of the self-training stages (PointRCNN, PV-RCNN)
+
+
 def _eval_path(stage: str, folder: Path) -> Path:
-    if stage.startswith(("adapt-", "pvrcnn_adapt-")):
+    if stage.startswith(ADAPT_STAGES):
         last = _rounds(folder)[-1]["round"]
         return folder / "run" / f"round_{last:02d}" / "eval.json"
     return folder / "eval.json"
@@ -311,7 +314,7 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
     runs = [s.split("-", 1)[1] for s in folders if s.startswith("adapt-")]
     evals = {st: json.loads(_eval_path(st, folders[st]).read_text()) for st in folders
              if st in ("no_adaptation", "in_domain", "sn", "pvrcnn_no_adaptation")
-             or st.startswith(("adapt-", "pvrcnn_adapt-"))}
+             or st.startswith(ADAPT_STAGES)}
     table1 = TABLE1 + tuple(r for r in TABLE1_PVRCNN if r[1] in evals)
     md = [f"# rote demo: Rote-DA on the built-in worlds (`{settings.get('preset', '?')}`)", ""]
     w_s, w_t = records["source"]["info"], records["target"]["info"]
