@@ -88,6 +88,15 @@ def test_config_errors(tmp_path):
     bad["model"]["point_head"]["heading_code"] = "bins"
     with pytest.raises(ValueError, match="heading_code must be one of direction, axis"):
         load_config(bad)
+    bad = copy.deepcopy(cfg)
+    bad["model"]["roi_head"]["size_anchor"] = "proposal"
+    with pytest.raises(ValueError, match="size_anchor must be one of mean_size, roi"):
+        load_config(bad)
+    for scaling in ([1.2, 0.8], [0.0, 1.0], [1.0]):
+        bad = copy.deepcopy(cfg)
+        bad["data"]["augment"]["object_scaling"] = scaling
+        with pytest.raises(ValueError, match="object_scaling must be"):
+            load_config(bad)
     with pytest.raises(ValueError, match="unknown config 'tiny'"):
         load_config("tiny")
     with pytest.raises(FileNotFoundError):
@@ -156,6 +165,36 @@ def test_roi_coder_round_trip_and_canonical_frame():
     assert torch.allclose(torch.sin(back[:, 6] - boxes[:, 6]), torch.zeros(40), atol=1e-5)
     # Distances to the RoI centre are invariant under the canonical transform.
     assert torch.allclose(canon[:, :3].norm(dim=1), (boxes[:, :3] - rois[:, :3]).norm(dim=1), atol=1e-4)
+
+
+def test_roi_coder_with_size_anchors():
+    rois, boxes = random_boxes(30, 4), random_boxes(30, 5)
+    boxes[:, :3] = rois[:, :3] + torch.randn(30, 3) * 0.3
+    anchors = torch.tensor([[3.9, 1.6, 1.56]]).repeat(30, 1)
+    canon = to_canonical(boxes, rois)
+    codes = RoIResidualCoder.encode(canon, rois, anchors)
+    assert torch.allclose(codes[:, 3:6], torch.log(boxes[:, 3:6] / anchors))  # not relative to the RoI
+    assert torch.allclose(codes[:, :3], RoIResidualCoder.encode(canon, rois)[:, :3])
+    back = RoIResidualCoder.decode(codes, rois, anchors)
+    assert torch.allclose(back[:, :6], boxes[:, :6], atol=1e-4)
+    # The same code decodes to the same size whatever the RoI's size.
+    bigger = rois.clone()
+    bigger[:, 3:6] *= 1.3
+    assert torch.allclose(RoIResidualCoder.decode(codes, bigger, anchors)[:, 3:6], back[:, 3:6])
+
+
+@pytest.mark.parametrize("anchor", ["mean_size", "roi"])
+def test_roi_head_size_anchor(anchor):
+    cfg = tiny_config()
+    cfg["model"]["roi_head"]["size_anchor"] = anchor
+    model = PointRCNN(cfg)
+    rois = random_boxes(6, 6)
+    labels = torch.tensor([1, 2, 3, 1, 2, 3])
+    codes = torch.zeros(6, 7)
+    sizes = model.roi_head.decode(codes, rois, labels)[:, 3:6]
+    expect = torch.tensor(cfg["model"]["mean_sizes"])[labels - 1] if anchor == "mean_size" else rois[:, 3:6]
+    assert torch.allclose(sizes, expect)
+    assert "roi_head.mean_sizes" not in model.state_dict()  # checkpoints keep their layout
 
 
 def test_box_corners_match_rote_boxes():
@@ -293,3 +332,23 @@ def test_checkpoint_round_trip(tmp_path):
     torch.save({"x": 1}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="not a rote PointRCNN checkpoint"):
         load_checkpoint(tmp_path / "other.pt")
+
+
+def test_checkpoint_from_before_size_anchor_keeps_its_behaviour(tmp_path):
+    from rote.models import load_model
+    from rote.training.trainer import save_checkpoint
+
+    cfg = tiny_config()
+    cfg["model"]["roi_head"]["size_anchor"] = "roi"
+    cfg["data"]["augment"]["object_scaling"] = [1.0, 1.0]
+    torch.manual_seed(2)
+    model = PointRCNN(cfg).eval()
+    old = model.checkpoint()
+    del old["config"]["model"]["roi_head"]["size_anchor"], old["config"]["data"]["augment"]["object_scaling"]
+    again = load_model(save_checkpoint(tmp_path / "old.pt", old)).eval()
+    assert again.config["model"]["roi_head"]["size_anchor"] == "roi"
+    assert again.config["data"]["augment"]["object_scaling"] == [1.0, 1.0]
+    pts = scene(batch=1)["points"]
+    with torch.no_grad():
+        a, b = model({"points": pts})[0], again({"points": pts})[0]
+    assert torch.equal(a["boxes"], b["boxes"])

@@ -18,7 +18,7 @@ from rote.data import KittiDataset
 from rote.io import load_detections
 from rote.sim import get_preset, simulate
 from rote.training import DetectionDataset, GTDatabase, augment, collate
-from rote.training.data import front_view_mask
+from rote.training.data import front_view_mask, scale_objects
 
 
 def tiny_world(root, preset="kitti-like", seed=0, traversals=2):
@@ -103,6 +103,49 @@ def test_augment_moves_points_and_boxes_together():
         assert np.array_equal(points_in_boxes(p2, b2), before)
         assert np.allclose(np.linalg.norm(b2[:, :2], axis=1) / np.linalg.norm(boxes[:, :2], axis=1),
                            b2[0, 3] / boxes[0, 3])
+
+
+def _scaled_reference(points, boxes, f):
+    """Random object scaling point by point, in each box's own frame."""
+    out = points.astype(np.float64).copy()
+    owner = points_in_boxes(points, boxes)
+    for i in np.flatnonzero(owner >= 0):
+        x, y, z, dx, dy, dz, h = boxes[owner[i]]
+        c, s = np.cos(h), np.sin(h)
+        px, py = out[i, 0] - x, out[i, 1] - y
+        lx, ly = c * px + s * py, -s * px + c * py  # box frame
+        lx, ly = lx * f[owner[i]], ly * f[owner[i]]
+        out[i, 0], out[i, 1] = x + c * lx - s * ly, y + s * lx + c * ly
+        out[i, 2] = (z - dz / 2) + (out[i, 2] - (z - dz / 2)) * f[owner[i]]
+    return out
+
+
+def test_object_scaling_matches_a_per_point_reference():
+    rng = np.random.default_rng(1)
+    boxes = np.array([[10.0, 3.0, -1.0, 4.0, 1.7, 1.5, 0.3], [20.0, -5.0, -1.0, 0.8, 0.6, 1.7, -2.0],
+                      [14.2, 3.0, -1.0, 4.0, 1.7, 1.5, 0.0],  # 4 cm behind box 0
+                      [30.0, 8.0, -1.2, 4.2, 1.8, 1.6, 2.5]])
+    pts = rng.uniform([0, -10, -2.5], [35, 12, 0.5], (6000, 3)).astype(np.float32)
+    pts = np.concatenate([pts, boxes[:, :3].astype(np.float32)])  # a point exactly at each centre
+    before = points_in_boxes(pts, boxes)
+    kept = 0
+    for seed in range(6):
+        p2, b2 = scale_objects(pts, boxes, [0.7, 1.3], np.random.default_rng(seed))
+        f = b2[:, 3] / boxes[:, 3]
+        assert np.allclose(b2[:, 3:6], boxes[:, 3:6] * f[:, None])  # one factor per box, all three sizes
+        assert np.allclose(b2[:, 2] - b2[:, 5] / 2, boxes[:, 2] - boxes[:, 5] / 2)  # still on the ground
+        assert np.array_equal(b2[:, [0, 1, 6]], boxes[:, [0, 1, 6]])
+        iou = iou_bev(b2, b2)
+        assert np.allclose(iou[~np.eye(len(b2), dtype=bool)], 0)  # a grown box never overlaps another
+        kept += f[0] == 1 or f[2] == 1
+        assert np.allclose(p2, _scaled_reference(pts, boxes, f), atol=1e-4)
+        assert np.array_equal(points_in_boxes(p2, b2)[before >= 0], before[before >= 0])
+        assert np.array_equal(p2[before < 0], pts[before < 0])
+    assert kept > 0
+    same, sb = scale_objects(pts, boxes, [1.0, 1.0], rng)
+    assert same is pts and sb is boxes
+    empty, eb = scale_objects(pts, np.zeros((0, 7)), [0.8, 1.2], rng)
+    assert empty is pts and len(eb) == 0
 
 
 def test_gt_sampling_adds_objects_without_overlap(world):

@@ -30,6 +30,7 @@ model:
     num_points: 512
     pool_extra_width: 1.0       # metres added on every side of a proposal before pooling
     depth_normalizer: 70.0
+    size_anchor: mean_size      # sizes regressed against the class mean (original PointRCNN), or roi (OpenPCDet)
     use_bn: false
     xyz_up: [128, 128]
     sa:
@@ -66,6 +67,7 @@ data:
     flip: true                # mirror y with probability 0.5
     rotation: 0.785398        # uniform heading in [-r, r] radians
     scaling: [0.95, 1.05]
+    object_scaling: [1.0, 1.0]  # per-object factor range (points and box); [1, 1] = off
     gt_sampling:
       enabled: true
       per_class: {Car: 20, Pedestrian: 15, Cyclist: 15}   # objects per scene after sampling

@@ -87,25 +87,29 @@ class PointResidualCoder:
 class RoIResidualCoder:
     """Boxes relative to a RoI in the RoI's canonical frame (its centre at the
     origin, its heading along +x): offsets over the RoI's diagonal (z over its
-    height), log size ratios, heading residual. 7 numbers per box."""
+    height), log size ratios (to the RoI's size or to given anchor sizes),
+    heading residual. 7 numbers per box."""
 
     code_size = 7
 
     @staticmethod
-    def encode(boxes_canonical, rois):
+    def encode(boxes_canonical, rois, size_anchors=None):
+        """`size_anchors` (N, 3): the sizes the log ratios are taken against
+        (default the RoIs' own sizes)."""
         diag = torch.sqrt(rois[:, 3] ** 2 + rois[:, 4] ** 2)
-        return torch.stack([boxes_canonical[:, 0] / diag, boxes_canonical[:, 1] / diag,
-                            boxes_canonical[:, 2] / rois[:, 5], torch.log(boxes_canonical[:, 3] / rois[:, 3]),
-                            torch.log(boxes_canonical[:, 4] / rois[:, 4]), torch.log(boxes_canonical[:, 5] / rois[:, 5]),
-                            boxes_canonical[:, 6]], dim=1)
+        anchor = rois[:, 3:6] if size_anchors is None else size_anchors
+        return torch.cat([boxes_canonical[:, 0:1] / diag[:, None], boxes_canonical[:, 1:2] / diag[:, None],
+                          boxes_canonical[:, 2:3] / rois[:, 5:6], torch.log(boxes_canonical[:, 3:6] / anchor),
+                          boxes_canonical[:, 6:7]], dim=1)
 
     @staticmethod
-    def decode(codes, rois):
+    def decode(codes, rois, size_anchors=None):
         """Codes (N, 7) of RoIs (N, 7) -> boxes in the LiDAR frame."""
         diag = torch.sqrt(rois[:, 3] ** 2 + rois[:, 4] ** 2)
         local = torch.stack([codes[:, 0] * diag, codes[:, 1] * diag, codes[:, 2] * rois[:, 5]], dim=1)
         centre = rotate_z(local[:, None], rois[:, 6])[:, 0] + rois[:, 0:3]
-        size = torch.exp(codes[:, 3:6].clamp(max=6.0)) * rois[:, 3:6]
+        anchor = rois[:, 3:6] if size_anchors is None else size_anchors
+        size = torch.exp(codes[:, 3:6].clamp(max=6.0)) * anchor
         heading = limit_period(codes[:, 6] + rois[:, 6])
         return torch.cat([centre, size, heading[:, None]], dim=1)
 

@@ -108,6 +108,13 @@ def _check_values(cfg: dict) -> None:
 
     if m["point_head"]["heading_code"] not in HEADING_CODES:
         raise ValueError(f"config: model.point_head.heading_code must be one of {', '.join(HEADING_CODES)}")
+    from .roi_head import SIZE_ANCHORS
+
+    if m["roi_head"]["size_anchor"] not in SIZE_ANCHORS:
+        raise ValueError(f"config: model.roi_head.size_anchor must be one of {', '.join(SIZE_ANCHORS)}")
+    scaling = d["augment"]["object_scaling"]
+    if len(scaling) != 2 or not 0 < scaling[0] <= scaling[1]:
+        raise ValueError(f"config: data.augment.object_scaling must be [lo, hi] with 0 < lo <= hi, got {scaling}")
     if m["point_head"]["fbs"]["preset"] not in ("paper", "reference"):
         raise ValueError("config: model.point_head.fbs.preset must be 'paper' or 'reference'")
 

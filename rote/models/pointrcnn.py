@@ -51,13 +51,15 @@ def nms_proposals(boxes_of, scores, labels, cfg):
 
 def sample_training_rois(roi_head, rois, roi_labels, index, gt_boxes, generator):
     """Per scan, the RoIs that train stage two (``roi_head.sample``), joined:
-    rois (S, 7), matched ground truth (S, 7), IoU (S,), batch index (S,)."""
+    rois (S, 7), their labels (S,), matched ground truth (S, 7), IoU (S,),
+    batch index (S,)."""
     sampled = [roi_head.sample(rois[index == b], roi_labels[index == b], gt_boxes[b], generator)
                for b in range(gt_boxes.shape[0])]
     s_rois = torch.cat([s[0] for s in sampled])
     s_index = torch.cat([torch.full((len(s[0]),), b, dtype=torch.int64, device=s_rois.device)
                          for b, s in enumerate(sampled)])
-    return s_rois, torch.cat([s[2] for s in sampled]), torch.cat([s[3] for s in sampled]), s_index
+    return (s_rois, torch.cat([s[1] for s in sampled]), torch.cat([s[2] for s in sampled]),
+            torch.cat([s[3] for s in sampled]), s_index)
 
 
 class Checkpointed:
@@ -89,7 +91,7 @@ class PointRCNN(Checkpointed, nn.Module):
         self.num_point_features = 1 if self.config["data"]["use_intensity"] else 0
         self.backbone = PointNet2MSG(self.num_point_features, m["backbone"]["sa"], m["backbone"]["fp"])
         self.point_head = PointHead(self.backbone.out_channels, len(self.classes), m["point_head"], m["mean_sizes"])
-        self.roi_head = RoIHead(self.backbone.out_channels, m["roi_head"])
+        self.roi_head = RoIHead(self.backbone.out_channels, m["roi_head"], m["mean_sizes"])
 
     # ------------------------------------------------------------------ stage one
     def _stage_one(self, points):
@@ -122,17 +124,18 @@ class PointRCNN(Checkpointed, nn.Module):
             return self._losses(batch, xyz, point_features, point_scores, cls_logits, box_codes,
                                 rois, roi_labels, index)
         cls, codes = self.roi_head(xyz, point_features, point_scores, rois, index)
-        boxes = self.roi_head.decode(codes, rois)
+        boxes = self.roi_head.decode(codes, rois, roi_labels)
         return self._postprocess(boxes, torch.sigmoid(cls), roi_labels, index, xyz.shape[0])
 
     def _losses(self, batch, xyz, point_features, point_scores, cls_logits, box_codes, rois, roi_labels, index):
         gt_boxes = batch["gt_boxes"].to(xyz.device)
         labels, box_targets = self.point_head.assign_targets(xyz, gt_boxes)
         losses = self.point_head.loss(cls_logits, box_codes, labels, box_targets, batch.get("ppscore"))
-        s_rois, s_matched, s_iou, s_index = sample_training_rois(self.roi_head, rois, roi_labels, index, gt_boxes,
-                                                                 batch.get("generator"))
+        s_rois, s_labels, s_matched, s_iou, s_index = sample_training_rois(
+            self.roi_head, rois, roi_labels, index, gt_boxes, batch.get("generator"))
         cls, codes = self.roi_head(xyz, point_features, point_scores, s_rois, s_index)
-        losses.update(self.roi_head.loss(cls, codes, s_rois, s_matched, s_iou))
+        losses.update(self.roi_head.loss(cls, codes, s_rois, s_matched, s_iou,
+                                         self.roi_head.size_anchors(s_rois, s_labels)))
         fg_point = losses.pop("point_fg")
         total = sum(losses.values())
         losses["loss"] = total
@@ -171,6 +174,20 @@ def read_checkpoint(path, map_location="cpu") -> dict:
         raise ValueError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
     if not isinstance(ckpt, dict):
         raise ValueError(f"{path} is not a rote checkpoint (it holds a {type(ckpt).__name__}, not a dict)")
+    return _with_keys_added_since(ckpt)
+
+
+def _with_keys_added_since(ckpt: dict) -> dict:
+    """A PointRCNN checkpoint written before ``roi_head.size_anchor`` and
+    ``augment.object_scaling`` existed gets the settings it was trained
+    with (sizes relative to the RoI, no object scaling)."""
+    cfg = ckpt.get("config")
+    if ckpt.get("format") == FORMAT and isinstance(cfg, dict):
+        model, data = cfg.get("model", {}), cfg.get("data", {})
+        if isinstance(model.get("roi_head"), dict):
+            model["roi_head"].setdefault("size_anchor", "roi")
+        if isinstance(data.get("augment"), dict):
+            data["augment"].setdefault("object_scaling", [1.0, 1.0])
     return ckpt
 
 

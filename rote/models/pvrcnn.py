@@ -192,7 +192,7 @@ class PVRCNN(Checkpointed, nn.Module):
 
         if not self.training:
             cls, codes = self.roi_head(keypoints, weighted, rois, index)
-            final = self.roi_head.decode(codes, rois)
+            final = self.roi_head.decode(codes, rois)  # sizes relative to the RoI: its grid scales with it
             return PointRCNN._postprocess(self, final, torch.sigmoid(cls), roi_labels, index, points.shape[0])
         return self._losses(batch, cls_logits, box_codes, dir_logits, keypoints, point_logits, weighted,
                             rois, roi_labels, index)
@@ -214,8 +214,8 @@ class PVRCNN(Checkpointed, nn.Module):
         losses["point_cls"] = sigmoid_focal_loss(point_logits.reshape(-1, 1), fg.reshape(-1, 1), w.reshape(-1),
                                                  ph["focal_alpha"], ph["focal_gamma"]) * ph["cls_weight"]
 
-        s_rois, s_matched, s_iou, s_index = sample_training_rois(self.roi_head, rois, roi_labels, index, gt_boxes,
-                                                                 batch.get("generator"))
+        s_rois, _, s_matched, s_iou, s_index = sample_training_rois(self.roi_head, rois, roi_labels, index,
+                                                                    gt_boxes, batch.get("generator"))
         cls, codes = self.roi_head(keypoints, weighted, s_rois, s_index)
         losses.update(self.roi_head.loss(cls, codes, s_rois, s_matched, s_iou))
         rpn_fg = losses.pop("rpn_fg")

@@ -2,6 +2,14 @@
 pooled, moved to the proposal's canonical frame, encoded by a small
 PointNet++ and scored and refined (class-agnostic confidence, residual box
 regression with a corner loss).
+
+Sizes are regressed against the class mean size (``size_anchor:
+mean_size``, as the original PointRCNN does), not against the proposal's
+size: the pooled points are in metres in the proposal's frame and carry no
+trace of the proposal's size, so a head asked for ``log(size / roi_size)``
+cannot do better than 0 and returns whatever size the proposal had (a
+source-trained model then keeps the source's car size on any target).
+``size_anchor: roi`` is OpenPCDet's choice.
 """
 
 from __future__ import annotations
@@ -18,10 +26,19 @@ from .point_head import fc_layers, smooth_l1
 from .pointnet2 import SetAbstraction, _ops, gather_points, shared_mlp
 
 
+SIZE_ANCHORS = ("mean_size", "roi")
+
+
 class RoIHead(nn.Module):
-    def __init__(self, point_channels: int, cfg: dict):
+    def __init__(self, point_channels: int, cfg: dict, mean_sizes=None):
         super().__init__()
         self.cfg = cfg
+        if cfg.get("size_anchor", "roi") == "mean_size":
+            if mean_sizes is None:
+                raise ValueError("roi_head.size_anchor 'mean_size' needs the classes' mean sizes")
+            self.register_buffer("mean_sizes", torch.as_tensor(mean_sizes, dtype=torch.float32), persistent=False)
+        else:
+            self.mean_sizes = None
         bn = cfg["use_bn"]
         up = cfg["xyz_up"]
         self.xyz_up = shared_mlp([5, *up], bn=bn)
@@ -37,6 +54,13 @@ class RoIHead(nn.Module):
         nn.init.normal_(self.reg_layers.out.weight, std=0.001)
         nn.init.zeros_(self.reg_layers.out.bias)
         self.dropout = nn.Dropout(cfg["dropout"]) if cfg["dropout"] > 0 else nn.Identity()
+
+    def size_anchors(self, rois, labels):
+        """What box sizes are regressed against: (R, 3) class mean sizes of
+        the RoIs' 1-based labels, or None for the RoIs' own sizes."""
+        if self.mean_sizes is None:
+            return None
+        return self.mean_sizes.to(rois.device)[labels.long() - 1]
 
     # ------------------------------------------------------------------ pooling
     def pool(self, xyz, point_features, point_scores, rois, batch_index):
@@ -132,7 +156,7 @@ class RoIHead(nn.Module):
         return torch.cat([rois, j]), torch.cat([roi_labels, g[:, 7].long()])
 
     # ------------------------------------------------------------------ loss
-    def loss(self, cls_logits, codes, rois, matched, iou) -> dict:
+    def loss(self, cls_logits, codes, rois, matched, iou, size_anchors=None) -> dict:
         c = self.cfg["sampler"]
         labels = (iou > c["cls_fg_thresh"]).float()
         valid = ((iou > c["cls_fg_thresh"]) | (iou < c["cls_bg_thresh"])).float()
@@ -143,13 +167,14 @@ class RoIHead(nn.Module):
         if not fg.any():
             return {"rcnn_cls": loss_cls * self.cfg["cls_weight"], "rcnn_box": zero, "rcnn_corner": zero}
         r, m, p = rois[fg], matched[fg], codes[fg]
+        a = None if size_anchors is None else size_anchors[fg]
         canon = to_canonical(m, r)
         heading = canon[:, 6]
         flip = heading.abs() > math.pi / 2  # the opposite heading is as good a box
         canon[:, 6] = limit_period(heading + flip.float() * math.pi)
-        target = RoIResidualCoder.encode(canon, r)
+        target = RoIResidualCoder.encode(canon, r, a)
         loss_box = smooth_l1(p - target, 1.0 / 9.0).sum() / len(r)
-        pred = RoIResidualCoder.decode(p, r)
+        pred = RoIResidualCoder.decode(p, r, a)
         corners = box_corners(pred)
         flipped = m.clone()
         flipped[:, 6] += math.pi
@@ -158,7 +183,6 @@ class RoIHead(nn.Module):
         return {"rcnn_cls": loss_cls * self.cfg["cls_weight"], "rcnn_box": loss_box * self.cfg["reg_weight"],
                 "rcnn_corner": loss_corner * self.cfg["corner_weight"]}
 
-    @staticmethod
-    def decode(codes, rois):
-        return RoIResidualCoder.decode(codes, rois)
+    def decode(self, codes, rois, labels):
+        return RoIResidualCoder.decode(codes, rois, self.size_anchors(rois, labels))
 

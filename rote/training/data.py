@@ -4,8 +4,8 @@ One sample (:class:`DetectionDataset`) is a scan cropped to the camera's
 field of view and the config's point range, sampled to a fixed number of
 points (points beyond ``far_depth`` first, as OpenPCDet does) with its
 PP-scores and per-point labels carried along, and in training augmented:
-ground-truth sampling from a :class:`GTDatabase`, a random flip of y, a
-rotation about z and a global scaling. :func:`collate` stacks samples into
+ground-truth sampling from a :class:`GTDatabase`, random object scaling,
+a random flip of y, a rotation about z and a global scaling. :func:`collate` stacks samples into
 the batch :class:`rote.models.PointRCNN` and :class:`rote.models.PVRCNN` take.
 
 PV-RCNN's configs describe the network only; :func:`pipeline_config` fills
@@ -40,7 +40,7 @@ VOXEL_PIPELINE = {
         "num_points": None,  # keep every point; collate pads the batch (PAD_COORDINATE)
         "front_view": True,
         "far_depth": 40.0,  # unused without sampling
-        "augment": {"flip": True, "rotation": 0.785398, "scaling": [0.95, 1.05],
+        "augment": {"flip": True, "rotation": 0.785398, "scaling": [0.95, 1.05], "object_scaling": [1.0, 1.0],
                     "gt_sampling": {"enabled": True, "per_class": {"Car": 15, "Pedestrian": 10, "Cyclist": 10},
                                     "min_points": {"Car": 5, "Pedestrian": 5, "Cyclist": 5}}},
     },
@@ -296,6 +296,7 @@ class DetectionDataset(torch.utils.data.Dataset):
                 boxes, names, pts, extras = self.gt_database.sample(boxes, names, pts, extras, aug["gt_sampling"],
                                                                     rng, fid)
                 ignored = np.concatenate([ignored, np.zeros(len(boxes) - n0, bool)])
+            pts, boxes = scale_objects(pts, boxes, aug["object_scaling"], rng)
             pts, boxes = augment(pts, boxes, aug, rng)
         keep = range_mask(pts, d["point_range"])
         pts = pts[keep]
@@ -318,6 +319,40 @@ class DetectionDataset(torch.utils.data.Dataset):
             "ppscore": None if extras["ppscore"] is None else extras["ppscore"][idx].astype(np.float32),
             "point_labels": None if extras["point_labels"] is None else extras["point_labels"][idx],
         }
+
+
+def scale_objects(points, boxes, factor_range, rng):
+    """Random object scaling: each box, and the points inside it, grows or
+    shrinks by its own factor drawn from ``factor_range`` (about the centre
+    in x and y and the bottom face in z, so it stays on the ground). A box
+    whose grown footprint would overlap another box keeps its size.
+
+    Why: the built-in worlds' cars vary by only ~9 % in length, too little
+    for a small detector to learn to read sizes off points; without it the
+    source model predicts the source's mean car everywhere (length std
+    0.07 m against 0.33 m on the source's own val split) and self-training
+    can never move its pseudo-labels to the target's sizes."""
+    lo, hi = float(factor_range[0]), float(factor_range[1])
+    if not len(boxes) or (lo == 1.0 and hi == 1.0):
+        return points, boxes
+    points, boxes = points.copy(), boxes.astype(np.float64).copy()
+    f = rng.uniform(lo, hi, len(boxes))
+    grown = boxes.copy()
+    grown[:, 3:6] *= f[:, None]
+    overlap = iou_bev(grown, grown) > 0
+    np.fill_diagonal(overlap, False)
+    f[overlap.any(axis=1) & (f > 1)] = 1.0
+    owner = points_in_boxes(points, boxes)
+    inside = np.flatnonzero(owner >= 0)
+    k = owner[inside]
+    b = boxes[k]
+    bottom = b[:, 2] - b[:, 5] / 2
+    points[inside, 0] = (b[:, 0] + (points[inside, 0] - b[:, 0]) * f[k]).astype(points.dtype)
+    points[inside, 1] = (b[:, 1] + (points[inside, 1] - b[:, 1]) * f[k]).astype(points.dtype)
+    points[inside, 2] = (bottom + (points[inside, 2] - bottom) * f[k]).astype(points.dtype)
+    boxes[:, 2] = boxes[:, 2] - boxes[:, 5] / 2 + boxes[:, 5] * f / 2
+    boxes[:, 3:6] *= f[:, None]
+    return points, boxes
 
 
 def augment(points, boxes, cfg, rng):
