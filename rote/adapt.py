@@ -94,7 +94,7 @@ def _settings(**kw) -> dict:
 def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, pof=True, fbs=None,
           continue_weights=False, epochs_per_round=1, train_split="train", val_split="val", beta=0.333,
           percentile=20, threshold=0.5, score_threshold=0.6, max_scans=None, device=None, progress=True,
-          batch_size=4, source_counts=None, source_scenes=None, detector=None) -> list[dict]:
+          batch_size=4, source_counts=None, source_scenes=None, detector=None, lr=None) -> list[dict]:
     """Run (or resume) the self-training loop; returns one record per round
     (round 0 is the source model). See the module docstring for the files.
 
@@ -102,6 +102,12 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
     checkpoint (default: the checkpoint's). `fbs`: FB-S in rote-da's
     fine-tuning; None means on where the detector has it (PointRCNN) and off
     otherwise; True with PV-RCNN is a ValueError.
+
+    `lr`: the fine-tuning's one-cycle maximum learning rate (default: the
+    source checkpoint's ``train.lr``, 1.5e-3 in the built-in configs as in
+    SPEC 5). A target set of a hundred scans gives one epoch only ~50 steps:
+    at 1.5e-3 such a round moves the model further from the source model
+    than its pseudo-labels justify (README, "The demo").
 
     `source_counts` / `source_scenes`: the source domain's ground-truth
     objects per class and number of scans for PO-F's caps (SPEC 3.2; see
@@ -135,6 +141,8 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
                          continue_weights=bool(continue_weights), epochs_per_round=int(epochs_per_round),
                          train_split=train_split, val_split=val_split, beta=beta, percentile=percentile,
                          threshold=threshold, score_threshold=score_threshold, max_scans=max_scans)
+    if lr is not None:
+        settings["lr"] = float(lr)
     if source_counts is not None or source_scenes is not None:
         settings.update(source_counts=dict(source_counts or {}), source_scenes=source_scenes)
     out.mkdir(parents=True, exist_ok=True)
@@ -205,7 +213,7 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
         init = prev if continue_weights else source_ckpt
         model_path = train(None, target, rdir / "train", split=train_split, labels=labels, init=init,
                            use_ppscore=use_fbs, epochs=epochs_per_round, device=device, progress=progress,
-                           frame_ids=ids, detector=det.name)
+                           frame_ids=ids, detector=det.name, lr=lr)
         ev = _eval_round(model_path, target, val_split, rdir, device=device, progress=progress,
                          batch_size=batch_size)
         n_pseudo = int(sum(len(d["name"]) for d in pseudo))

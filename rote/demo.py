@@ -80,6 +80,10 @@ PRESETS = {
         "sn_epochs": 1,
         "rounds": 2,
         "epochs_per_round": 1,
+        # 112 target scans give one round ~56 steps; at the configs' 1.5e-3
+        # (SPEC 5) a round degrades the source model even on its own
+        # filtered detections (README, "The demo").
+        "self_training_lr": 1e-4,
         "max_target_scans": None,
         "runs": list(ADAPT_RUNS),
         # PV-RCNN rows: off here (its 12 source epochs take ~17 minutes on 2
@@ -87,6 +91,7 @@ PRESETS = {
         "pvrcnn_runs": [],
         "pvrcnn_config": "small",
         "pvrcnn_epochs": None,
+        "pvrcnn_self_training_lr": None,  # its config's (3e-3), as measured in the README
     },
     "full": {
         "seed": 0,
@@ -102,11 +107,13 @@ PRESETS = {
         "sn_epochs": 2,
         "rounds": 10,
         "epochs_per_round": 1,
+        "self_training_lr": None,  # the config's: 1.5e-3, as the paper
         "max_target_scans": None,
         "runs": list(ADAPT_RUNS),
         "pvrcnn_runs": ["rote-da", "vanilla"],
         "pvrcnn_config": "paper",
         "pvrcnn_epochs": None,
+        "pvrcnn_self_training_lr": None,
     },
 }
 
@@ -138,6 +145,11 @@ def check_settings(s: dict) -> None:
     positive_int("rounds")
     positive_int("epochs_per_round")
     positive_int("sn_epochs")
+    for name in ("self_training_lr", "pvrcnn_self_training_lr"):
+        v = s[name]
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0
+                              or v == float("inf")):
+            raise ValueError(f"{name} must be a positive number or None, got {v!r}")
     for name in ("source_epochs", "in_domain_epochs", "max_source_scans", "max_target_scans", "pvrcnn_epochs"):
         positive_int(name, allow_none=True)
     if s["in_domain_init"] not in ("source", "scratch"):
@@ -245,7 +257,7 @@ def stages_of(s: dict) -> list[Stage]:
     cfg = model_config(s)
     seed = s["seed"]
     adapt_common = {"rounds": s["rounds"], "epochs_per_round": s["epochs_per_round"],
-                    "max_scans": s["max_target_scans"]}
+                    "max_scans": s["max_target_scans"], "lr": s["self_training_lr"]}
     out = [
         Stage("source", (), {"world": s["source"], "spec": _world_spec(s["source"]), "seed": seed},
               partial(_run_world, "source")),
@@ -275,7 +287,8 @@ def stages_of(s: dict) -> list[Stage]:
         for run in s["pvrcnn_runs"]:
             spec = {**ADAPT_RUNS[run], "fbs": False}  # PV-RCNN has no FB-S (SPEC 5)
             out.append(Stage(f"{pv}adapt-{run}", ("source", pv + "source_model", "ppscore", pv + "no_adaptation"),
-                             {**spec, **adapt_common}, partial(_run_adapt, spec, prefix=pv)))
+                             {**spec, **adapt_common, "lr": s["pvrcnn_self_training_lr"]},
+                             partial(_run_adapt, spec, prefix=pv)))
     return out
 
 
@@ -528,6 +541,7 @@ def _run_adapt(run: dict, ctx: Context, folder: Path, prefix: str = "") -> dict:
     records = adapt(_source_ckpt(ctx, prefix), ctx.data("ppscore"), runs, rounds=s["rounds"], method=run["method"],
                     fbf=run.get("fbf", True), pof=run.get("pof", True), fbs=run.get("fbs", True),
                     epochs_per_round=s["epochs_per_round"], max_scans=s["max_target_scans"], device=ctx.device,
-                    progress=ctx.progress, source_counts=counts, source_scenes=scenes)
+                    progress=ctx.progress, source_counts=counts, source_scenes=scenes,
+                    lr=s["pvrcnn_self_training_lr" if prefix else "self_training_lr"])
     return {"rounds": len(records) - 1, "ap_bev_0_80_last": {c: v["0-80"] for c, v in
                                                                records[-1]["ap_bev_r40_strict"].items()}}

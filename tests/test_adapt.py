@@ -104,6 +104,18 @@ def test_adapt_input_errors(source_ckpt, target, tmp_path, capsys):
     assert "rote ppscore" in capsys.readouterr().err
     assert main(adapt_args(tmp_path / "none.pt", target, tmp_path / "o2")) == 2
     assert main(adapt_args(source_ckpt, target, tmp_path / "o3", "--rounds", "0")) == 2
+    assert main(adapt_args(source_ckpt, target, tmp_path / "o4", "--lr", "0")) == 2
+    assert "--lr must be positive" in capsys.readouterr().err
+
+
+def test_fine_tuning_learning_rate(source_ckpt, target, tmp_path):
+    out = tmp_path / "lr"
+    assert main(adapt_args(source_ckpt, target, out, "--rounds", "1", "--method", "vanilla", "--lr", "2e-4")) == 0
+    cfg = yaml.safe_load((out / "round_01" / "train" / "config.yaml").read_text())
+    assert cfg["train"]["lr"] == 2e-4
+    assert json.loads((out / "adapt.json").read_text())["lr"] == 2e-4
+    # Another learning rate in the same folder is another run.
+    assert main(adapt_args(source_ckpt, target, out, "--rounds", "1", "--method", "vanilla")) == 2
 
 
 def test_statistical_normalization_moves_source_cars_to_the_target_size(source_world, source_ckpt, target, tmp_path):

@@ -100,6 +100,9 @@ def test_changed_setting_recomputes_only_dependents(demo):
     # A PP-score setting changes the PP-scores and every self-training run, nothing else.
     changed = stage_keys(stages_of(tiny_settings(ppscore={"mode": "map", "radius": 0.4})))
     assert {n for n in base if base[n] != changed[n]} == {"ppscore"} | {f"adapt-{r}" for r in ADAPT_RUNS}
+    # The self-training learning rate: the PointRCNN self-training runs only.
+    changed = stage_keys(stages_of(tiny_settings(self_training_lr=3e-4)))
+    assert {n for n in base if base[n] != changed[n]} == {f"adapt-{r}" for r in ADAPT_RUNS}
     changed = stage_keys(stages_of(tiny_settings(seed=1)))
     assert all(base[n] != changed[n] for n in base)
     # Run one: SN's epochs.
@@ -158,6 +161,10 @@ def test_bad_input(tmp_path, capsys):
         demo_settings("medium")
     with pytest.raises(ValueError, match="rounds must be a positive integer"):
         tiny_settings(rounds=0)
+    for bad in (0, -1e-4, float("nan"), "fast"):
+        with pytest.raises(ValueError, match="self_training_lr must be a positive number"):
+            tiny_settings(self_training_lr=bad)
+    assert demo_settings("full")["self_training_lr"] is None  # the paper's, from the config
     with pytest.raises(ValueError, match="unknown self-training run"):
         tiny_settings(runs=["rote-da", "magic"])
     with pytest.raises(ValueError, match="unknown stage"):

@@ -32,6 +32,8 @@ def register(subparsers) -> None:
     p.add_argument("--continue-weights", action="store_true",
                    help="fine-tune from the previous round's model (default: from the source checkpoint)")
     p.add_argument("--epochs-per-round", type=int, default=1)
+    p.add_argument("--lr", type=float, default=None,
+                   help="fine-tuning's maximum learning rate (default: the source checkpoint's train.lr)")
     p.add_argument("--beta", type=float, default=0.333, help="PO-F beta (default 0.333)")
     p.add_argument("--percentile", type=float, default=20, help="FB-F percentile (default 20)")
     p.add_argument("--threshold", type=float, default=0.5, help="FB-F PP-score threshold (default 0.5)")
@@ -52,6 +54,8 @@ def run(args) -> int:
 
     if args.epochs_per_round < 1:
         raise ValueError("--epochs-per-round must be positive")
+    if args.lr is not None and not args.lr > 0:
+        raise ValueError("--lr must be positive")
     if args.max_scans is not None and args.max_scans < 1:
         raise ValueError("--max-scans must be positive")
     counts = scenes = None
@@ -65,7 +69,7 @@ def run(args) -> int:
                     train_split=args.train_split, val_split=args.val_split, beta=args.beta,
                     percentile=args.percentile, threshold=args.threshold, score_threshold=args.score_threshold,
                     max_scans=args.max_scans, device=args.device, progress=not args.no_progress,
-                    source_counts=counts, source_scenes=scenes)
+                    source_counts=counts, source_scenes=scenes, lr=args.lr)
     print("\nround  " + "  ".join(f"{c:>10}" for c in records[0]["ap_bev_r40_strict"]) + "   (AP_BEV R40 strict, 0-80 m)")
     for rec in records:
         aps = rec["ap_bev_r40_strict"]

@@ -15,6 +15,7 @@ Run folder layout (``out``)::
 from __future__ import annotations
 
 import json
+import math
 import random
 import time
 from pathlib import Path
@@ -57,7 +58,7 @@ def latest_checkpoint(out) -> Path | None:
 
 def train(config, dataset, out, *, split="train", labels=None, init=None, use_ppscore=False, epochs=None,
           device=None, progress=True, frame_ids=None, transform=None, gt_labels_for_db=True,
-          detector=None) -> Path:
+          detector=None, lr=None) -> Path:
     """Train (or fine-tune, with `init` a checkpoint) a detector; returns the
     path of ``out/model.pt``. Rerunning with the same arguments after a crash
     resumes from the last finished epoch; a finished run returns at once.
@@ -72,7 +73,8 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
     * `labels`: pseudo-labels ``{frame_id: (boxes, names)}`` instead of label_2.
     * `use_ppscore`: FB-S on the point head's targets (needs ``ppscore/``;
       PointRCNN only).
-    * `epochs`: overrides ``train.epochs``.
+    * `epochs`: overrides ``train.epochs``; `lr`: overrides ``train.lr`` (the
+      one-cycle maximum).
 
     A PV-RCNN config describes the network only: the data pipeline and the
     ``train.workers`` / ``train.log_every`` settings come from
@@ -95,6 +97,10 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
         if int(epochs) < 1:
             raise ValueError(f"epochs must be positive, got {epochs}")
         cfg["train"]["epochs"] = int(epochs)
+    if lr is not None:
+        if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not math.isfinite(lr) or lr <= 0:
+            raise ValueError(f"lr must be a positive number, got {lr!r}")
+        cfg["train"]["lr"] = float(lr)
     pipe = pipeline_config(cfg)  # cfg plus the data/train settings a PV-RCNN config leaves out
     t = pipe["train"]
     device = torch.device(device) if device is not None else default_device()
