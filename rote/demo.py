@@ -81,8 +81,8 @@ PRESETS = {
         "rounds": 2,
         "epochs_per_round": 1,
         # 112 target scans give one round ~56 steps; at the configs' 1.5e-3
-        # (SPEC 5) a round degrades the source model even on its own
-        # filtered detections (README, "The demo").
+        # (SPEC 5; PV-RCNN's 3e-3) a round degrades the source model even on
+        # its own filtered detections (README, "The demo"). Both detectors.
         "self_training_lr": 1e-4,
         "max_target_scans": None,
         "runs": list(ADAPT_RUNS),
@@ -91,7 +91,6 @@ PRESETS = {
         "pvrcnn_runs": [],
         "pvrcnn_config": "small",
         "pvrcnn_epochs": None,
-        "pvrcnn_self_training_lr": None,  # its config's (3e-3), as measured in the README
     },
     "full": {
         "seed": 0,
@@ -113,7 +112,6 @@ PRESETS = {
         "pvrcnn_runs": ["rote-da", "vanilla"],
         "pvrcnn_config": "paper",
         "pvrcnn_epochs": None,
-        "pvrcnn_self_training_lr": None,
     },
 }
 
@@ -145,11 +143,9 @@ def check_settings(s: dict) -> None:
     positive_int("rounds")
     positive_int("epochs_per_round")
     positive_int("sn_epochs")
-    for name in ("self_training_lr", "pvrcnn_self_training_lr"):
-        v = s[name]
-        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0
-                              or v == float("inf")):
-            raise ValueError(f"{name} must be a positive number or None, got {v!r}")
+    v = s["self_training_lr"]
+    if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 or v == float("inf")):
+        raise ValueError(f"self_training_lr must be a positive number or None, got {v!r}")
     for name in ("source_epochs", "in_domain_epochs", "max_source_scans", "max_target_scans", "pvrcnn_epochs"):
         positive_int(name, allow_none=True)
     if s["in_domain_init"] not in ("source", "scratch"):
@@ -287,8 +283,7 @@ def stages_of(s: dict) -> list[Stage]:
         for run in s["pvrcnn_runs"]:
             spec = {**ADAPT_RUNS[run], "fbs": False}  # PV-RCNN has no FB-S (SPEC 5)
             out.append(Stage(f"{pv}adapt-{run}", ("source", pv + "source_model", "ppscore", pv + "no_adaptation"),
-                             {**spec, **adapt_common, "lr": s["pvrcnn_self_training_lr"]},
-                             partial(_run_adapt, spec, prefix=pv)))
+                             {**spec, **adapt_common}, partial(_run_adapt, spec, prefix=pv)))
     return out
 
 
@@ -542,6 +537,6 @@ def _run_adapt(run: dict, ctx: Context, folder: Path, prefix: str = "") -> dict:
                     fbf=run.get("fbf", True), pof=run.get("pof", True), fbs=run.get("fbs", True),
                     epochs_per_round=s["epochs_per_round"], max_scans=s["max_target_scans"], device=ctx.device,
                     progress=ctx.progress, source_counts=counts, source_scenes=scenes,
-                    lr=s["pvrcnn_self_training_lr" if prefix else "self_training_lr"])
+                    lr=s["self_training_lr"])
     return {"rounds": len(records) - 1, "ap_bev_0_80_last": {c: v["0-80"] for c, v in
                                                                records[-1]["ap_bev_r40_strict"].items()}}
