@@ -348,6 +348,8 @@ def test_checkpoint_from_before_size_anchor_keeps_its_behaviour(tmp_path):
     again = load_model(save_checkpoint(tmp_path / "old.pt", old)).eval()
     assert again.config["model"]["roi_head"]["size_anchor"] == "roi"
     assert again.config["data"]["augment"]["object_scaling"] == [1.0, 1.0]
+    rois = random_boxes(4, 7)
+    assert torch.allclose(again.roi_head.decode(torch.zeros(4, 7), rois, torch.ones(4))[:, 3:6], rois[:, 3:6])
     pts = scene(batch=1)["points"]
     with torch.no_grad():
         a, b = model({"points": pts})[0], again({"points": pts})[0]
