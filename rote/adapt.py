@@ -122,6 +122,8 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
     if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1:
         raise ValueError(f"rounds must be a positive integer, got {rounds!r}")
+    if lr is not None and (isinstance(lr, bool) or not isinstance(lr, (int, float)) or not 0 < lr < float("inf")):
+        raise ValueError(f"lr must be a positive number, got {lr!r}")
     source_ckpt = Path(source_ckpt)
     # Read now: a clear error before any work, and the detector it holds.
     det = resolve_detector(detector, ckpt=load_checkpoint(source_ckpt))

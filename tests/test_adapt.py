@@ -114,6 +114,12 @@ def test_fine_tuning_learning_rate(source_ckpt, target, tmp_path):
     cfg = yaml.safe_load((out / "round_01" / "train" / "config.yaml").read_text())
     assert cfg["train"]["lr"] == 2e-4
     assert json.loads((out / "adapt.json").read_text())["lr"] == 2e-4
+    from rote.adapt import adapt
+
+    for bad in (0.0, float("nan"), "1e-4"):  # refused before any work
+        with pytest.raises(ValueError, match="lr must be a positive number"):
+            adapt(source_ckpt, target, tmp_path / "bad", lr=bad)
+    assert not (tmp_path / "bad").exists()
     # Another learning rate in the same folder is another run.
     assert main(adapt_args(source_ckpt, target, out, "--rounds", "1", "--method", "vanilla")) == 2
 
