@@ -81,6 +81,10 @@ def _fmt(v) -> str:
     return "-" if v is None or (isinstance(v, float) and np.isnan(v)) else f"{v:.1f}"
 
 
+def _lr_text(lr) -> str:
+    return f"{lr:g}" if lr is not None else "the detector config's"
+
+
 def _md_table(head: list, rows: list) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
     lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
@@ -322,7 +326,8 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
            f"`{settings['source'].get('split', 'train')}`) -> target `{settings['target']['preset']}` "
            f"({w_t['splits']['train']} train scans without labels, {w_t['splits']['val']} val scans in another part "
            f"of the town), {settings['target']['traversals']} traversals; detector `{settings['config']}`; "
-           f"{rounds} self-training rounds of {settings['epochs_per_round']} epoch(s); seed {settings['seed']}. "
+           f"{rounds} self-training rounds of {settings['epochs_per_round']} epoch(s), maximum learning rate "
+           f"{_lr_text(settings.get('self_training_lr'))}; seed {settings['seed']}. "
            f"AP in %, KITTI metric, 40 recall points, depth ranges by camera z (Rote-DA's convention). "
            f"Self-training rows are the last round (R{rounds}).", ""]
     num_gt = evals["no_adaptation"]["num_gt"]

@@ -57,6 +57,7 @@ def test_report_has_every_table_with_numbers_in_range(demo):
         for r in rows:
             vals = [float(v) for v in r[1:]]
             assert len(vals) == 12 and all(0 <= v <= 100 for v in vals)
+    assert "1 self-training rounds of 1 epoch(s), maximum learning rate 0.0001;" in md  # small's self_training_lr
     abl = _table(md, "## Table 3: ablation")
     assert [r[:3] for r in abl[:6]] == [["", "", ""], ["x", "", ""], ["", "x", "x"], ["x", "", "x"], ["x", "x", ""],
                                         ["x", "x", "x"]]
