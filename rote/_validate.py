@@ -66,6 +66,15 @@ def as_finite(value, name: str) -> float:
     return f
 
 
+def as_positive_number(value, name: str) -> float:
+    """`value` (an int or float, not a bool or a string) as a positive
+    finite float, or a ValueError naming `name`."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+            or not 0 < float(value) < float("inf"):
+        raise ValueError(f"{name} must be a positive number, got {value!r}")
+    return float(value)
+
+
 def as_radius(radius, name: str = "radius") -> float:
     try:
         value = float(radius)

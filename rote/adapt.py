@@ -43,6 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._validate import as_positive_number
 from .batch import atomic_write_text
 
 METHODS = ("rote-da", "vanilla", "st3d")
@@ -122,8 +123,8 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
     if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1:
         raise ValueError(f"rounds must be a positive integer, got {rounds!r}")
-    if lr is not None and (isinstance(lr, bool) or not isinstance(lr, (int, float)) or not 0 < lr < float("inf")):
-        raise ValueError(f"lr must be a positive number, got {lr!r}")
+    if lr is not None:
+        lr = as_positive_number(lr, "lr")  # refused before any work
     source_ckpt = Path(source_ckpt)
     # Read now: a clear error before any work, and the detector it holds.
     det = resolve_detector(detector, ckpt=load_checkpoint(source_ckpt))
@@ -144,7 +145,7 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
                          train_split=train_split, val_split=val_split, beta=beta, percentile=percentile,
                          threshold=threshold, score_threshold=score_threshold, max_scans=max_scans)
     if lr is not None:
-        settings["lr"] = float(lr)
+        settings["lr"] = lr
     if source_counts is not None or source_scenes is not None:
         settings.update(source_counts=dict(source_counts or {}), source_scenes=source_scenes)
     out.mkdir(parents=True, exist_ok=True)

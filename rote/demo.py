@@ -42,6 +42,7 @@ from functools import partial
 from pathlib import Path
 from typing import Callable
 
+from ._validate import as_positive_number
 from .batch import atomic_write_text
 
 CLASSES = ("Car", "Pedestrian", "Cyclist")
@@ -143,9 +144,8 @@ def check_settings(s: dict) -> None:
     positive_int("rounds")
     positive_int("epochs_per_round")
     positive_int("sn_epochs")
-    v = s["self_training_lr"]
-    if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 or v == float("inf")):
-        raise ValueError(f"self_training_lr must be a positive number or None, got {v!r}")
+    if s["self_training_lr"] is not None:
+        as_positive_number(s["self_training_lr"], "self_training_lr")
     for name in ("source_epochs", "in_domain_epochs", "max_source_scans", "max_target_scans", "pvrcnn_epochs"):
         positive_int(name, allow_none=True)
     if s["in_domain_init"] not in ("source", "scratch"):

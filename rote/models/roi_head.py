@@ -33,7 +33,7 @@ class RoIHead(nn.Module):
     def __init__(self, point_channels: int, cfg: dict, mean_sizes=None):
         super().__init__()
         self.cfg = cfg
-        if cfg.get("size_anchor", "roi") == "mean_size":
+        if cfg["size_anchor"] == "mean_size":
             if mean_sizes is None:
                 raise ValueError("roi_head.size_anchor 'mean_size' needs the classes' mean sizes")
             self.register_buffer("mean_sizes", torch.as_tensor(mean_sizes, dtype=torch.float32), persistent=False)

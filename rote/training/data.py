@@ -327,11 +327,9 @@ def scale_objects(points, boxes, factor_range, rng):
     in x and y and the bottom face in z, so it stays on the ground). A box
     whose grown footprint would overlap another box keeps its size.
 
-    Why: the built-in worlds' cars vary by only ~9 % in length, too little
-    for a small detector to learn to read sizes off points; without it the
-    source model predicts the source's mean car everywhere (length std
-    0.07 m against 0.33 m on the source's own val split) and self-training
-    can never move its pseudo-labels to the target's sizes."""
+    It teaches a detector sizes beyond the source's (ST3D's random object
+    scaling); off in the shipped configs, where it made the boxes noisier
+    on the source (README, "The demo")."""
     lo, hi = float(factor_range[0]), float(factor_range[1])
     if not len(boxes) or (lo == 1.0 and hi == 1.0):
         return points, boxes

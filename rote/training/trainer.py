@@ -15,7 +15,6 @@ Run folder layout (``out``)::
 from __future__ import annotations
 
 import json
-import math
 import random
 import time
 from pathlib import Path
@@ -23,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .._validate import as_positive_number
 from ..batch import atomic_open, atomic_write_text
 from ..models.detectors import get_detector, load_checkpoint, resolve_detector
 from .data import DetectionDataset, GTDatabase, collate, pipeline_config, to_device
@@ -98,9 +98,7 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
             raise ValueError(f"epochs must be positive, got {epochs}")
         cfg["train"]["epochs"] = int(epochs)
     if lr is not None:
-        if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not math.isfinite(lr) or lr <= 0:
-            raise ValueError(f"lr must be a positive number, got {lr!r}")
-        cfg["train"]["lr"] = float(lr)
+        cfg["train"]["lr"] = as_positive_number(lr, "lr")
     pipe = pipeline_config(cfg)  # cfg plus the data/train settings a PV-RCNN config leaves out
     t = pipe["train"]
     device = torch.device(device) if device is not None else default_device()
