@@ -277,14 +277,27 @@ def _machine() -> dict:
                 break
     except OSError:
         pass
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent,
-                                capture_output=True, text=True, timeout=10).stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        commit = None
+    commit = _git_commit(Path(__file__).resolve().parent)
     return {"platform": platform.platform(), "cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
             "numpy": np.__version__, "torch": torch.__version__, "rote": rote.__version__, "git_commit": commit,
             "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
+
+
+def _git_commit(package_dir: Path) -> str | None:
+    """The short commit of the checkout `package_dir` (rote's package folder)
+    lies in, or None when rote is installed elsewhere: git would otherwise
+    answer for whatever repository encloses site-packages."""
+    try:
+        def git(*args):
+            return subprocess.run(["git", *args], cwd=package_dir, capture_output=True, text=True,
+                                  timeout=10).stdout.strip()
+
+        top = git("rev-parse", "--show-toplevel")
+        if not top or (Path(top).resolve() / package_dir.name) != package_dir:
+            return None
+        return git("rev-parse", "--short", "HEAD") or None
+    except (OSError, subprocess.SubprocessError):
+        return None
 
 
 def _pick_scan(ds, frame_ids):

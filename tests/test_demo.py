@@ -225,3 +225,21 @@ def test_pvrcnn_rows(demo, tmp_path):
         tiny_settings(pvrcnn_runs=["rote-da", "pof_fbs"])
     with pytest.raises(ValueError, match="pvrcnn_runs must include rote-da"):
         tiny_settings(pvrcnn_runs=["vanilla"])
+
+
+def test_git_commit_only_of_a_rote_checkout(tmp_path):
+    import subprocess
+
+    from rote.report import _git_commit
+
+    def git(*args):
+        subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
+
+    git("init", "-q")
+    for d in ("rote", "lib/site-packages/rote"):
+        (tmp_path / d).mkdir(parents=True)
+        (tmp_path / d / "__init__.py").write_text("")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "x")
+    assert _git_commit((tmp_path / "rote").resolve())  # the checkout's own package
+    assert _git_commit((tmp_path / "lib" / "site-packages" / "rote").resolve()) is None  # installed elsewhere
