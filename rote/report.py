@@ -34,6 +34,10 @@ ABLATION = ((False, False, False, "adapt-vanilla"), (True, False, False, "adapt-
 RUN_LABELS = {"rote-da": "Rote-DA", "vanilla": "Vanilla ST", "st3d": "ST3D", "pof": "PO-F",
               "fbf_fbs": "FB-F + FB-S", "pof_fbs": "PO-F + FB-S", "pof_fbf": "PO-F + FB-F"}
 STRICT_BEV = {"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5}
+# The targets' intervals: bootstrap resamples, and scans per block (8 scans,
+# about 40 m of driving: the scans that see the same objects are drawn together).
+BOOTSTRAP_N = 1000
+BOOTSTRAP_BLOCK = 8
 
 
 def _plt():
@@ -319,6 +323,9 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
     from .eval.kitti import evaluate_by_range
     from .io import load_detections
     from .refine import class_caps, fb_filter, po_masks
+    from .data.traversals import read_traversals
+    from .eval.bootstrap import paired_bootstrap, scan_blocks
+    from .sim.stats import count_objects
 
     out = Path(out)
     figs = out / "figures"
@@ -345,8 +352,13 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
            f"Self-training rows are the last round (R{rounds}).", ""]
     num_gt = evals["no_adaptation"]["num_gt"]
     empty = [f"{c} {r}" for c in CLASSES for r in RANGES if num_gt[c][r] == 0]
-    md += ["Ground-truth objects in target val: "
-           + ", ".join(f"{c} {num_gt[c]['0-80']}" for c in CLASSES) + " (0-80 m)."
+    # Each object is labelled in every scan that sees it: the AP of a class
+    # rests on its objects, not its boxes.
+    val_objects = count_objects(target, val.frame_ids, CLASSES)
+    md += ["Ground truth in target val (0-80 m): "
+           + ", ".join(f"{c} {num_gt[c]['0-80']} boxes of {val_objects[c]['objects']} objects" for c in CLASSES)
+           + " (an object is labelled in every scan that sees it; on a class with few objects, AP moves by "
+             "several points when one of them is found or missed)."
            + (" Cells without ground truth score 0, as in the KITTI devkit: " + "; ".join(empty) + "." if empty
               else ""), ""]
 
@@ -372,29 +384,54 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
     else:
         md += ["(not run: the demo ran without the ablation)", ""]
 
-    # Targets.
+    # Targets, with how much of each difference the val split resolves.
+    gt_val = eval_io.read_label_dir(val.data_dir / "label_2", list(val.frame_ids))
+    drives = read_traversals(target / "traversals.json").traversals
+    blocks = scan_blocks(list(val.frame_ids), {f: t.name for t in drives for f in t.frames}, BOOTSTRAP_BLOCK)
+
     def ap080(stage, c):
         return _ap(evals[stage], "bev", "strict", c, "0-80")
 
+    def val_dets(stage):
+        return load_detections(_eval_path(stage, folders[stage]).parent / "val_result.pkl")
+
     def target_checks(prefix):
+        ours = val_dets(prefix + "adapt-rote-da")
+        vs = {"no_adaptation": paired_bootstrap(gt_val, ours, val_dets(prefix + "no_adaptation"), CLASSES, blocks,
+                                                n=BOOTSTRAP_N)}
+        if prefix + "adapt-vanilla" in evals:
+            vs["vanilla"] = paired_bootstrap(gt_val, ours, val_dets(prefix + "adapt-vanilla"), CLASSES, blocks,
+                                             n=BOOTSTRAP_N)
         out = []
         for c in CLASSES:
             a, b = ap080(prefix + "adapt-rote-da", c), ap080(prefix + "no_adaptation", c)
-            v = ap080(prefix + "adapt-vanilla", c) if prefix + "adapt-vanilla" in evals else None
+            v = ap080(prefix + "adapt-vanilla", c) if "vanilla" in vs else None
             out.append({"class": c, "rote_da": a, "no_adaptation": b, "vanilla": v,
-                        "beats_no_adaptation": a > b, "beats_vanilla": None if v is None else a > v})
+                        "beats_no_adaptation": a > b, "beats_vanilla": None if v is None else a > v,
+                        "vs_no_adaptation": vs["no_adaptation"][c], "vs_vanilla": vs.get("vanilla", {}).get(c)})
         return out
+
+    def diff_cell(d):
+        if d is None:
+            return "-"
+        return f"{d['diff']:+.1f} [{d['low']:+.1f}, {d['high']:+.1f}], p {d['p_a_better']:.2f}"
 
     def targets_table(rows):
         return _md_table(["class", "Rote-DA", "No Adaptation", "Vanilla ST", "Rote-DA > No Adaptation",
-                          "Rote-DA > Vanilla ST"],
+                          "Rote-DA - No Adaptation", "Rote-DA > Vanilla ST", "Rote-DA - Vanilla ST"],
                          [[k["class"], _fmt(k["rote_da"]), _fmt(k["no_adaptation"]), _fmt(k["vanilla"]),
-                           "yes" if k["beats_no_adaptation"] else "no",
-                           "-" if k["beats_vanilla"] is None else ("yes" if k["beats_vanilla"] else "no")]
+                           "yes" if k["beats_no_adaptation"] else "no", diff_cell(k["vs_no_adaptation"]),
+                           "-" if k["beats_vanilla"] is None else ("yes" if k["beats_vanilla"] else "no"),
+                           diff_cell(k["vs_vanilla"])]
                           for k in rows])
 
+    bootstrap_note = (f"Differences: Rote-DA minus the other, with the 90 % interval over {BOOTSTRAP_N:,} paired "
+                      f"bootstrap resamples of the val scans (blocks of {BOOTSTRAP_BLOCK} consecutive scans of a "
+                      "drive, which see the same objects) and p, the share of resamples in which Rote-DA is higher. "
+                      "It covers which val scans were drawn, not training noise: the same round retrained with "
+                      "another seed moves a class by several points too.")
     checks = target_checks("")
-    md += ["## The targets (AP_BEV strict, 0-80 m)", "", targets_table(checks), ""]
+    md += ["## The targets (AP_BEV strict, 0-80 m)", "", targets_table(checks), "", bootstrap_note, ""]
     checks_pv = None
     if "pvrcnn_adapt-rote-da" in evals:
         checks_pv = target_checks("pvrcnn_")
@@ -410,7 +447,6 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
 
     # Figure 4: PR curves of the ablated variants.
     pr = {}
-    gt_val = eval_io.read_label_dir(val.data_dir / "label_2", list(val.frame_ids))
     for label, st in [("No Adaptation", "no_adaptation")] + [(RUN_LABELS[s.split("-", 1)[1]], s)
                                                                for *_, s in ABLATION if s in folders]:
         p = _eval_path(st, folders[st]).parent / "val_result.pkl"
@@ -508,7 +544,7 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
     text = "\n".join(md)
     atomic_write_text(out / "report.md", text)
     atomic_write_text(out / "report.json", json.dumps(
-        {"settings": settings, "evals": evals, "targets": checks, "targets_pvrcnn": checks_pv,
+        {"settings": settings, "evals": evals, "val_objects": val_objects, "targets": checks, "targets_pvrcnn": checks_pv,
          "ppscore": pp_rep, "pseudo_labels": quality,
          "rounds": curves, "stages": records, "machine": mach}, indent=1, default=str))
     if echo:

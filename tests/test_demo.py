@@ -70,6 +70,16 @@ def test_report_has_every_table_with_numbers_in_range(demo):
     assert float(rote_row[4]) == pytest.approx(last["ap"]["R40"]["strict"]["bev"]["Car"]["0-80"], abs=0.051)
     targets = _table(md, "## The targets")
     assert [r[0] for r in targets] == ["Car", "Pedestrian", "Cyclist"] and all(r[4] in ("yes", "no") for r in targets)
+    for k in rep["targets"]:
+        for vs, other in (("vs_no_adaptation", "no_adaptation"), ("vs_vanilla", "vanilla")):
+            d = k[vs]  # the bootstrap's point estimate is the table's AP
+            assert d["a"] == pytest.approx(k["rote_da"]) and d["b"] == pytest.approx(k[other])
+            assert d["low"] <= d["high"] and 0 <= d["p_a_better"] <= 1
+    # Objects (each labelled in every scan that sees it) are fewer than boxes.
+    assert "Ground truth in target val (0-80 m): Car " in md
+    for c in ("Car", "Pedestrian", "Cyclist"):
+        assert rep["val_objects"][c]["boxes"] == rep["evals"]["no_adaptation"]["num_gt"][c]["0-80"]
+        assert 0 <= rep["val_objects"][c]["objects"] <= rep["val_objects"][c]["boxes"]
     auroc = _table(md, "## PP-score quality")
     assert auroc[0][0] == "mobile objects (all)" and 0.5 < float(auroc[0][1]) <= 1
     pl = _table(md, "## Pseudo-label precision and recall per round")
