@@ -319,12 +319,12 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
     """Write OUT/report.md, OUT/report.json and OUT/figures/*.png from the
     stage folders; print the tables when `echo`."""
     from .data import KittiDataset
+    from .data.traversals import read_traversals
+    from .eval.bootstrap import paired_bootstrap, scan_blocks
     from .eval import io as eval_io
     from .eval.kitti import evaluate_by_range
     from .io import load_detections
     from .refine import class_caps, fb_filter, po_masks
-    from .data.traversals import read_traversals
-    from .eval.bootstrap import paired_bootstrap, scan_blocks
     from .sim.stats import count_objects
 
     out = Path(out)
@@ -449,9 +449,7 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
     pr = {}
     for label, st in [("No Adaptation", "no_adaptation")] + [(RUN_LABELS[s.split("-", 1)[1]], s)
                                                                for *_, s in ABLATION if s in folders]:
-        p = _eval_path(st, folders[st]).parent / "val_result.pkl"
-        dets = load_detections(p)
-        gt, dets = eval_io.align(gt_val, dets)
+        gt, dets = eval_io.align(gt_val, val_dets(st))
         pr[label] = evaluate_by_range(gt, dets, CLASSES, ranges=((0, 80),), metrics=("bev",))
     plot_pr(pr, figs / "pr_curves.png")
     md += ["## Figure 4: precision-recall curves (AP_BEV, strict IoU, 0-80 m, last round)", "",
@@ -466,7 +464,7 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
         gt, _ = val.boxes(fid, CLASSES)
         shown = {}
         for label, st in (("No Adaptation", "no_adaptation"), ("Rote-DA", "adapt-rote-da")):
-            dets = load_detections(_eval_path(st, folders[st]).parent / "val_result.pkl")
+            dets = val_dets(st)
             shown[label] = next(d for d in dets if str(d["frame_id"]) == fid)
         pics["detections"] = plot_detections(val, fid, tau, gt, shown, figs / "bev_detections.png", 0.3)
     r1 = folders["adapt-rote-da"] / "run" / "round_01" / "detections.pkl"

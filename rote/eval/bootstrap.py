@@ -55,7 +55,7 @@ def paired_bootstrap(gt_annos, dt_a, dt_b, classes, blocks, *, n: int = 1000, le
     gt = list(gt_annos)
     pairs = []
     for name, dt in (("dt_a", dt_a), ("dt_b", dt_b)):
-        g, d = align(gt, dt, dt_name=name)
+        _, d = align(gt, dt, dt_name=name)
         if len(d) != len(gt):
             raise ValueError(f"{name} covers {len(d)} of the {len(gt)} ground-truth scans")
         pos = {x["frame_id"]: x for x in d}

@@ -24,7 +24,10 @@ def label_instances(root, frame_id: str) -> np.ndarray:
     id among the scan's points inside the box, 0 for a box without object
     points. int64 (L,)."""
     root = Path(root)
-    labels = read_labels(root / "label_2" / f"{frame_id}.txt")
+    return _instances(root, frame_id, read_labels(root / "label_2" / f"{frame_id}.txt"))
+
+
+def _instances(root: Path, frame_id: str, labels) -> np.ndarray:
     if len(labels.names) == 0:
         return np.zeros(0, np.int64)
     boxes = labels.boxes_lidar(read_calib(root / "calib" / f"{frame_id}.txt"))
@@ -61,7 +64,7 @@ def count_objects(root, frame_ids, classes, depth_range=(0.0, 80.0)) -> dict:
         if len(labels.names) == 0:
             continue
         depth = np.asarray(labels.location, np.float64).reshape(-1, 3)[:, 2]
-        inst = label_instances(root, fid)
+        inst = _instances(root, fid, labels)
         for j, (name, z) in enumerate(zip(labels.names, depth)):
             if name in seen and lo < z <= hi:
                 boxes[name] += 1
