@@ -9,6 +9,8 @@ it, and a rerun reuses every folder whose key is unchanged):
     target          simulate the unlabelled target world (lyft-like), train/val geographically disjoint
     ppscore         PP-scores of the target scans (the target linked in, plus ppscore/)
     source_model    PointRCNN trained on the source labels
+    source_val      the source model on a held-out source-domain world (another seed): its AP without a
+                    domain gap, against which No Adaptation shows how large the gap of each class is
     no_adaptation   the source model on the target: val (No Adaptation) and train (round 1's detections)
     in_domain       PointRCNN trained on the target's train labels (the upper reference), on target val;
                     `small` fine-tunes the source model on them (in_domain_init="source": a CPU
@@ -59,6 +61,9 @@ ADAPT_RUNS = {
     "pof_fbf": {"method": "rote-da", "pof": True, "fbf": True, "fbs": False},
 }
 MAIN_RUNS = ("rote-da", "vanilla", "st3d")
+# The held-out source-domain world is simulated with the demo's seed plus
+# this, so that its town and traffic share nothing with the source's.
+SOURCE_VAL_SEED = 1000
 # Self-training runs of PV-RCNN: no point-classification stage, so no FB-S
 # (SPEC 5); its rote-da run is PO-F + FB-F.
 PVRCNN_RUNS = ("rote-da", "vanilla", "st3d")
@@ -71,6 +76,7 @@ PRESETS = {
         "seed": 0,
         "source": {"preset": "kitti-like", "traversals": 3, "route_length": 500.0, "split": "trainval"},
         "target": {"preset": "lyft-like", "traversals": 3, "route_length": 300.0},
+        "source_val": {"preset": "kitti-like", "traversals": 3, "route_length": 300.0},
         "ppscore": {"mode": "map", "radius": 0.3},
         "config": "small",
         "config_overrides": {},
@@ -97,6 +103,7 @@ PRESETS = {
         "seed": 0,
         "source": {"preset": "kitti-like", "traversals": 5, "route_length": 500.0, "split": "trainval"},
         "target": {"preset": "lyft-like", "traversals": 5, "route_length": 500.0},
+        "source_val": {"preset": "kitti-like", "traversals": 3, "route_length": 500.0},
         "ppscore": {"mode": "map", "radius": 0.3},
         "config": "paper",
         "config_overrides": {},
@@ -160,7 +167,7 @@ def check_settings(s: dict) -> None:
         raise ValueError(f"unknown PV-RCNN self-training run(s) {', '.join(bad)}; known: {', '.join(PVRCNN_RUNS)}")
     if s["pvrcnn_runs"] and "rote-da" not in s["pvrcnn_runs"]:
         raise ValueError("pvrcnn_runs must include rote-da (or be empty: no PV-RCNN rows)")
-    for side in ("source", "target"):
+    for side in ("source", "target", "source_val"):
         from .sim import get_preset
 
         w = s[side]
@@ -263,6 +270,8 @@ def stages_of(s: dict) -> list[Stage]:
         Stage("source_model", ("source",), {"config": cfg, "epochs": s["source_epochs"],
                                             "max_scans": s["max_source_scans"], "split": s["source"].get("split", "train")},
               partial(_run_source_model, config=cfg, epochs=s["source_epochs"], detector="pointrcnn")),
+        Stage("source_val", ("source_model",), {"world": s["source_val"], "spec": _world_spec(s["source_val"]),
+                                                "seed": seed + SOURCE_VAL_SEED}, _run_source_val),
         Stage("no_adaptation", ("source_model", "target"), {"max_scans": s["max_target_scans"]}, _run_no_adaptation),
         Stage("in_domain", ("target", "source_model") if s["in_domain_init"] == "source" else ("target",),
               {"config": cfg, "epochs": s["in_domain_epochs"], "init": s["in_domain_init"]}, _run_in_domain),
@@ -383,16 +392,27 @@ def _default_device() -> str:
 # --------------------------------------------------------------------------- stage functions
 
 
-def _run_world(side: str, ctx: Context, folder: Path) -> dict:
+def _simulate(w: dict, seed: int, folder: Path, ctx: Context) -> dict:
+    from .data import KittiDataset
     from .sim import get_preset, simulate
 
-    w = ctx.settings[side]
     preset = get_preset(w["preset"], **_world_overrides(w))
-    res = simulate(folder / "data", preset, seed=ctx.settings["seed"], progress=ctx.progress)
-    from .data import KittiDataset
-
+    res = simulate(folder / "data", preset, seed=seed, progress=ctx.progress)
     splits = {sp: len(KittiDataset(folder / "data", sp)) for sp in ("train", "val")}
     return {"preset": w["preset"], "scans": res.frames, "splits": splits}
+
+
+def _run_world(side: str, ctx: Context, folder: Path) -> dict:
+    return _simulate(ctx.settings[side], ctx.settings["seed"], folder, ctx)
+
+
+def _run_source_val(ctx: Context, folder: Path) -> dict:
+    """The source model on every scan of a held-out world of the source's
+    domain: the AP it has where there is no domain gap."""
+    info = _simulate(ctx.settings["source_val"], ctx.settings["seed"] + SOURCE_VAL_SEED, folder, ctx)
+    data = folder / "data"
+    dets = _predict_to(_source_ckpt(ctx), data, "trainval", folder / "val_result.pkl", ctx)
+    return {**info, "ap_bev_0_80": _eval(dets, data, "trainval", folder)}
 
 
 def _run_ppscore(ctx: Context, folder: Path) -> dict:

@@ -337,7 +337,7 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
     rounds = settings["rounds"]
     runs = [s.split("-", 1)[1] for s in folders if s.startswith("adapt-")]
     evals = {st: json.loads(_eval_path(st, folders[st]).read_text()) for st in folders
-             if st in ("no_adaptation", "in_domain", "sn", "pvrcnn_no_adaptation")
+             if st in ("source_val", "no_adaptation", "in_domain", "sn", "pvrcnn_no_adaptation")
              or st.startswith(ADAPT_STAGES)}
     table1 = TABLE1 + tuple(r for r in TABLE1_PVRCNN if r[1] in evals)
     md = [f"# rote demo: Rote-DA on the built-in worlds (`{settings.get('preset', '?')}`)", ""]
@@ -373,6 +373,30 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
         md += ["PV-RCNN rows: the same source and target with PV-RCNN (`"
                + str(settings.get("pvrcnn_config")) + "` config); its Rote-DA is PO-F + FB-F, as PV-RCNN has no "
                "point classification stage for FB-S (SPEC 5).", ""]
+
+    # How large the domain gap of each class is: the source model on a world
+    # of its own domain (no gap) against No Adaptation on the target.
+    w_h = records["source_val"]["info"]
+    home_objects = count_objects(folders["source_val"] / "data",
+                                 KittiDataset(folders["source_val"] / "data", "trainval").frame_ids, CLASSES)
+    gap_rows = (("Source model, held-out source-domain world", "source_val"),
+                ("No Adaptation (the source model on target val)", "no_adaptation"),
+                ("In Domain (trained on the target's labels), target val", "in_domain"))
+    domain_gap = {c: {st: {o: _ap(evals[st], "bev", o, c, "0-80") for o in ("strict", "loose")}
+                      for _, st in gap_rows} for c in CLASSES}
+    md += ["## The domain gap per class (AP_BEV 0-80 m, strict; loose in brackets)", "",
+           _md_table(["", *CLASSES],
+                     [[label] + [f"{_fmt(domain_gap[c][st]['strict'])} ({_fmt(domain_gap[c][st]['loose'])})"
+                                 for c in CLASSES] for label, st in gap_rows]
+                     + [["Gap: held-out source world minus No Adaptation"]
+                        + [f"{domain_gap[c]['source_val']['strict'] - domain_gap[c]['no_adaptation']['strict']:+.1f}"
+                           for c in CLASSES]]), "",
+           f"The held-out world is `{settings['source_val']['preset']}` simulated with another seed "
+           f"({w_h['scans']} scans; "
+           + ", ".join(f"{c} {home_objects[c]['objects']} objects" for c in CLASSES)
+           + "). A class whose gap is about 0 (or negative) has nothing for adaptation to win: the source model is "
+             "as good on the target as at home, self-training can only keep it there, and In Domain need not "
+             "be above No Adaptation.", ""]
 
     # Table 3.
     md += ["## Table 3: ablation (AP_BEV, strict IoU)", ""]
@@ -542,7 +566,8 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
     text = "\n".join(md)
     atomic_write_text(out / "report.md", text)
     atomic_write_text(out / "report.json", json.dumps(
-        {"settings": settings, "evals": evals, "val_objects": val_objects, "targets": checks, "targets_pvrcnn": checks_pv,
+        {"settings": settings, "evals": evals, "val_objects": val_objects, "domain_gap": domain_gap,
+         "source_val_objects": home_objects, "targets": checks, "targets_pvrcnn": checks_pv,
          "ppscore": pp_rep, "pseudo_labels": quality,
          "rounds": curves, "stages": records, "machine": mach}, indent=1, default=str))
     if echo:

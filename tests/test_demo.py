@@ -21,7 +21,8 @@ def tiny_settings(**kw):
     cfg["train"].update(batch_size=2)
     cfg["model"]["post"]["score_thresh"] = 0.0  # an untrained model: keep its boxes so that the loop has some
     base = dict(source={"preset": "kitti-like", **WORLD, "split": "trainval"},
-                target={"preset": "lyft-like", **WORLD, "traversals": 3}, config=cfg, source_epochs=1,
+                target={"preset": "lyft-like", **WORLD, "traversals": 3},
+                source_val={"preset": "kitti-like", **WORLD}, config=cfg, source_epochs=1,
                 in_domain_epochs=1, sn_epochs=1, rounds=1, max_target_scans=4, max_source_scans=6)
     base.update(kw)
     return demo_settings("small", **base)
@@ -80,6 +81,16 @@ def test_report_has_every_table_with_numbers_in_range(demo):
     for c in ("Car", "Pedestrian", "Cyclist"):
         assert rep["val_objects"][c]["boxes"] == rep["evals"]["no_adaptation"]["num_gt"][c]["0-80"]
         assert 0 <= rep["val_objects"][c]["objects"] <= rep["val_objects"][c]["boxes"]
+    # The domain gap: the source model on a held-out world of its own domain against No Adaptation.
+    gap = _table(md, "## The domain gap per class")
+    assert [r[0].split(" (")[0].split(",")[0] for r in gap] == ["Source model", "No Adaptation", "In Domain",
+                                                                 "Gap: held-out source world minus No Adaptation"]
+    for i, c in enumerate(("Car", "Pedestrian", "Cyclist"), 1):
+        home, away = (float(gap[r][i].split(" (")[0]) for r in (0, 1))
+        assert float(gap[3][i]) == pytest.approx(home - away, abs=0.11)
+        assert rep["domain_gap"][c]["source_val"]["strict"] == rep["evals"]["source_val"]["ap"]["R40"]["strict"]["bev"][c]["0-80"]
+        assert rep["domain_gap"][c]["no_adaptation"]["strict"] == pytest.approx(float(targets[i - 1][2]), abs=0.051)
+    assert set(rep["source_val_objects"]) == {"Car", "Pedestrian", "Cyclist"}
     auroc = _table(md, "## PP-score quality")
     assert auroc[0][0] == "mobile objects (all)" and 0.5 < float(auroc[0][1]) <= 1
     pl = _table(md, "## Pseudo-label precision and recall per round")
@@ -114,6 +125,9 @@ def test_changed_setting_recomputes_only_dependents(demo):
     # The self-training learning rate: the PointRCNN self-training runs only.
     changed = stage_keys(stages_of(tiny_settings(self_training_lr=3e-4)))
     assert {n for n in base if base[n] != changed[n]} == {f"adapt-{r}" for r in ADAPT_RUNS}
+    # The held-out source-domain world: that stage only.
+    changed = stage_keys(stages_of(tiny_settings(source_val={"preset": "kitti-like", **WORLD, "traversals": 3})))
+    assert {n for n in base if base[n] != changed[n]} == {"source_val"}
     changed = stage_keys(stages_of(tiny_settings(seed=1)))
     assert all(base[n] != changed[n] for n in base)
     # Run one: SN's epochs.
