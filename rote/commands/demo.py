@@ -29,7 +29,7 @@ def register(subparsers) -> None:
                         "self-training rows (default: on in full, off in small, where it adds ~25 minutes on 2 cores)")
     p.add_argument("--stages", default=None, metavar="NAME,...",
                    help="run only these stages (and what they need); no report unless every stage is done. "
-                        "Stages: source, target, ppscore, source_model, no_adaptation, in_domain, sn, "
+                        "Stages: source, target, ppscore, source_model, source_val, no_adaptation, in_domain, sn, "
                         + ", ".join(f"adapt-{r}" for r in ADAPT_RUNS)
                         + "; with --pvrcnn also pvrcnn_source_model, pvrcnn_no_adaptation, pvrcnn_adapt-<run>")
     p.add_argument("--redo", default=None, metavar="NAME,...",
