@@ -1,6 +1,6 @@
 # PointRCNN scaled down to train on the built-in worlds on a 2-core CPU:
-# 4,096 input points, a 3-level slim backbone (512/128/32 centres), 128
-# proposals in training and at test, 128 pooled points per proposal, 32
+# 4,096 input points, a 3-level slim backbone (512/128/32 centres), 512
+# proposals in training and 256 at test, 128 pooled points per proposal, 32
 # sampled RoIs per scan plus jittered copies of the ground truth as extra
 # RoIs so that stage two learns from the first epochs.
 # Same keys as pointrcnn_paper.yaml (see there).
@@ -24,9 +24,13 @@ model:
     cls_weight: 1.0
     reg_weight: 1.0
     fbs: {tau_l: 0.2, tau_u: 0.8, preset: paper}   # FB-S (SPEC 4), used when the batch has PP-scores
+  # Proposals are NMS'd over all classes at once, and a car's points give many
+  # near-duplicate boxes: with 128 proposals a scan kept one near only 33% of
+  # the pedestrians. 512 in training (as the paper config) and 256 at test:
+  # pedestrians 11.3 -> 25.8 AP_BEV on a held-out source world (README).
   proposal:
-    train: {nms_pre: 2048, nms_post: 128, nms_thresh: 0.8}
-    test: {nms_pre: 2048, nms_post: 128, nms_thresh: 0.8}   # fewer, near-duplicate proposals miss objects: 55.9 -> 63.8 Car AP_BEV
+    train: {nms_pre: 2048, nms_post: 512, nms_thresh: 0.8}
+    test: {nms_pre: 2048, nms_post: 256, nms_thresh: 0.8}   # 0.8: fewer, near-duplicate proposals miss objects (55.9 -> 63.8 Car AP_BEV)
   roi_head:
     num_points: 128
     pool_extra_width: 1.0       # metres added on every side of a proposal before pooling
