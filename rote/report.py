@@ -410,8 +410,8 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
 
     # Targets, with how much of each difference the val split resolves.
     gt_val = eval_io.read_label_dir(val.data_dir / "label_2", list(val.frame_ids))
-    drives = read_traversals(target / "traversals.json").traversals
-    blocks = scan_blocks(list(val.frame_ids), {f: t.name for t in drives for f in t.frames}, BOOTSTRAP_BLOCK)
+    drives = read_traversals(target / "traversals.json")
+    blocks = scan_blocks(list(val.frame_ids), drives.traversal_of, BOOTSTRAP_BLOCK)
 
     def ap080(stage, c):
         return _ap(evals[stage], "bev", "strict", c, "0-80")

@@ -82,6 +82,11 @@ class TraversalSet:
     def frames(self) -> list:
         return [f for t in self.traversals for f in t.frames]
 
+    @property
+    def traversal_of(self) -> dict:
+        """Frame id -> the name of the traversal it belongs to."""
+        return {f: self.traversals[t].name for f, (t, _) in self._where.items()}
+
     def locate(self, frame_id) -> tuple[int, int]:
         """(traversal index, position in it) of a frame."""
         try:

@@ -53,7 +53,7 @@ def count_objects(root, frame_ids, classes, depth_range=(0.0, 80.0)) -> dict:
     meta_path = root / "traversals.json"
     if not meta_path.is_file():
         raise FileNotFoundError(f"{meta_path} not found: object counts need a simulated world (rote simulate)")
-    traversal_of = {f: t.name for t in read_traversals(meta_path).traversals for f in t.frames}
+    traversal_of = read_traversals(meta_path).traversal_of
     lo, hi = depth_range
     seen = {c: set() for c in classes}
     boxes = dict.fromkeys(classes, 0)
