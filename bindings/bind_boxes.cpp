@@ -74,7 +74,8 @@ void bind_boxes(py::module_& m) {
 
   m.def(
       "nms",
-      [](const DoubleArray& boxes, const DoubleArray& scores, double iou_threshold, bool three_d, int num_threads) {
+      [](const DoubleArray& boxes, const DoubleArray& scores, double iou_threshold, bool three_d, int num_threads,
+         std::int64_t max_keep) {
         const std::int64_t n = rows_of(boxes, 7, "boxes");
         if (scores.ndim() != 1 || scores.shape(0) != n) throw InvalidArgument("scores must have shape (N,)");
         check_boxes(boxes.data(), n, 7, 3, 3, "boxes");
@@ -82,11 +83,12 @@ void bind_boxes(py::module_& m) {
         std::vector<std::int64_t> keep;
         {
           py::gil_scoped_release release;
-          keep = nms(boxes.data(), n, scores.data(), iou_threshold, three_d, num_threads);
+          keep = nms(boxes.data(), n, scores.data(), iou_threshold, three_d, num_threads, max_keep);
         }
         return to_numpy(std::move(keep));
       },
-      py::arg("boxes"), py::arg("scores"), py::arg("iou_threshold"), py::arg("three_d"), py::arg("num_threads") = 0);
+      py::arg("boxes"), py::arg("scores"), py::arg("iou_threshold"), py::arg("three_d"), py::arg("num_threads") = 0,
+      py::arg("max_keep") = -1);
 }
 
 }  // namespace rote::bindings

@@ -87,13 +87,15 @@ def rotated_iou_2d(a, b, *, num_threads: int | None = None) -> np.ndarray:
     return _core.rotated_iou_2d(as_rects(a, "a"), as_rects(b, "b"), as_threads(num_threads))
 
 
-def nms(boxes, scores, iou_threshold, *, mode: str = "bev", num_threads: int | None = None) -> np.ndarray:
+def nms(boxes, scores, iou_threshold, *, mode: str = "bev", max_keep: int | None = None,
+        num_threads: int | None = None) -> np.ndarray:
     """Greedy non-maximum suppression of LiDAR boxes.
 
     Boxes are visited by descending score (equal scores: lower index first);
     a box is kept unless its IoU (``mode`` "bev" or "3d") with an already kept
     box is greater than ``iou_threshold``. Returns the kept indices (int64),
-    highest score first.
+    highest score first. ``max_keep``: stop after that many (the same as
+    the first ``max_keep`` of the full result, and faster).
     """
     if mode not in ("bev", "3d"):
         raise ValueError(f"mode must be 'bev' or '3d', got {mode!r}")
@@ -112,4 +114,10 @@ def nms(boxes, scores, iou_threshold, *, mode: str = "bev", num_threads: int | N
         raise ValueError(f"iou_threshold must be a number, got {iou_threshold!r}") from None
     if not (0.0 <= thr <= 1.0):
         raise ValueError(f"iou_threshold must be in [0, 1], got {iou_threshold!r}")
-    return _core.nms(b, np.ascontiguousarray(s), thr, mode == "3d", as_threads(num_threads))
+    if max_keep is None:
+        k = -1
+    elif isinstance(max_keep, (int, np.integer)) and not isinstance(max_keep, bool) and max_keep >= 0:
+        k = int(max_keep)
+    else:
+        raise ValueError(f"max_keep must be None or an integer >= 0, got {max_keep!r}")
+    return _core.nms(b, np.ascontiguousarray(s), thr, mode == "3d", as_threads(num_threads), k)

@@ -247,14 +247,15 @@ def roi_pool_indices(
     return _result(idx, device, unbatched), _result(empty, device, unbatched)
 
 
-def nms(boxes, scores, iou_threshold, *, num_threads: int | None = None) -> torch.Tensor:
+def nms(boxes, scores, iou_threshold, *, max_keep: int | None = None, num_threads: int | None = None) -> torch.Tensor:
     """Greedy bird's-eye-view rotated NMS of LiDAR boxes, :func:`rote.boxes.nms`
     with ``mode="bev"`` on tensors.
 
     ``boxes``: (K, 7), ``scores``: (K,). Boxes are visited by descending score
     (equal scores: lower index first) and a box is dropped if its BEV IoU
     with a kept box exceeds ``iou_threshold``. Returns the kept indices as an
-    int64 tensor on the boxes' device, highest score first.
+    int64 tensor on the boxes' device, highest score first; at most
+    ``max_keep`` of them when given.
     """
     b = _as_tensor(boxes, "boxes")
     s = _as_tensor(scores, "scores")
@@ -266,6 +267,7 @@ def nms(boxes, scores, iou_threshold, *, num_threads: int | None = None) -> torc
         s.detach().to(device="cpu", dtype=torch.float64).numpy(),
         iou_threshold,
         mode="bev",
+        max_keep=max_keep,
         num_threads=num_threads,
     )
     return _result(np.ascontiguousarray(kept, dtype=np.int64), device, False)

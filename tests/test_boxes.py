@@ -320,6 +320,23 @@ def test_nms_matches_reference(mode):
         assert got.tolist() == ref_nms(boxes, scores, thr, mode == "3d")
 
 
+def test_nms_max_keep_is_a_prefix_of_the_full_result():
+    rng = np.random.default_rng(8)
+    boxes = random_lidar_boxes(rng, 150, spread=6.0)
+    boxes[30:40] = boxes[20]  # duplicates
+    scores = rng.uniform(0, 1, 150)
+    scores[50:60] = 0.5  # ties
+    for mode in ("bev", "3d"):
+        for thr in (0.0, 0.3, 0.8):
+            full = B.nms(boxes, scores, thr, mode=mode)
+            for k in (0, 1, 7, len(full) - 1, len(full), len(full) + 5, np.int64(3)):
+                got = B.nms(boxes, scores, thr, mode=mode, max_keep=k)
+                assert got.dtype == np.int64 and got.tolist() == full[:k].tolist()
+    for bad in (-1, 2.5, True, "3"):
+        with pytest.raises(ValueError, match="max_keep"):
+            B.nms(boxes, scores, 0.5, max_keep=bad)
+
+
 def test_nms_edge_cases():
     assert B.nms(np.zeros((0, 7)), [], 0.5).tolist() == []
     box = [0, 0, 0, 4, 2, 1.5, 0.3]

@@ -207,6 +207,36 @@ def test_box_corners_match_rote_boxes():
     assert (inside == np.repeat(np.arange(10), 8)).all()
 
 
+def test_roi_head_in_chunks_gives_the_numbers_of_one_pass():
+    # Evaluation on a CPU encodes the RoIs in chunks (cache-friendly); batch
+    # norm then uses running statistics, so the chunks must not change the result.
+    from rote.models import roi_head as rh_mod
+
+    torch.manual_seed(0)
+    model = PointRCNN(tiny_config())
+    batch = scene()
+    with torch.no_grad():  # non-trivial running statistics
+        model.train()
+        model(batch)
+    model.eval()
+    head = model.roi_head
+    xyz = batch["points"][..., :3]
+    feats = torch.randn(xyz.shape[0], xyz.shape[1], model.backbone.out_channels)
+    scores = torch.rand(xyz.shape[:2])
+    n = 2 * rh_mod.EVAL_CHUNK_ON_CPU + 5  # two full chunks and a partial one
+    rois = random_boxes(n, 7)
+    rois[:n // 2, :3] = xyz[0, :n // 2]  # some RoIs around points, some empty
+    index = torch.arange(n) % 2
+    with torch.no_grad():
+        cls, codes = head(xyz, feats, scores, rois, index)
+        local, pooled, _ = head.pool(xyz, feats, scores, rois, index)
+        ref_cls, ref_codes = head._encode(local, pooled)
+    assert cls.shape == (n,) and codes.shape == (n, 7)
+    # The same up to float rounding (a matrix product's kernel can depend on its row count).
+    assert torch.allclose(cls, ref_cls, rtol=1e-5, atol=1e-7)
+    assert torch.allclose(codes, ref_codes, rtol=1e-5, atol=1e-7)
+
+
 # --------------------------------------------------------------------------- PointNet++ blocks
 
 

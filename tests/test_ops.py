@@ -378,6 +378,8 @@ def test_nms_delegates_to_rote_boxes():
     want = rote_boxes.nms(boxes.astype(np.float32).astype(np.float64), scores, 0.3, mode="bev")
     np.testing.assert_array_equal(kept.numpy(), want)
     assert 0 < len(kept) < 200
+    np.testing.assert_array_equal(ops.nms(torch.from_numpy(boxes).float(), torch.from_numpy(scores), 0.3,
+                                          max_keep=5).numpy(), want[:5])
     assert ops.nms(torch.zeros(0, 7), torch.zeros(0), 0.5).shape == (0,)
     with pytest.raises(ValueError, match="scores"):
         ops.nms(torch.zeros(3, 7), torch.zeros(2), 0.5)

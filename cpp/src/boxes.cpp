@@ -352,7 +352,7 @@ NeighborLists box_point_indices(const PointView& points, const double* boxes, st
 }
 
 std::vector<std::int64_t> nms(const double* boxes, std::int64_t n, const double* scores, double iou_threshold,
-                              bool three_d, int num_threads) {
+                              bool three_d, int num_threads, std::int64_t max_keep) {
   (void)num_threads;  // greedy NMS is sequential; the KD-tree keeps it near O(n log n)
   std::vector<std::int64_t> order(n);
   std::iota(order.begin(), order.end(), 0);
@@ -374,12 +374,13 @@ std::vector<std::int64_t> nms(const double* boxes, std::int64_t n, const double*
   }
   std::vector<char> suppressed(n, 0);
   std::vector<std::int64_t> keep;
-  if (n == 0) return keep;
+  if (n == 0 || max_keep == 0) return keep;
   const KDTree tree(PointView{centres.data(), n, 3}, 16, 1);
   for (std::int64_t a = 0; a < n; ++a) {
     const std::int64_t i = order[a];
     if (suppressed[i]) continue;
     keep.push_back(i);
+    if (max_keep > 0 && static_cast<std::int64_t>(keep.size()) == max_keep) break;
     const double* bi = boxes + 7 * i;
     // Float32 centres: widen the search radius so rounding cannot drop a pair.
     const double reach = (radius[i] + max_radius) * (1.0 + 1e-6) + 1e-3;

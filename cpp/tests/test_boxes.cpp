@@ -153,6 +153,10 @@ TEST(Nms, GreedyByScore) {
   const double tied[4] = {0.5, 0.1, 0.5, 0.1};
   EXPECT_EQ(rote::nms(boxes, 4, tied, 0.5, true, 1), (std::vector<std::int64_t>{0, 2, 3}));
   EXPECT_TRUE(rote::nms(boxes, 0, scores, 0.5, false, 1).empty());
+  // max_keep: the first ones of the full result.
+  EXPECT_EQ(rote::nms(boxes, 4, scores, 0.7, false, 1, 2), (std::vector<std::int64_t>{1, 0}));
+  EXPECT_EQ(rote::nms(boxes, 4, scores, 0.7, false, 1, 9), (std::vector<std::int64_t>{1, 0, 2, 3}));
+  EXPECT_TRUE(rote::nms(boxes, 4, scores, 0.7, false, 1, 0).empty());
 }
 
 }  // namespace

@@ -40,8 +40,9 @@ def nms_proposals(boxes_of, scores, labels, cfg):
         s = scores[b]
         top = torch.topk(s, min(cfg["nms_pre"], len(s))).indices
         boxes = boxes_of(b, top)
-        keep = _ops().nms(boxes.detach().cpu().double(), s[top].detach().cpu().double(), cfg["nms_thresh"])
-        keep = torch.as_tensor(keep, dtype=torch.int64)[: cfg["nms_post"]].to(boxes.device)
+        keep = _ops().nms(boxes.detach().cpu().double(), s[top].detach().cpu().double(), cfg["nms_thresh"],
+                          max_keep=cfg["nms_post"])
+        keep = torch.as_tensor(keep, dtype=torch.int64).to(boxes.device)
         rois.append(boxes[keep])
         roi_labels.append(labels[b, top][keep] + 1)
         roi_scores.append(s[top][keep])
@@ -151,7 +152,8 @@ class PointRCNN(Checkpointed, nn.Module):
             bx, sc, lb = boxes[sel], scores[sel], labels[sel]
             if len(bx):
                 keep = torch.as_tensor(_ops().nms(bx.detach().cpu().double(), sc.detach().cpu().double(),
-                                                  post["nms_thresh"]), dtype=torch.int64)[: post["max_boxes"]]
+                                                  post["nms_thresh"], max_keep=post["max_boxes"]),
+                                       dtype=torch.int64)
                 keep = keep.to(bx.device)
                 bx, sc, lb = bx[keep], sc[keep], lb[keep]
             out.append({"boxes": bx.detach(), "scores": sc.detach(), "labels": lb.detach()})

@@ -66,8 +66,10 @@ NeighborLists box_point_indices(const PointView& points, const double* boxes, st
 
 // Greedy non-maximum suppression: visit boxes by descending score (ties:
 // lower index first), keep a box unless its IoU with a kept one exceeds
-// iou_threshold. Returns the kept indices, highest score first.
+// iou_threshold. Returns the kept indices, highest score first; with
+// max_keep >= 0, stops once that many are kept (the first max_keep of the
+// full result, without visiting the rest).
 std::vector<std::int64_t> nms(const double* boxes, std::int64_t n, const double* scores, double iou_threshold,
-                              bool three_d, int num_threads);
+                              bool three_d, int num_threads, std::int64_t max_keep = -1);
 
 }  // namespace rote
