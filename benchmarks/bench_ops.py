@@ -250,6 +250,10 @@ def main():
     t_ref, ref = best_of(lambda: rote_boxes.nms(props.numpy(), scores.double().numpy(), 0.8, num_threads=args.threads),
                          args.repeat)
     report(f"  ops.nms ({len(kept)} kept)", t, t_ref, float(np.array_equal(kept.numpy(), ref)), "rote.boxes.nms")
+    # PointRCNN keeps the first nms_post: stopping there against sorting out every box.
+    t_k, kept_k = best_of(lambda: ops.nms(props, scores, 0.8, max_keep=512, num_threads=args.threads), args.repeat)
+    report("  ops.nms, max_keep=512", t_k, t, float(np.array_equal(kept_k.numpy(), kept[:512].numpy())),
+           "all, then the first 512")
 
     print(f"\nFPS + ball query + three_nn + RoI pool, one forward pass of B = {args.batch}: rote {total_rote * 1e3:.1f} ms,"
           f" torch {total_torch * 1e3:.1f} ms" + (" (torch FPS 16384 -> 4096 skipped)" if args.skip_torch_fps else ""))

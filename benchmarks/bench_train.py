@@ -83,20 +83,41 @@ def main() -> None:
     infer = DetectionDataset(ds, cfg, train=False)
     n_inf = min(len(infer), args.iters * bs)
     batches = [collate([infer[(i + k) % len(infer)] for k in range(bs)]) for i in range(0, n_inf, bs)]
-    with torch.no_grad():
-        model(to_device(batches[0], device))
-        t0 = time.perf_counter()
-        for b in batches:
-            model(to_device(b, device))
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-    infer_s = (time.perf_counter() - t0) / (len(batches) * bs)
+
+    def inference():
+        with torch.no_grad():
+            model(to_device(batches[0], device))
+            t0 = time.perf_counter()
+            out = [model(to_device(b, device)) for b in batches]
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+        return (time.perf_counter() - t0) / (len(batches) * bs), out
+
+    infer_s, preds = inference()
+    one_pass = None
+    if args.detector == "pointrcnn" and device.type == "cpu":
+        # The alternative: every RoI of a batch through the RoI head at once.
+        from rote.models import roi_head
+
+        chunk, roi_head.EVAL_CHUNK_ON_CPU = roi_head.EVAL_CHUNK_ON_CPU, 1 << 30
+        try:
+            one_pass_s, preds_one = inference()
+        finally:
+            roi_head.EVAL_CHUNK_ON_CPU = chunk
+        same = all(a["boxes"].shape == b["boxes"].shape and torch.allclose(a["boxes"], b["boxes"], atol=1e-5) and torch.allclose(a["scores"], b["scores"],
+                                                                                       atol=1e-6)
+                   for pa, pb in zip(preds, preds_one) for a, b in zip(pa, pb))
+        one_pass = (chunk, one_pass_s, same)
     where = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
     points = pipe["data"]["num_points"]
     points = "every in-range point" if points is None else f"{points} points"
     print(f"{det.label()} '{args.config}' ({points}, batch {bs}) on {where}:")
     print(f"  training:  {1 / train_s:6.2f} scans/s  ({train_s:.3f} s/scan, data pipeline included)")
     print(f"  inference: {1 / infer_s:6.2f} scans/s  ({infer_s:.3f} s/scan, model only)")
+    if one_pass is not None:
+        chunk, one_pass_s, same = one_pass
+        print(f"  inference with the RoI head in one pass instead of chunks of {chunk}: {1 / one_pass_s:6.2f} scans/s"
+              f" -> chunks {one_pass_s / infer_s:.2f}x faster, {'the same' if same else 'DIFFERENT'} detections")
     if tmp is not None:
         tmp.cleanup()
 
