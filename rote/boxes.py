@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import _core
-from ._validate import as_points, as_real_array, as_threads
+from ._validate import as_count, as_points, as_real_array, as_threads
 
 __all__ = ["points_in_boxes", "box_point_indices", "iou_bev", "iou_3d", "rotated_iou_2d", "nms"]
 
@@ -114,10 +114,5 @@ def nms(boxes, scores, iou_threshold, *, mode: str = "bev", max_keep: int | None
         raise ValueError(f"iou_threshold must be a number, got {iou_threshold!r}") from None
     if not (0.0 <= thr <= 1.0):
         raise ValueError(f"iou_threshold must be in [0, 1], got {iou_threshold!r}")
-    if max_keep is None:
-        k = -1
-    elif isinstance(max_keep, (int, np.integer)) and not isinstance(max_keep, bool) and max_keep >= 0:
-        k = int(max_keep)
-    else:
-        raise ValueError(f"max_keep must be None or an integer >= 0, got {max_keep!r}")
+    k = -1 if max_keep is None else as_count(max_keep, "max_keep", minimum=0)
     return _core.nms(b, np.ascontiguousarray(s), thr, mode == "3d", as_threads(num_threads), k)
