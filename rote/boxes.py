@@ -20,7 +20,7 @@ import numpy as np
 from . import _core
 from ._validate import as_count, as_points, as_real_array, as_threads
 
-__all__ = ["points_in_boxes", "box_point_indices", "iou_bev", "iou_3d", "rotated_iou_2d", "nms"]
+__all__ = ["box_corners", "points_in_boxes", "box_point_indices", "iou_bev", "iou_3d", "rotated_iou_2d", "nms"]
 
 
 def _as_boxes(array, name: str, cols: int, extents: slice) -> np.ndarray:
@@ -47,6 +47,19 @@ def as_lidar_boxes(boxes, name: str = "boxes") -> np.ndarray:
 def as_rects(rects, name: str = "rects") -> np.ndarray:
     """``rects`` as a C-contiguous float64 (N, 5) array of rectangles, or ValueError."""
     return _as_boxes(rects, name, 5, slice(2, 4))
+
+
+def box_corners(boxes) -> np.ndarray:
+    """(N, 7) LiDAR boxes -> (N, 8, 3) corners: the bottom face (z - dz/2)
+    first, each face counter-clockwise from the front left (+x, +y)."""
+    b = as_lidar_boxes(boxes)
+    signs = np.array([[1, 1, -1], [-1, 1, -1], [-1, -1, -1], [1, -1, -1],
+                      [1, 1, 1], [-1, 1, 1], [-1, -1, 1], [1, -1, 1]]) / 2
+    local = signs[None] * b[:, None, 3:6]
+    c, s = np.cos(b[:, 6])[:, None], np.sin(b[:, 6])[:, None]
+    x = local[..., 0] * c - local[..., 1] * s
+    y = local[..., 0] * s + local[..., 1] * c
+    return np.stack([x, y, local[..., 2]], axis=-1) + b[:, None, 0:3]
 
 
 def points_in_boxes(points, boxes, *, num_threads: int | None = None) -> np.ndarray:

@@ -31,6 +31,12 @@ model:
     pool_extra_width: 1.0       # metres added on every side of a proposal before pooling
     depth_normalizer: 70.0
     size_anchor: mean_size      # sizes regressed against the class mean (original PointRCNN), or roi (OpenPCDet)
+    # Stage two learns sizes from the points (docs/experiments/2026-12-18-roi-size.md): in training each
+    # sampled RoI's points, the RoI and its target are scaled per axis (x, y, z) by a log-uniform factor in
+    # [lo, hi] ([] = off), and the box layers get the foreground score binned along the RoI's x, y and z
+    # axes ([lo, hi, bins] in metres each; [] = off).
+    size_augment: [[0.8, 1.25], [0.9, 1.11], [0.9, 1.11]]
+    extent_bins: [[-4.0, 4.0, 32], [-2.0, 2.0, 16], [-2.0, 2.0, 8]]
     use_bn: false
     xyz_up: [128, 128]
     sa:

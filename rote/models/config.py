@@ -112,11 +112,24 @@ def _check_values(cfg: dict) -> None:
 
     if m["roi_head"]["size_anchor"] not in SIZE_ANCHORS:
         raise ValueError(f"config: model.roi_head.size_anchor must be one of {', '.join(SIZE_ANCHORS)}")
+    _check_roi_size_learning(m["roi_head"])
     scaling = d["augment"]["object_scaling"]
     if len(scaling) != 2 or not 0 < scaling[0] <= scaling[1]:
         raise ValueError(f"config: data.augment.object_scaling must be [lo, hi] with 0 < lo <= hi, got {scaling}")
     if m["point_head"]["fbs"]["preset"] not in ("paper", "reference"):
         raise ValueError("config: model.point_head.fbs.preset must be 'paper' or 'reference'")
+
+
+def _check_roi_size_learning(roi: dict) -> None:
+    aug, bins = roi["size_augment"], roi["extent_bins"]
+    if aug and (len(aug) != 3 or any(not isinstance(r, list) or len(r) != 2 or _kind(r[0]) != "number"
+                                     or _kind(r[1]) != "number" or not 0 < r[0] <= r[1] for r in aug)):
+        raise ValueError(f"config: model.roi_head.size_augment must be [] or three [lo, hi] with 0 < lo <= hi "
+                         f"(x, y, z), got {aug}")
+    if bins and (len(bins) != 3 or any(not isinstance(b, list) or len(b) != 3 or any(_kind(v) != "number" for v in b)
+                                       or not b[0] < b[1] or b[2] != int(b[2]) or b[2] < 1 for b in bins)):
+        raise ValueError(f"config: model.roi_head.extent_bins must be [] or three [lo, hi, bins] with lo < hi and "
+                         f"a positive whole number of bins (x, y, z), got {bins}")
 
 
 def load_validated(spec, builtin: dict, check_values) -> dict:

@@ -21,6 +21,7 @@ mode a list with one dict per scan: ``boxes`` (D, 7), ``scores`` (D,),
 from __future__ import annotations
 
 import copy
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -50,17 +51,28 @@ def nms_proposals(boxes_of, scores, labels, cfg):
     return torch.cat(rois), torch.cat(roi_labels), torch.cat(roi_scores), torch.cat(index)
 
 
-def sample_training_rois(roi_head, rois, roi_labels, index, gt_boxes, generator):
-    """Per scan, the RoIs that train stage two (``roi_head.sample``), joined:
-    rois (S, 7), their labels (S,), matched ground truth (S, 7), IoU (S,),
-    batch index (S,)."""
-    sampled = [roi_head.sample(rois[index == b], roi_labels[index == b], gt_boxes[b], generator)
+class TrainingRoIs(NamedTuple):
+    """The RoIs that train stage two, over a batch."""
+
+    rois: torch.Tensor  # (S, 7)
+    labels: torch.Tensor  # (S,) 1-based
+    matched: torch.Tensor  # (S, 7) matched ground truth (zeros when none)
+    iou: torch.Tensor  # (S,) 3D IoU with it
+    size_weight: torch.Tensor  # (S,) the matched box's weight in the size losses
+    index: torch.Tensor  # (S,) batch index
+
+
+def sample_training_rois(roi_head, rois, roi_labels, index, gt_boxes, generator, gt_size_weight=None):
+    """Per scan, the RoIs that train stage two (``roi_head.sample``), joined
+    into a :class:`TrainingRoIs`. `gt_size_weight` (B, K): each ground-truth
+    box's weight in the size losses (default 1)."""
+    sampled = [roi_head.sample(rois[index == b], roi_labels[index == b], gt_boxes[b], generator,
+                               None if gt_size_weight is None else gt_size_weight[b])
                for b in range(gt_boxes.shape[0])]
     s_rois = torch.cat([s[0] for s in sampled])
     s_index = torch.cat([torch.full((len(s[0]),), b, dtype=torch.int64, device=s_rois.device)
                          for b, s in enumerate(sampled)])
-    return (s_rois, torch.cat([s[1] for s in sampled]), torch.cat([s[2] for s in sampled]),
-            torch.cat([s[3] for s in sampled]), s_index)
+    return TrainingRoIs(s_rois, *(torch.cat([s[k] for s in sampled]) for k in range(1, 5)), s_index)
 
 
 class Checkpointed:
@@ -132,16 +144,18 @@ class PointRCNN(Checkpointed, nn.Module):
         gt_boxes = batch["gt_boxes"].to(xyz.device)
         labels, box_targets = self.point_head.assign_targets(xyz, gt_boxes)
         losses = self.point_head.loss(cls_logits, box_codes, labels, box_targets, batch.get("ppscore"))
-        s_rois, s_labels, s_matched, s_iou, s_index = sample_training_rois(
-            self.roi_head, rois, roi_labels, index, gt_boxes, batch.get("generator"))
-        cls, codes = self.roi_head(xyz, point_features, point_scores, s_rois, s_index)
-        losses.update(self.roi_head.loss(cls, codes, s_rois, s_matched, s_iou,
-                                         self.roi_head.size_anchors(s_rois, s_labels)))
+        weight = batch.get("gt_size_weight")
+        t = sample_training_rois(self.roi_head, rois, roi_labels, index, gt_boxes, batch.get("generator"),
+                                 None if weight is None else weight.to(xyz.device))
+        scales = self.roi_head.training_scales(len(t.rois), batch.get("generator"), xyz.device)
+        cls, codes = self.roi_head(xyz, point_features, point_scores, t.rois, t.index, scales=scales)
+        losses.update(self.roi_head.loss(cls, codes, t.rois, t.matched, t.iou,
+                                         self.roi_head.size_anchors(t.rois, t.labels), scales, t.size_weight))
         fg_point = losses.pop("point_fg")
         total = sum(losses.values())
         losses["loss"] = total
         losses["point_fg"] = fg_point
-        losses["roi_fg"] = (s_iou > self.roi_head.cfg["sampler"]["reg_fg_thresh"]).float().mean()
+        losses["roi_fg"] = (t.iou > self.roi_head.cfg["sampler"]["reg_fg_thresh"]).float().mean()
         return losses
 
     def _postprocess(self, boxes, scores, labels, index, batch_size):
@@ -180,14 +194,17 @@ def read_checkpoint(path, map_location="cpu") -> dict:
 
 
 def _with_keys_added_since(ckpt: dict) -> dict:
-    """A PointRCNN checkpoint written before ``roi_head.size_anchor`` and
-    ``augment.object_scaling`` existed gets the settings it was trained
-    with (sizes relative to the RoI, no object scaling)."""
+    """A PointRCNN checkpoint written before ``roi_head.size_anchor``,
+    ``size_augment``, ``extent_bins`` and ``augment.object_scaling`` existed
+    gets the settings it was trained with (sizes relative to the RoI, no
+    RoI scaling, no extent histogram, no object scaling)."""
     cfg = ckpt.get("config")
     if ckpt.get("format") == FORMAT and isinstance(cfg, dict):
         model, data = cfg.get("model", {}), cfg.get("data", {})
         if isinstance(model.get("roi_head"), dict):
             model["roi_head"].setdefault("size_anchor", "roi")
+            model["roi_head"].setdefault("size_augment", [])
+            model["roi_head"].setdefault("extent_bins", [])
         if isinstance(data.get("augment"), dict):
             data["augment"].setdefault("object_scaling", [1.0, 1.0])
     return ckpt

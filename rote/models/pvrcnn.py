@@ -214,15 +214,14 @@ class PVRCNN(Checkpointed, nn.Module):
         losses["point_cls"] = sigmoid_focal_loss(point_logits.reshape(-1, 1), fg.reshape(-1, 1), w.reshape(-1),
                                                  ph["focal_alpha"], ph["focal_gamma"]) * ph["cls_weight"]
 
-        s_rois, _, s_matched, s_iou, s_index = sample_training_rois(self.roi_head, rois, roi_labels, index,
-                                                                    gt_boxes, batch.get("generator"))
-        cls, codes = self.roi_head(keypoints, weighted, s_rois, s_index)
-        losses.update(self.roi_head.loss(cls, codes, s_rois, s_matched, s_iou))
+        t = sample_training_rois(self.roi_head, rois, roi_labels, index, gt_boxes, batch.get("generator"))
+        cls, codes = self.roi_head(keypoints, weighted, t.rois, t.index)
+        losses.update(self.roi_head.loss(cls, codes, t.rois, t.matched, t.iou))
         rpn_fg = losses.pop("rpn_fg")
         losses["loss"] = sum(losses[k] for k in LOSS_KEYS[:-1])
         losses["rpn_fg"] = rpn_fg
         losses["point_fg"] = fg.sum() / fg.shape[0]
-        losses["roi_fg"] = (s_iou > self.roi_head.cfg["sampler"]["reg_fg_thresh"]).float().mean()
+        losses["roi_fg"] = (t.iou > self.roi_head.cfg["sampler"]["reg_fg_thresh"]).float().mean()
         return losses
 
     def results(self, preds: list[dict]) -> list[dict]:

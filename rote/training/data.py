@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from ..batch import atomic_write_bytes
-from ..boxes import box_point_indices, iou_bev, points_in_boxes
+from ..boxes import box_corners, box_point_indices, iou_bev, points_in_boxes
 from ..data import KittiDataset
 from ..data.kitti import POINT_CLASS_IDS
 
@@ -80,6 +80,17 @@ def front_view_mask(points: np.ndarray, calib) -> np.ndarray:
     w, h = 2 * calib.P2[0, 2], 2 * calib.P2[1, 2]
     with np.errstate(invalid="ignore"):
         return (depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+
+
+def boxes_in_view(boxes: np.ndarray, calib) -> np.ndarray:
+    """(K,) bool: the boxes whose footprint, at half their height, lies
+    wholly inside the camera image (:func:`front_view_mask`). The crop
+    cuts the others, so their points do not show their length or width."""
+    if not len(boxes):
+        return np.zeros(0, bool)
+    corners = box_corners(np.asarray(boxes, np.float64)[:, :7])
+    mid = (corners[:, :4] + corners[:, 4:]) / 2
+    return front_view_mask(mid.reshape(-1, 3), calib).reshape(len(boxes), 4).all(axis=1)
 
 
 def range_mask(points: np.ndarray, rng_box) -> np.ndarray:
@@ -285,6 +296,7 @@ class DetectionDataset(torch.utils.data.Dataset):
         if self.transform is not None:
             raw, boxes = self.transform(raw, boxes, names, ppscore)
         pts = raw if d["use_intensity"] else raw[:, :3]
+        whole = boxes_in_view(boxes, calib) if d["front_view"] else np.ones(len(boxes), bool)
         keep = front_view_mask(pts, calib) if d["front_view"] else np.ones(len(pts), bool)
         pts = pts[keep]
         extras = {"ppscore": None if ppscore is None else ppscore[keep],
@@ -296,13 +308,14 @@ class DetectionDataset(torch.utils.data.Dataset):
                 boxes, names, pts, extras = self.gt_database.sample(boxes, names, pts, extras, aug["gt_sampling"],
                                                                     rng, fid)
                 ignored = np.concatenate([ignored, np.zeros(len(boxes) - n0, bool)])
+                whole = np.concatenate([whole, np.ones(len(boxes) - n0, bool)])  # sampled objects are whole
             pts, boxes = scale_objects(pts, boxes, aug["object_scaling"], rng)
             pts, boxes = augment(pts, boxes, aug, rng)
         keep = range_mask(pts, d["point_range"])
         pts = pts[keep]
         extras = {k: None if v is None else v[keep] for k, v in extras.items()}
         in_range = range_mask(boxes, d["point_range"]) if len(boxes) else np.zeros(0, bool)
-        boxes, names, ignored = boxes[in_range], names[in_range], ignored[in_range]
+        boxes, names, ignored, whole = boxes[in_range], names[in_range], ignored[in_range], whole[in_range]
         if d["num_points"] is None:  # every point, shuffled (voxel detectors)
             if not len(pts):
                 raise ValueError(f"scan {fid} has no point left after cropping")
@@ -316,6 +329,8 @@ class DetectionDataset(torch.utils.data.Dataset):
             "points": pts[idx].astype(np.float32),
             "gt_boxes": np.concatenate([boxes, cls[:, None]], axis=1).astype(np.float32) if len(boxes)
             else np.zeros((0, 8), np.float32),
+            # 1 for a box the field-of-view crop leaves whole, 0 for one it cuts (no size loss in stage two).
+            "gt_size_weight": whole.astype(np.float32),
             "ppscore": None if extras["ppscore"] is None else extras["ppscore"][idx].astype(np.float32),
             "point_labels": None if extras["point_labels"] is None else extras["point_labels"][idx],
         }
@@ -387,20 +402,23 @@ def _pad(arrays: list[np.ndarray], length: int, value) -> np.ndarray:
 
 def collate(samples: list[dict]) -> dict:
     """Stack samples: points (B, N, C), gt_boxes (B, K, 8) padded with zero
-    rows (class 0), ppscore (B, N) and point_labels (B, N) when every sample
+    rows (class 0), gt_size_weight (B, K), ppscore (B, N) and point_labels (B, N) when every sample
     has them, frame_ids. Scans of unequal length (a PV-RCNN config keeps
     every point) are padded to the longest: points at :data:`PAD_COORDINATE`
     (zero intensity), PP-score 0, point label -1."""
     k = max(len(s["gt_boxes"]) for s in samples)
     gt = np.zeros((len(samples), max(k, 1), 8), np.float32)
+    size_weight = np.ones((len(samples), max(k, 1)), np.float32)
     for i, s in enumerate(samples):
         gt[i, : len(s["gt_boxes"])] = s["gt_boxes"]
+        if s.get("gt_size_weight") is not None:
+            size_weight[i, : len(s["gt_boxes"])] = s["gt_size_weight"]
     n = max(len(s["points"]) for s in samples)
     pad_point = np.zeros(samples[0]["points"].shape[1], np.float32)
     pad_point[:3] = PAD_COORDINATE
     batch = {"frame_ids": [s["frame_id"] for s in samples],
              "points": torch.from_numpy(_pad([s["points"] for s in samples], n, pad_point)),
-             "gt_boxes": torch.from_numpy(gt)}
+             "gt_boxes": torch.from_numpy(gt), "gt_size_weight": torch.from_numpy(size_weight)}
     for key, value in (("ppscore", 0.0), ("point_labels", -1)):
         if all(s[key] is not None for s in samples):
             batch[key] = torch.from_numpy(_pad([s[key] for s in samples], n, value))
@@ -412,4 +430,4 @@ def to_device(batch: dict, device) -> dict:
 
 
 __all__ = ["DetectionDataset", "GTDatabase", "PAD_COORDINATE", "VOXEL_PIPELINE", "augment", "collate",
-           "front_view_mask", "pipeline_config", "range_mask", "sample_indices", "to_device"]
+           "boxes_in_view", "front_view_mask", "pipeline_config", "range_mask", "sample_indices", "to_device"]
