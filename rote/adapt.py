@@ -49,7 +49,7 @@ from .batch import atomic_write_text
 METHODS = ("rote-da", "vanilla", "st3d")
 
 
-def _eval_round(model_path, target, split, out_dir: Path, *, device, progress, batch_size=4) -> dict:
+def _eval_round(model_path, target, split, out_dir: Path, *, device, progress, batch_size=4, trust=False) -> dict:
     from .data import KittiDataset
     from .eval import io as eval_io
     from .eval.kitti import evaluate_by_range
@@ -62,7 +62,7 @@ def _eval_round(model_path, target, split, out_dir: Path, *, device, progress, b
     if res_path.is_file():
         dets = load_detections(res_path)
     else:
-        model = load_model(model_path, map_location=device or "cpu")
+        model = load_model(model_path, map_location=device or "cpu", trust=trust)
         dets = predict(model, ds, batch_size=batch_size, device=device, progress=progress)
         save_detections(dets, res_path)
     gt = eval_io.read_label_dir(ds.data_dir / "label_2", [str(d["frame_id"]) for d in dets])
@@ -95,7 +95,8 @@ def _settings(**kw) -> dict:
 def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, pof=True, fbs=None,
           continue_weights=False, epochs_per_round=1, train_split="train", val_split="val", beta=0.333,
           percentile=20, threshold=0.5, score_threshold=0.6, max_scans=None, device=None, progress=True,
-          batch_size=4, source_counts=None, source_scenes=None, detector=None, lr=None) -> list[dict]:
+          batch_size=4, source_counts=None, source_scenes=None, detector=None, lr=None,
+          trust_checkpoint=False) -> list[dict]:
     """Run (or resume) the self-training loop; returns one record per round
     (round 0 is the source model). See the module docstring for the files.
 
@@ -112,7 +113,11 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
 
     `source_counts` / `source_scenes`: the source domain's ground-truth
     objects per class and number of scans for PO-F's caps (SPEC 3.2; see
-    :func:`rote.refine.source_statistics`); default: KITTI's train split."""
+    :func:`rote.refine.source_statistics`); default: KITTI's train split.
+
+    `trust_checkpoint`: load the source checkpoint (and the rounds' models)
+    even if ``torch.load(weights_only=True)`` refuses it, which may run code
+    it holds (``rote adapt --trust-checkpoint``)."""
     from .data import KittiDataset
     from .io import load_detections, save_detections
     from .models import load_model
@@ -127,7 +132,7 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
         lr = as_positive_number(lr, "lr")  # refused before any work
     source_ckpt = Path(source_ckpt)
     # Read now: a clear error before any work, and the detector it holds.
-    det = resolve_detector(detector, ckpt=load_checkpoint(source_ckpt))
+    det = resolve_detector(detector, ckpt=load_checkpoint(source_ckpt, trust=trust_checkpoint))
     if fbs and not det.has_fbs:
         raise ValueError(f"FB-S needs PointRCNN's point classification stage; {det.label()} has none "
                          "(rote-da adapts it with PO-F and FB-F only: leave FB-S out)")
@@ -165,7 +170,8 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
     r0.mkdir(exist_ok=True)
     done = r0 / "round.json"
     if not done.is_file():
-        ev = _eval_round(source_ckpt, target, val_split, r0, device=device, progress=progress, batch_size=batch_size)
+        ev = _eval_round(source_ckpt, target, val_split, r0, device=device, progress=progress, batch_size=batch_size,
+                         trust=trust_checkpoint)
         rec = {"round": 0, "model": str(source_ckpt), **ev, "time": time.time()}
         atomic_write_text(done, json.dumps(rec, indent=1))
         _log(out, rec)
@@ -186,7 +192,7 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
         if det_path.is_file():
             dets = load_detections(det_path)
         else:
-            model = load_model(prev, map_location=device or "cpu")
+            model = load_model(prev, map_location=device or "cpu", trust=trust_checkpoint)
             dets = predict(model, tgt, frame_ids=train_ids, batch_size=batch_size, device=device, progress=progress)
             save_detections(dets, det_path)
         pseudo_path = rdir / "pseudo.pkl"
@@ -216,7 +222,7 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
         init = prev if continue_weights else source_ckpt
         model_path = train(None, target, rdir / "train", split=train_split, labels=labels, init=init,
                            use_ppscore=use_fbs, epochs=epochs_per_round, device=device, progress=progress,
-                           frame_ids=ids, detector=det.name, lr=lr)
+                           frame_ids=ids, detector=det.name, lr=lr, trust_checkpoint=trust_checkpoint)
         ev = _eval_round(model_path, target, val_split, rdir, device=device, progress=progress,
                          batch_size=batch_size)
         n_pseudo = int(sum(len(d["name"]) for d in pseudo))

@@ -13,8 +13,10 @@ The exchange format is OpenPCDet's: a list with one dict per scan,
 
 :func:`load_detections` and :func:`save_detections` check the known fields
 (shapes, lengths, finite numbers, names) and raise ValueError naming the scan
-and the field. ``.pkl`` files are read and written with :mod:`pickle` (load
-only files you trust); ``.npz`` files hold the same content without pickle
+and the field. ``.pkl`` files are written with :mod:`pickle` and read with
+:func:`rote.safe_pickle.load_pickle`, which admits plain containers, numbers,
+strings and numpy arrays only (a pickle naming anything else, which could run
+code, is refused unread); ``.npz`` files hold the same content without pickle
 (per-box arrays concatenated over scans plus per-scan counts), so they need
 every field to be a plain numeric or string array.
 
@@ -32,6 +34,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
+
+from .safe_pickle import load_pickle
 
 __all__ = ["load_detections", "save_detections", "check_detections", "select_boxes", "num_boxes", "frame_key",
            "empty_detection", "BOX_FIELDS", "CAMERA_FIELDS", "SCAN_KEYS"]
@@ -194,18 +198,15 @@ def load_detections(path) -> list[dict]:
     by :func:`save_detections`. Checks shapes and names (ValueError naming
     the scan and field); unknown keys are kept untouched.
 
-    Only load pickles you trust: unpickling can run arbitrary code."""
+    A ``.pkl`` is read with :func:`rote.safe_pickle.load_pickle`: plain data
+    only, so a pickle that would run code is a ValueError naming the file and
+    what it asked for."""
     path = Path(os.fspath(path))
     kind = _kind(path)
     if not path.is_file():
         raise FileNotFoundError(f"detections file not found: {path}")
     if kind == "pkl":
-        with open(path, "rb") as f:
-            try:
-                data = pickle.load(f)
-            except Exception as exc:
-                raise ValueError(f"{path}: not a readable pickle ({type(exc).__name__}: {exc})") from None
-        return check_detections(data, str(path))
+        return check_detections(load_pickle(path), str(path))
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}

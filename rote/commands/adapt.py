@@ -17,6 +17,9 @@ def register(subparsers) -> None:
                     "For Statistical Normalization, train the source model with "
                     "`rote train --sn-target TARGET` and adapt that checkpoint.")
     p.add_argument("--source-ckpt", required=True, help="source-domain checkpoint (model.pt of `rote train`)")
+    p.add_argument("--trust-checkpoint", action="store_true",
+                   help="load the checkpoint even if it holds more than tensors and plain data (torch.load with "
+                        "weights_only=False, which may run code the file holds: only for files you trust)")
     p.add_argument("--target", required=True, help="target KITTI-layout dataset (with ppscore/ for rote-da)")
     p.add_argument("--out", required=True, help="run folder")
     p.add_argument("--rounds", type=int, default=10, help="self-training rounds (default 10)")
@@ -69,7 +72,8 @@ def run(args) -> int:
                     train_split=args.train_split, val_split=args.val_split, beta=args.beta,
                     percentile=args.percentile, threshold=args.threshold, score_threshold=args.score_threshold,
                     max_scans=args.max_scans, device=args.device, progress=not args.no_progress,
-                    source_counts=counts, source_scenes=scenes, lr=args.lr)
+                    source_counts=counts, source_scenes=scenes, lr=args.lr,
+                    trust_checkpoint=args.trust_checkpoint)
     print("\nround  " + "  ".join(f"{c:>10}" for c in records[0]["ap_bev_r40_strict"]) + "   (AP_BEV R40 strict, 0-80 m)")
     for rec in records:
         aps = rec["ap_bev_r40_strict"]

@@ -11,6 +11,9 @@ def register(subparsers) -> None:
                     "name, score, boxes_lidar and the KITTI camera fields), which `rote eval` and `rote refine` "
                     "read.")
     p.add_argument("--ckpt", required=True, help="checkpoint (model.pt of a `rote train` run)")
+    p.add_argument("--trust-checkpoint", action="store_true",
+                   help="load the checkpoint even if it holds more than tensors and plain data (torch.load with "
+                        "weights_only=False, which may run code the file holds: only for files you trust)")
     p.add_argument("--dataset", required=True, help="KITTI-layout dataset folder")
     p.add_argument("--split", default="val", help="ImageSets split (default val)")
     p.add_argument("--out", required=True, help="output file (.pkl, or .npz)")
@@ -28,7 +31,7 @@ def run(args) -> int:
     if args.batch_size < 1:
         raise ValueError("--batch-size must be positive")
     device = args.device or default_device()
-    model = load_model(args.ckpt, map_location=device)
+    model = load_model(args.ckpt, map_location=device, trust=args.trust_checkpoint)
     stats = {}
     dets = predict(model, args.dataset, split=args.split, batch_size=args.batch_size, device=device,
                    progress=not args.no_progress, stats=stats)

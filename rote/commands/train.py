@@ -23,6 +23,10 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, help="run folder")
     p.add_argument("--epochs", type=int, default=None, help="override train.epochs of the config")
     p.add_argument("--init", default=None, help="start from the weights of this checkpoint (fine-tuning)")
+    p.add_argument("--trust-checkpoint", action="store_true",
+                   help="load --init (and the run's epoch checkpoints on resume) even if they hold more than "
+                        "tensors and plain data (torch.load with weights_only=False, which may run code the file "
+                        "holds: only for files you trust)")
     p.add_argument("--fbs", action="store_true",
                    help="FB-S: pass point targets through the PP-scores (ppscore/; PointRCNN only)")
     p.add_argument("--sn-target", default=None, metavar="DIR",
@@ -56,6 +60,7 @@ def run(args) -> int:
     config = args.config if args.config is not None or args.init is not None else "small"
     path = train(config, args.dataset, args.out,
                  split=args.split, init=args.init, use_ppscore=args.fbs, epochs=args.epochs, device=args.device,
-                 progress=not args.no_progress, frame_ids=ids, transform=transform, detector=args.detector)
+                 progress=not args.no_progress, frame_ids=ids, transform=transform, detector=args.detector,
+                 trust_checkpoint=args.trust_checkpoint)
     print(f"train: model written to {path}")
     return 0

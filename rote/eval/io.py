@@ -9,10 +9,11 @@ Each dict also carries ``frame_id`` (the file stem, or the pickle's own
 from __future__ import annotations
 
 import os
-import pickle
 from collections.abc import Mapping, Sequence
 
 import numpy as np
+
+from ..safe_pickle import load_pickle
 
 __all__ = ["read_label_file", "read_label_dir", "read_result_pkl", "read_split", "read_annos", "align",
            "camera_to_lidar_approx"]
@@ -105,16 +106,14 @@ def read_result_pkl(path) -> list[dict]:
     fields plus ``boxes_lidar`` and ``frame_id``). OpenPCDet info files
     (dicts with an ``annos`` entry) are accepted too.
 
-    Only load pickles you trust: unpickling can run arbitrary code.
+    Read with :func:`rote.safe_pickle.load_pickle`: plain data only, so a
+    pickle that would run code is a ValueError naming the file and what it
+    asked for.
     """
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"result file not found: {path}")
-    with open(path, "rb") as f:
-        try:
-            data = pickle.load(f)
-        except Exception as exc:
-            raise ValueError(f"{path}: not a readable pickle ({type(exc).__name__}: {exc})") from None
+    data = load_pickle(path)
     if isinstance(data, Mapping) or not isinstance(data, Sequence):
         raise ValueError(f"{path}: expected a list of per-scan dicts, got {type(data).__name__}")
     annos = []

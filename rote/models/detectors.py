@@ -95,17 +95,18 @@ def resolve_detector(detector=None, *, config=None, ckpt: dict | None = None) ->
     return chosen
 
 
-def load_checkpoint(path, map_location="cpu") -> dict:
-    """The dict of any rote detector's checkpoint file (``format`` says which)."""
-    ckpt = pointrcnn.read_checkpoint(path, map_location)
+def load_checkpoint(path, map_location="cpu", trust=False) -> dict:
+    """The dict of any rote detector's checkpoint file (``format`` says which),
+    read without running code from it unless `trust` (:func:`rote.models.pointrcnn.read_checkpoint`)."""
+    ckpt = pointrcnn.read_checkpoint(path, map_location, trust)
     detector_of_checkpoint(ckpt, source=os.fspath(path))
     return ckpt
 
 
-def load_model(ckpt, map_location="cpu"):
-    """The model (PointRCNN or PV-RCNN) of a checkpoint dict or file."""
+def load_model(ckpt, map_location="cpu", trust=False):
+    """The model (PointRCNN or PV-RCNN) of a checkpoint dict or file (`trust`: see :func:`load_checkpoint`)."""
     if not isinstance(ckpt, dict):
-        ckpt = load_checkpoint(ckpt, map_location)
+        ckpt = load_checkpoint(ckpt, map_location, trust)
     return detector_of_checkpoint(ckpt).model_class.from_checkpoint(ckpt, map_location)
 
 

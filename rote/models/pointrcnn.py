@@ -85,9 +85,10 @@ class Checkpointed:
         return {"config": copy.deepcopy(self.config), "model": self.state_dict(), "format": self.checkpoint_format}
 
     @classmethod
-    def from_checkpoint(cls, ckpt, map_location="cpu"):
-        """A model from a checkpoint dict or file (``rote train`` writes them)."""
-        ckpt = checkpoint_of_format(ckpt, cls.checkpoint_format, map_location)
+    def from_checkpoint(cls, ckpt, map_location="cpu", trust=False):
+        """A model from a checkpoint dict or file (``rote train`` writes them;
+        `trust`: see :func:`read_checkpoint`)."""
+        ckpt = checkpoint_of_format(ckpt, cls.checkpoint_format, map_location, trust)
         model = cls(ckpt["config"])
         model.load_state_dict(ckpt["model"])
         return model
@@ -177,17 +178,21 @@ class PointRCNN(Checkpointed, nn.Module):
 FORMAT = PointRCNN.checkpoint_format
 
 
-def read_checkpoint(path, map_location="cpu") -> dict:
-    """The dict of a checkpoint file, of whichever rote detector (its ``format`` says which)."""
+def read_checkpoint(path, map_location="cpu", trust=False) -> dict:
+    """The dict of a checkpoint file, of whichever rote detector (its ``format`` says which).
+
+    Read with ``torch.load(weights_only=True)``, so no code from the file
+    runs; a file that needs more (an old or foreign checkpoint holding other
+    objects) is a ValueError naming it. `trust` loads such a file with
+    ``weights_only=False`` (``--trust-checkpoint``): only for files you trust."""
     import os
+
+    from ..safe_pickle import load_checkpoint_file
 
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"checkpoint not found: {path}")
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=False)
-    except Exception as exc:
-        raise ValueError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
+    ckpt = load_checkpoint_file(path, map_location, trust=trust)
     if not isinstance(ckpt, dict):
         raise ValueError(f"{path} is not a rote checkpoint (it holds a {type(ckpt).__name__}, not a dict)")
     return _with_keys_added_since(ckpt)
@@ -210,12 +215,12 @@ def _with_keys_added_since(ckpt: dict) -> dict:
     return ckpt
 
 
-def checkpoint_of_format(ckpt, fmt: str, map_location="cpu") -> dict:
+def checkpoint_of_format(ckpt, fmt: str, map_location="cpu", trust=False) -> dict:
     """`ckpt` (a dict or a file) when its ``format`` is `fmt`, else a ValueError
     naming the format it has (a PV-RCNN file given to PointRCNN, say)."""
     source = "the checkpoint" if isinstance(ckpt, dict) else str(ckpt)
     if not isinstance(ckpt, dict):
-        ckpt = read_checkpoint(ckpt, map_location)
+        ckpt = read_checkpoint(ckpt, map_location, trust)
     found = ckpt.get("format")
     if found != fmt:
         name = fmt.split(".", 1)[1].split("/", 1)[0]
@@ -224,6 +229,6 @@ def checkpoint_of_format(ckpt, fmt: str, map_location="cpu") -> dict:
     return ckpt
 
 
-def load_checkpoint(path, map_location="cpu") -> dict:
+def load_checkpoint(path, map_location="cpu", trust=False) -> dict:
     """The dict of a PointRCNN checkpoint file (:func:`rote.models.load_checkpoint` takes any detector's)."""
-    return checkpoint_of_format(path, FORMAT, map_location)
+    return checkpoint_of_format(path, FORMAT, map_location, trust)

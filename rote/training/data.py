@@ -169,8 +169,11 @@ class GTDatabase:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"ground-truth database not found: {path}")
-        with open(path, "rb") as f:
-            data = pickle.load(f)
+        from ..safe_pickle import load_pickle
+
+        data = load_pickle(path)  # plain data only: no code from the file runs
+        if not isinstance(data, dict) or not {"entries", "with_ppscore"} <= set(data):
+            raise ValueError(f"{path}: not a rote ground-truth database")
         return cls(data["entries"], data["with_ppscore"])
 
     def sample(self, boxes, names, points, extras, cfg, rng, frame_id):

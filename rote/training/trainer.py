@@ -25,6 +25,7 @@ import torch
 from .._validate import as_positive_number
 from ..batch import atomic_open, atomic_write_text
 from ..models.detectors import get_detector, load_checkpoint, resolve_detector
+from ..safe_pickle import load_checkpoint_file
 from .data import DetectionDataset, GTDatabase, collate, pipeline_config, to_device
 
 
@@ -58,7 +59,7 @@ def latest_checkpoint(out) -> Path | None:
 
 def train(config, dataset, out, *, split="train", labels=None, init=None, use_ppscore=False, epochs=None,
           device=None, progress=True, frame_ids=None, transform=None, gt_labels_for_db=True,
-          detector=None, lr=None) -> Path:
+          detector=None, lr=None, trust_checkpoint=False) -> Path:
     """Train (or fine-tune, with `init` a checkpoint) a detector; returns the
     path of ``out/model.pt``. Rerunning with the same arguments after a crash
     resumes from the last finished epoch; a finished run returns at once.
@@ -75,6 +76,9 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
       PointRCNN only).
     * `epochs`: overrides ``train.epochs``; `lr`: overrides ``train.lr`` (the
       one-cycle maximum).
+    * `trust_checkpoint`: load `init` and the run's epoch checkpoints even if
+      ``torch.load(weights_only=True)`` refuses them (``weights_only=False``,
+      which may run code they hold; :func:`rote.models.pointrcnn.read_checkpoint`).
 
     A PV-RCNN config describes the network only: the data pipeline and the
     ``train.workers`` / ``train.log_every`` settings come from
@@ -83,7 +87,8 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
     from tqdm import tqdm
 
     out = Path(out)
-    init_ckpt = load_checkpoint(init) if init is not None and not isinstance(init, dict) else init
+    init_ckpt = load_checkpoint(init, trust=trust_checkpoint) if init is not None and not isinstance(init, dict) \
+        else init
     if config is None:
         if init_ckpt is None:
             raise ValueError("train: give a config or a checkpoint to start from")
@@ -147,7 +152,7 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
     start = 0
     last = latest_checkpoint(out)
     if last is not None:
-        state = torch.load(last, map_location=device, weights_only=False)
+        state = load_checkpoint_file(last, device, trust=trust_checkpoint)  # tensors and plain data only
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
