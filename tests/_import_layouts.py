@@ -166,3 +166,145 @@ def write_kitti_odometry(src_root, dst, *, per_sequence_frame=False, semantic=Tr
         pfile.parent.mkdir(parents=True, exist_ok=True)
         pfile.write_text("\n".join(lines) + "\n")
     return seqs
+
+
+# ----------------------------------------------------------------------------- nuScenes-style tables
+
+FLAVOUR_K = {"nuscenes": rz(np.pi / 2), "lyft": rz(np.pi), "ithaca365": np.eye(4)}
+CATEGORY = {"nuscenes": {"Car": "vehicle.car", "Pedestrian": "human.pedestrian.adult", "Cyclist": "vehicle.bicycle"},
+            "lyft": {"Car": "car", "Pedestrian": "pedestrian", "Cyclist": "bicycle"},
+            "ithaca365": {"Car": "car", "Pedestrian": "pedestrian", "Cyclist": "bicyclist"}}
+ITHACA_DATES = ["11-19-2021", "11-22-2021", "12-01-2021", "12-06-2021"]
+
+
+def quat_wxyz(r):
+    x, y, z, w = Rotation.from_matrix(r).as_quat()
+    return [float(w), float(x), float(y), float(z)]
+
+
+def sensor_to_ego(t, flavour):
+    """Native LiDAR -> ego of traversal t (the flavour's turn, a little off)."""
+    m = FLAVOUR_K[flavour] @ rot4(Rotation.from_euler("xyz", [0.003 * t, -0.002, 0.004 * t]).as_matrix())
+    m[:3, 3] = [0.9 + 0.1 * t, -0.03 * t, 1.75]
+    return m
+
+
+def write_tables(src_root, dst, flavour, *, key_every=2, location_spacing=12.0, bad_pos_type=(), hgt=None):
+    """The world as nuScenes-style JSON tables: one scene per traversal, every
+    `key_every`-th scan a keyframe (sample), the others sweeps. Ithaca365:
+    keyframes are instead the scans nearest to places every
+    `location_spacing` m of route (one per traversal and place), each with a
+    location_token; `bad_pos_type` lists (traversal, keyframe index) whose
+    bestpos is inaccurate; `hgt[t]` the height error of traversal t.
+    Returns {frame id: sample_data token} and {frame id: sample token or ""}."""
+    ds = KittiDataset(src_root)
+    root = Path(dst)
+    tdir = root / {"nuscenes": "v1.0-test", "lyft": "train_data", "ithaca365": "v1.1"}[flavour]
+    tdir.mkdir(parents=True, exist_ok=True)
+    k = FLAVOUR_K[flavour]
+    cols = 4 if flavour == "ithaca365" else 5
+    T = {name: [] for name in ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor", "log",
+                               "sample_annotation", "instance", "category", "attribute", "visibility", "map")}
+    T["sensor"] = [{"token": "sen_lidar", "channel": "LIDAR_TOP", "modality": "lidar"},
+                   {"token": "sen_cam", "channel": "CAM_FRONT", "modality": "camera"}]
+    T["category"] = [{"token": f"cat_{c}", "name": n, "description": ""} for c, n in CATEGORY[flavour].items()]
+    T["visibility"] = [{"token": "1", "level": "v80-100", "description": ""}]
+    sd_tokens, sample_tokens = {}, {}
+    route_s = ds.traversals.extra["route_s"]
+    locations = []
+    for t, trav in enumerate(ds.traversals):
+        log = f"log{t}"
+        T["log"].append({"token": log, "logfile": log, "vehicle": "v", "date_captured": "2021-11-19",
+                         "location": "boston-seaport" if flavour == "nuscenes" else "somewhere"})
+        c_lidar = sensor_to_ego(t, flavour)
+        T["calibrated_sensor"].append({"token": f"cs{t}", "sensor_token": "sen_lidar",
+                                       "translation": c_lidar[:3, 3].tolist(), "rotation": quat_wxyz(c_lidar[:3, :3]),
+                                       "camera_intrinsic": []})
+        T["calibrated_sensor"].append({"token": f"cscam{t}", "sensor_token": "sen_cam", "translation": [1.5, 0, 1.5],
+                                       "rotation": [0.5, -0.5, 0.5, -0.5],
+                                       "camera_intrinsic": [[1000, 0, 800], [0, 1000, 450], [0, 0, 1]]})
+        frames = trav.frames
+        if flavour == "ithaca365":
+            s = np.array([route_s[f] for f in frames])
+            keys = {}
+            for j, place in enumerate(np.arange(s.min() + 2, s.max() - 2, location_spacing)):
+                i = int(np.argmin(np.abs(s - place)))
+                if abs(s[i] - place) < 4 and i not in keys:
+                    keys[i] = f"loc{j}"
+            locations += list(keys.values())
+        else:
+            keys = {i: None for i in range(0, len(frames), key_every)}
+        scene = f"scene{t}"
+        name = ITHACA_DATES[t] if flavour == "ithaca365" else f"scene-{t:04d}"
+        key_list = sorted(keys)
+        samples = [f"s{t}_{i}" for i in key_list]
+        for a, i in enumerate(key_list):
+            T["sample"].append({"token": samples[a], "timestamp": 1_000_000 * t + 500_000 * i, "scene_token": scene,
+                                "prev": samples[a - 1] if a else "", "next": samples[a + 1] if a + 1 < len(samples)
+                                else ""})
+        T["scene"].append({"token": scene, "name": name, "description": "", "log_token": log,
+                           "nbr_samples": len(samples), "first_sample_token": samples[0],
+                           "last_sample_token": samples[-1]})
+        sds = [f"sd{t}_{i}" for i in range(len(frames))]
+        for i, fid in enumerate(frames):
+            pose = ds.pose(fid)
+            e = pose @ np.linalg.inv(k) @ np.linalg.inv(c_lidar)  # so that E . C . K is the world's pose
+            ep = f"ep{t}_{i}"
+            T["ego_pose"].append({"token": ep, "translation": e[:3, 3].tolist(), "rotation": quat_wxyz(e[:3, :3]),
+                                  "timestamp": 1_000_000 * t + 250_000 * i})
+            pts = ds.points(fid).astype(np.float64)
+            native = pts.copy()
+            native[:, :3] = pts[:, :3] @ k[:3, :3].T
+            if cols == 5:
+                native = np.column_stack([native, np.arange(len(native)) % 40])
+            is_key = i in keys
+            a = key_list.index(i) if is_key else int(np.searchsorted(key_list, i))
+            sample = samples[min(a, len(samples) - 1)]
+            if flavour == "nuscenes":
+                fn = f"{'samples' if is_key else 'sweeps'}/LIDAR_TOP/n{t}_{i}.pcd.bin"
+            elif flavour == "lyft":
+                fn = f"lidar/host-a00{t}_lidar1_{1000 * t + i}.bin"
+            else:
+                fn = f"data/LIDAR_TOP/{t}_{i}.bin"
+            (root / fn).parent.mkdir(parents=True, exist_ok=True)
+            native.astype("<f4").tofile(root / fn)
+            rec = {"token": sds[i], "sample_token": sample, "ego_pose_token": ep, "calibrated_sensor_token": f"cs{t}",
+                   "filename": fn, "fileformat": "bin" if flavour != "nuscenes" else "pcd", "width": 0, "height": 0,
+                   "timestamp": 1_000_000 * t + 250_000 * i, "is_key_frame": is_key,
+                   "prev": sds[i - 1] if i else "", "next": sds[i + 1] if i + 1 < len(sds) else ""}
+            if flavour == "ithaca365":
+                bad = (t, key_list.index(i)) in bad_pos_type if is_key else False
+                rec["location_token"] = keys[i] if is_key else ""
+                rec["bestpos"] = {"field.pos_type.type": 16 if bad else 56,
+                                  "field.hgt_stdev": float((hgt or {}).get(t, 0.01 * (t + 1)))}
+            T["sample_data"].append(rec)
+            sd_tokens[fid] = sds[i]
+            sample_tokens[fid] = sample if is_key else ""
+            if is_key:
+                T["sample_data"].append({"token": f"cam{t}_{i}", "sample_token": sample, "ego_pose_token": ep,
+                                         "calibrated_sensor_token": f"cscam{t}", "filename": f"samples/CAM/{t}_{i}.jpg",
+                                         "fileformat": "jpg", "width": 1600, "height": 900, "timestamp": 0,
+                                         "is_key_frame": True, "prev": "", "next": ""})
+                boxes, names = ds.boxes(fid)
+                for b, (box, cname) in enumerate(zip(boxes, names)):
+                    c = pose[:3, :3] @ box[:3] + pose[:3, 3]
+                    r = pose[:3, :3] @ Rotation.from_euler("z", box[6]).as_matrix()
+                    tok = f"a{t}_{i}_{b}"
+                    T["instance"].append({"token": f"i{tok}", "category_token": f"cat_{cname}", "nbr_annotations": 1,
+                                          "first_annotation_token": tok, "last_annotation_token": tok})
+                    T["sample_annotation"].append({
+                        "token": tok, "sample_token": sample, "instance_token": f"i{tok}", "attribute_tokens": [],
+                        "visibility_token": "1", "translation": c.tolist(), "size": [box[4], box[3], box[5]],
+                        "rotation": quat_wxyz(r), "num_lidar_pts": 10, "num_radar_pts": 0, "prev": "", "next": ""})
+    T["map"] = [{"token": "map0", "log_tokens": [r["token"] for r in T["log"]], "category": "semantic_prior",
+                 "filename": "maps/map.png"}]
+    (root / "maps").mkdir(exist_ok=True)
+    import matplotlib.image
+
+    matplotlib.image.imsave(root / "maps" / "map.png", np.zeros((4, 4)))
+    if flavour == "ithaca365":
+        T["locations"] = [{"token": loc, "description": ""} for loc in dict.fromkeys(locations)]
+        T["weather"], T["object_ann"] = [], []
+    for name, rows in T.items():
+        (tdir / f"{name}.json").write_text(json.dumps(rows))
+    return sd_tokens, sample_tokens

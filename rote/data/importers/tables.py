@@ -1,0 +1,399 @@
+"""``nuscenes``, ``lyft``, ``ithaca365``: datasets stored as nuScenes-style
+JSON tables, read with json and numpy only (no devkit needed).
+
+Tables used: scene, sample, sample_data, ego_pose, calibrated_sensor,
+sensor, log (required); sample_annotation, instance, category (for labels;
+Lyft's test release lacks them, and the import then has no labels);
+Ithaca365 adds ``location_token`` and ``bestpos`` to sample_data (and
+``locations.json``). Quaternions are w, x, y, z; box sizes w, l, h; box
+centres and rotations in the world frame.
+
+One traversal per scene, its LIDAR_TOP keyframes in driving order (the
+sample chain first_sample_token -> next), or with ``sweeps=True`` every
+LIDAR_TOP sample_data of the scene (the sensor's prev/next chain). Points
+are the file's first 4 columns (x y z intensity), turned into rote's
+x-forward frame by K^-1 (Lyft: 180 degrees about z, nuScenes: 90 degrees,
+Ithaca365: none); the pose (rote's LiDAR frame -> world) is E . C . K with
+E the ego pose of that sample_data and C its calibrated sensor. Point
+files are written (converted), not linked, except for Ithaca365, whose
+files already are rote's format.
+
+Labels: every annotated box of a keyframe, moved into rote's LiDAR frame
+and written as KITTI labels for a virtual camera that sits at the LiDAR
+and looks along x (1600 x 900 pixels, focal length 1000): the whole 360
+degrees, with 2-D boxes only for those in front of the camera.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from ..kitti import Calibration, Labels
+from .base import (ITHACA365_CLASSES, LYFT_CLASSES, NUSCENES_CLASSES, BadScanError, ClassMap, ImportDataError,
+                   ScanRecord, quat_to_matrix, rigid, rz, write_layout, yaw_of)
+
+CORE_TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor", "log")
+LABEL_TABLES = ("sample_annotation", "instance", "category")
+
+# Native LiDAR coordinates = K . rote coordinates.
+FLAVOURS = {
+    "nuscenes": {"K": np.round(rz(np.pi / 2)), "columns": 5, "classes": NUSCENES_CLASSES, "labels_required": True},
+    "lyft": {"K": np.round(rz(np.pi)), "columns": 5, "classes": LYFT_CLASSES, "labels_required": False},
+    "ithaca365": {"K": np.eye(4), "columns": 4, "classes": ITHACA365_CLASSES, "labels_required": False},
+}
+
+IMAGE_W, IMAGE_H, FOCAL = 1600, 900, 1000.0
+_LIDAR_TO_CAM = np.array([[0, -1, 0], [0, 0, -1], [1, 0, 0]], dtype=np.float64)  # x fwd, y left, z up -> cam
+
+
+def virtual_calibration() -> Calibration:
+    p2 = np.array([[FOCAL, 0, IMAGE_W / 2, 0], [0, FOCAL, IMAGE_H / 2, 0], [0, 0, 1, 0]], dtype=np.float64)
+    return Calibration(p2, np.eye(3), np.hstack([_LIDAR_TO_CAM, np.zeros((3, 1))]))
+
+
+class Tables:
+    """The JSON tables of one folder, each as {token: record}."""
+
+    def __init__(self, folder: Path, required, optional=()):
+        self.folder = folder
+        self.rows = {}
+        missing = [t for t in required if not (folder / f"{t}.json").is_file()]
+        if missing:
+            raise ImportDataError(f"{folder}: missing table(s) {', '.join(f'{t}.json' for t in missing)} "
+                                  f"(needed: {', '.join(required)})")
+        for name in list(required) + [t for t in optional if (folder / f"{t}.json").is_file()]:
+            self.rows[name] = self._load(name)
+
+    def _load(self, name: str) -> dict:
+        path = self.folder / f"{name}.json"
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise ImportDataError(f"{path}: not valid JSON ({exc})") from None
+        if not isinstance(data, list):
+            raise ImportDataError(f"{path}: a table is a JSON list of records, got {type(data).__name__}")
+        out = {}
+        for i, rec in enumerate(data):
+            if not isinstance(rec, dict) or not isinstance(rec.get("token"), str):
+                raise ImportDataError(f"{path}: record {i} has no 'token'")
+            out[rec["token"]] = rec
+        return out
+
+    def __contains__(self, name) -> bool:
+        return name in self.rows
+
+    def get(self, table: str, token, where: str) -> dict:
+        try:
+            return self.rows[table][token]
+        except KeyError:
+            raise ImportDataError(f"{where}: {table} token {token!r} does not resolve "
+                                  f"({self.folder / f'{table}.json'} has no such record)") from None
+        except TypeError:
+            raise ImportDataError(f"{where}: a {table} token must be a string, got {token!r}") from None
+
+    def field(self, table: str, rec: dict, name: str):
+        if name not in rec:
+            raise ImportDataError(f"{self.folder / f'{table}.json'}: record {rec.get('token')!r} has no field {name!r}")
+        return rec[name]
+
+
+def find_tables(src: Path, tables=None) -> Path:
+    if tables is not None:
+        t = Path(tables)
+        if not (t / "scene.json").is_file():
+            raise ImportDataError(f"no scene.json in {t} (--tables names the folder of the JSON tables)")
+        return t
+    if (src / "scene.json").is_file():
+        return src
+    cands = sorted(d for d in src.iterdir() if d.is_dir() and (d / "scene.json").is_file())
+    if len(cands) == 1:
+        return cands[0]
+    if len(cands) > 1:
+        raise ImportDataError(f"{src} holds several table folders ({', '.join(d.name for d in cands)}); "
+                              "choose one with --tables DIR")
+    raise ImportDataError(f"{src}: no scene.json here or in a sub-folder (e.g. v1.0-trainval/, train_data/); "
+                          "give the tables' folder with --tables DIR")
+
+
+def _bestpos(sd: dict) -> tuple:
+    """(pos_type, hgt_stdev) of an Ithaca365 sample_data's bestpos, or (None, None)."""
+    bp = sd.get("bestpos")
+    if not isinstance(bp, dict):
+        return None, None
+
+    def pick(*path):
+        flat = ".".join(path)
+        if flat in bp:
+            return bp[flat]
+        cur = bp
+        for p in path:
+            if not isinstance(cur, dict) or p not in cur:
+                return None
+            cur = cur[p]
+        return cur
+
+    pt = pick("field", "pos_type", "type")
+    hs = pick("field", "hgt_stdev")
+    return (None if pt is None else int(pt)), (None if hs is None else float(hs))
+
+
+def read_native_points(path: Path, columns: int, flavour: str) -> np.ndarray:
+    """(N, 4) float32 x y z intensity of a native LiDAR file of `columns`
+    float32 columns; a Lyft file with 4 columns (a known defect of the real
+    data) is named as such."""
+    if not path.is_file():
+        raise BadScanError(f"missing point file: {path}")
+    size = path.stat().st_size
+    raw = np.fromfile(path, dtype="<f4")
+    if columns == 5:
+        four = size % 16 == 0
+        bad = size % 20 != 0
+        if not bad and four:  # both fit: the 5th column is the ring index, a small whole number
+            ring = raw.reshape(-1, 5)[:, 4]
+            bad = not (np.all(ring == np.round(ring)) and ring.min(initial=0) >= 0 and ring.max(initial=0) < 1024)
+        if bad:
+            if four and flavour == "lyft":
+                raise BadScanError(f"{path}: 4 columns per point instead of Lyft's 5 (x y z intensity ring): a known "
+                                   "defect of the Lyft release (lyft/nuscenes-devkit#50); patch the file or leave it "
+                                   "out with --skip-bad")
+            raise BadScanError(f"{path}: {size} bytes is not a whole number of points of 5 float32 values "
+                               "(x y z intensity ring)")
+    elif size % (4 * columns):
+        raise BadScanError(f"{path}: {size} bytes is not a whole number of points of {columns} float32 values")
+    pts = raw.reshape(-1, columns)[:, :4]
+    if not np.isfinite(pts).all():
+        raise BadScanError(f"{path}: the points contain NaN or inf")
+    return np.ascontiguousarray(pts, dtype=np.float32)
+
+
+def box_corners_lidar(box) -> np.ndarray:
+    x, y, z, dx, dy, dz, h = box
+    c, s = np.cos(h), np.sin(h)
+    lx = np.array([1, 1, -1, -1, 1, 1, -1, -1]) * dx / 2
+    ly = np.array([1, -1, -1, 1, 1, -1, -1, 1]) * dy / 2
+    lz = np.array([-1, -1, -1, -1, 1, 1, 1, 1]) * dz / 2
+    return np.column_stack([x + c * lx - s * ly, y + s * lx + c * ly, z + lz])
+
+
+def boxes_to_labels(boxes: np.ndarray, names: list, calib: Calibration) -> Labels:
+    """(K, 7) rote LiDAR boxes -> KITTI labels of the virtual camera."""
+    if not len(boxes):
+        return Labels.empty()
+    loc, dims, ry = calib.boxes_lidar_to_camera(boxes)
+    alpha = (ry - np.arctan2(loc[:, 0], loc[:, 2]) + np.pi) % (2 * np.pi) - np.pi
+    bbox = np.zeros((len(boxes), 4))
+    for i, b in enumerate(boxes):
+        rect = calib.lidar_to_rect(box_corners_lidar(b))
+        if rect[:, 2].min() > 0.1:
+            uv, _ = calib.rect_to_image(rect)
+            x1, y1 = np.maximum(uv.min(axis=0), 0)
+            x2, y2 = np.minimum(uv.max(axis=0), [IMAGE_W - 1, IMAGE_H - 1])
+            if x2 > x1 and y2 > y1:
+                bbox[i] = [x1, y1, x2, y2]
+    n = len(boxes)
+    return Labels(np.array(names), np.zeros(n), np.zeros(n, int), alpha, bbox, dims, loc, ry)
+
+
+def world_box_to_lidar(ann: dict, pose: np.ndarray) -> np.ndarray:
+    """A sample_annotation (world frame, size w l h) as a rote LiDAR box
+    (x y z dx dy dz heading, z = centre) of the scan with `pose`."""
+    inv = np.linalg.inv(pose)
+    c = inv[:3, :3] @ np.asarray(ann["translation"], float) + inv[:3, 3]
+    r = inv[:3, :3] @ quat_to_matrix(ann["rotation"])
+    w, l, h = (float(v) for v in ann["size"])
+    return np.array([*c, l, w, h, np.arctan2(r[1, 0], r[0, 0])])
+
+
+def _chain(tables: Tables, table: str, first: str, where: str, scene_of=None, scene=None) -> list:
+    """Records of a prev/next chain from `first` (loops and strays refused)."""
+    out, seen, tok = [], set(), first
+    while tok:
+        if tok in seen:
+            raise ImportDataError(f"{where}: the {table} chain loops at token {tok!r}")
+        seen.add(tok)
+        rec = tables.get(table, tok, where)
+        if scene_of is not None and scene_of(rec) != scene:
+            break
+        out.append(rec)
+        tok = rec.get("next", "")
+    return out
+
+
+def _resolve_file(root: Path, filename: str) -> Path:
+    p = root / filename
+    if p.exists():
+        return p
+    # The Kaggle Lyft release names the folders train_lidar/, test_lidar/ ...
+    parts = Path(filename).parts
+    for prefix in ("train_", "test_"):
+        alt = root.joinpath(prefix + parts[0], *parts[1:]) if parts else p
+        if alt.exists():
+            return alt
+    return p
+
+
+def import_tables(flavour: str, src, out, *, tables=None, sweeps: bool = False, scenes=None, class_map=None,
+                  channel: str = "LIDAR_TOP", ppscores=None, copy: bool = False, skip_bad: bool = False,
+                  progress: bool = True, workers: int = 1):
+    if flavour not in FLAVOURS:
+        raise ImportDataError(f"unknown table flavour {flavour!r}; known: {', '.join(FLAVOURS)}")
+    fl = FLAVOURS[flavour]
+    src = Path(src)
+    if not src.is_dir():
+        raise ImportDataError(f"source folder not found: {src}")
+    folder = find_tables(src, tables)
+    optional = LABEL_TABLES + (("location", "locations") if flavour == "ithaca365" else ())
+    tb = Tables(folder, CORE_TABLES, optional)
+    have_labels = all(t in tb for t in LABEL_TABLES)
+    notes = []
+    if not have_labels:
+        missing = [f"{t}.json" for t in LABEL_TABLES if t not in tb]
+        if fl["labels_required"]:
+            raise ImportDataError(f"{folder}: missing table(s) {', '.join(missing)} (nuScenes needs them for labels)")
+        notes.append(f"no labels: {', '.join(missing)} not in {folder}")
+    cmap = ClassMap.load(class_map, fl["classes"])
+    k = fl["K"]
+    kinv = np.linalg.inv(k)
+    calib = virtual_calibration()
+    pp_dir = Path(ppscores) if ppscores is not None else None
+    if pp_dir is not None and not pp_dir.is_dir():
+        raise ImportDataError(f"PP-score folder not found: {pp_dir}")
+    sd_path = folder / "sample_data.json"
+
+    # The channel of every sample_data, through calibrated_sensor -> sensor.
+    sensor_channel = {}
+    for tok, cs in tb.rows["calibrated_sensor"].items():
+        sen = tb.get("sensor", tb.field("calibrated_sensor", cs, "sensor_token"), f"calibrated_sensor {tok}")
+        sensor_channel[tok] = sen.get("channel")
+    key_sd = {}  # sample token -> its LIDAR_TOP keyframe sample_data
+    for tok, sd in tb.rows["sample_data"].items():
+        cs_tok = tb.field("sample_data", sd, "calibrated_sensor_token")
+        if cs_tok not in sensor_channel:
+            tb.get("calibrated_sensor", cs_tok, f"{sd_path}: sample_data {tok}")
+        if sensor_channel[cs_tok] == channel and sd.get("is_key_frame", False):
+            key_sd[tb.field("sample_data", sd, "sample_token")] = sd
+    anns = {}
+    if have_labels:
+        for a in tb.rows["sample_annotation"].values():
+            anns.setdefault(a.get("sample_token"), []).append(a)
+
+    scene_list = list(tb.rows["scene"].values())
+    if scenes is not None:
+        names = {s.get("name") for s in scene_list}
+        missing = [s for s in scenes if s not in names]
+        if missing:
+            raise ImportDataError(f"scene(s) {', '.join(missing)} not in {folder / 'scene.json'}")
+        scene_list = [s for s in scene_list if s.get("name") in set(scenes)]
+    if flavour == "ithaca365" and "location" not in tb and "locations" in tb:
+        tb.rows["location"] = tb.rows["locations"]
+
+    records, order, skipped = [], [], []
+    n = 0
+    for scene in tqdm(scene_list, desc=f"{flavour}: read tables", unit="scene", disable=not progress):
+        name = str(scene.get("name", scene["token"]))
+        where = f"{folder / 'scene.json'}: scene {name}"
+        samples = _chain(tb, "sample", tb.field("scene", scene, "first_sample_token"), where,
+                         scene_of=lambda r: r.get("scene_token"), scene=scene["token"])
+        if not samples:
+            raise ImportDataError(f"{where}: no sample")
+        keys = []
+        for s in samples:
+            if s["token"] not in key_sd:
+                raise ImportDataError(f"{folder / 'sample.json'}: sample {s['token']} of scene {name} has no "
+                                      f"{channel} keyframe in sample_data.json")
+            keys.append(key_sd[s["token"]])
+        if sweeps:
+            sample_scene = {t: r.get("scene_token") for t, r in tb.rows["sample"].items()}
+            sds = _chain(tb, "sample_data", keys[0]["token"], f"{sd_path}: scene {name}",
+                         scene_of=lambda r: sample_scene.get(r.get("sample_token")), scene=scene["token"])
+        else:
+            sds = keys
+        if len(sds) < 2:
+            msg = f"{where}: {len(sds)} scan(s); a traversal needs at least 2"
+            if not skip_bad:
+                raise ImportDataError(msg + " (--skip-bad leaves it out)")
+            skipped.append((name, msg))
+            continue
+        order.append(name)
+        for sd in sds:
+            tok = sd["token"]
+            w = f"{sd_path}: sample_data {tok}"
+            ego = tb.get("ego_pose", tb.field("sample_data", sd, "ego_pose_token"), w)
+            cs = tb.get("calibrated_sensor", sd["calibrated_sensor_token"], w)
+            try:
+                e = rigid(quat_to_matrix(ego["rotation"]), ego["translation"])
+                c = rigid(quat_to_matrix(cs["rotation"]), cs["translation"])
+            except (KeyError, ValueError) as exc:
+                raise ImportDataError(f"{w}: bad ego_pose or calibrated_sensor ({exc})") from None
+            pose = e @ c @ k
+            fid = f"{n:06d}"
+            n += 1
+            path = _resolve_file(src, tb.field("sample_data", sd, "filename"))
+            is_key = bool(sd.get("is_key_frame", False))
+            sample_tok = sd.get("sample_token", "") if is_key else ""
+            info = {"sample_data_token": tok, "sample_token": sample_tok, "timestamp": sd.get("timestamp"),
+                    "keyframe": is_key}
+            if flavour == "ithaca365":
+                pt, hs = _bestpos(sd)
+                loc = sd.get("location_token", "")
+                if loc and "location" in tb:
+                    tb.get("location", loc, w)
+                info.update(location_token=loc, pos_type=pt, hgt_stdev=hs, scene=name)
+            labels = None
+            if have_labels and is_key:
+                def labels(sample=sd.get("sample_token"), pose=pose, w=w):
+                    boxes, cls = [], []
+                    for a in anns.get(sample, []):
+                        inst = tb.get("instance", a.get("instance_token"), f"{w}: sample_annotation {a['token']}")
+                        cat = tb.get("category", inst.get("category_token"), f"instance {inst['token']}")
+                        mapped = cmap(str(cat.get("name")))
+                        if mapped is None:
+                            continue
+                        boxes.append(world_box_to_lidar(a, pose))
+                        cls.append(mapped)
+                    return boxes_to_labels(np.array(boxes).reshape(-1, 7), cls, calib)
+            if fl["columns"] == 4 and np.allclose(k, np.eye(4)):
+                rec = ScanRecord(fid, name, pose, calib, str(path), link=str(path), labels=labels,
+                                 ego=(float(e[0, 3]), float(e[1, 3]), yaw_of(e)), info=info)
+            else:
+                def points(path=path, cols=fl["columns"]):
+                    p = read_native_points(path, cols, flavour)
+                    p[:, :3] = p[:, :3] @ kinv[:3, :3].T.astype(np.float32)
+                    return p
+                rec = ScanRecord(fid, name, pose, calib, str(path), points=points, labels=labels,
+                                 ego=(float(e[0, 3]), float(e[1, 3]), yaw_of(e)), info=info)
+            records.append(rec)
+
+    def pp_file(r: ScanRecord):
+        tok = r.info.get("sample_token")
+        p = pp_dir / f"{tok}.npy" if tok else None
+        return p if p is not None and p.is_file() else None
+
+    options = {"tables": str(folder), "sweeps": bool(sweeps), "scenes": scenes, "channel": channel,
+               "class_map": class_map if isinstance(class_map, (dict, type(None))) else str(class_map),
+               "ppscores": None if pp_dir is None else str(pp_dir), "copy": bool(copy)}
+    extras = {"frame_numbering": f"{flavour}: scenes in table order, {channel} "
+                                 f"{'sample_data (sweeps included)' if sweeps else 'keyframes'} in driving order",
+              "tables": {"flavour": flavour, "folder": str(folder), "sweeps": bool(sweeps), "channel": channel}}
+    return write_layout(out, flavour, src, options, records, traversal_order=order, extras=extras, copy=copy,
+                        skip_bad=skip_bad, progress=progress, workers=workers,
+                        ppscores=None if pp_dir is None else pp_file, notes=notes, skipped=skipped)
+
+
+def import_nuscenes(src, out, **kw):
+    """nuScenes (``SRC/<version>/*.json``, files relative to SRC)."""
+    return import_tables("nuscenes", src, out, **kw)
+
+
+def import_lyft(src, out, **kw):
+    """Lyft Level 5 (tables in e.g. ``SRC/train_data``, files relative to SRC)."""
+    return import_tables("lyft", src, out, **kw)
+
+
+def import_ithaca365(src, out, **kw):
+    """Ithaca365 (``SRC/v1.1/*.json``, files relative to SRC)."""
+    return import_tables("ithaca365", src, out, **kw)
