@@ -16,9 +16,23 @@ def register(subparsers) -> None:
                     "writes DATASET/ppscore/NNNNNN.npy. Resumable: finished scans are skipped. With point_labels/ "
                     "it reports the AUROC of 1 - PP-score for mobile objects vs. background.")
     p.add_argument("dataset", nargs="?", help="dataset folder (KITTI layout)")
-    p.add_argument("--mode", choices=("map", "reference"), default="map",
+    p.add_argument("--mode", choices=("map", "window", "authors", "reference"), default="map",
                    help="map: every traversal over its whole route in one index, built once (default, faster); "
-                        "reference: the authors' Lyft rule, frames 0-70 m ahead re-aggregated for each scan")
+                        "window: rote's rule, frames 0-70 m ahead, one per 2 m travelled, re-aggregated for each "
+                        "scan (reference is its old name); authors: the neighbour scans exactly as the authors' "
+                        "code picks them (see --rule)")
+    p.add_argument("--rule", choices=("auto", "lyft", "ithaca365"), default="auto",
+                   help="authors mode: whose selection (default: ithaca365 for sets imported from Ithaca365, "
+                        "else lyft)")
+    p.add_argument("--radius-rule", choices=("lt", "le"), default=None,
+                   help="count neighbours strictly inside r (lt, rote) or within r (le, the authors' code); "
+                        "default le in authors mode, else lt")
+    p.add_argument("--neighbours", metavar="FILE", default=None,
+                   help="authors mode: the neighbour scans of each frame from FILE (neighbours.json, e.g. from "
+                        "`rote import lyft-kitti --idx-info`) instead of the rule")
+    p.add_argument("--export", nargs=2, metavar=("KIND", "DIR"), default=None,
+                   help="'authors DIR': also write the scores where the authors' OpenPCDet fork reads them "
+                        "(NNNNNN.npy, or <sample_token>.npy for sets imported from tables)")
     p.add_argument("--split", default=None, help="only the scans of ImageSets/SPLIT.txt (default: every scan)")
     p.add_argument("--output", default="ppscore", help="folder name inside the dataset (default ppscore)")
     p.add_argument("--match-distance", type=float, default=3.0,
@@ -54,10 +68,14 @@ def run(args) -> int:
 def run_dataset(args) -> int:
     from ..jobs.ppscore import format_report, run_ppscore_job
 
+    if args.export and args.export[0] != "authors":
+        raise ValueError(f"--export KIND DIR: the only KIND is 'authors', got {args.export[0]!r}")
+
     res = run_ppscore_job(args.dataset, mode=args.mode, radius=args.radius, split=args.split, output=args.output,
                           match_distance=args.match_distance, horizon=args.horizon, step=args.step,
                           workers=args.workers, num_threads=args.num_threads, progress=not args.no_progress,
-                          backend=args.backend, backend_options={"address": args.address} if args.address else None)
+                          backend=args.backend, backend_options={"address": args.address} if args.address else None,
+                          rule=args.rule, radius_rule=args.radius_rule, neighbours=args.neighbours)
     done = len(res.scored) - len(res.computed)
     print(f"ppscore ({res.mode} mode, r = {args.radius} m): {len(res.scored)} scans scored"
           f"{f' ({done} already done)' if done else ''} in {res.seconds:.1f} s -> {res.output}")
@@ -68,6 +86,13 @@ def run_dataset(args) -> int:
               f"{args.match_distance} m (first: {res.dropped[0]})")
     if res.report is not None:
         print(format_report(res.report))
+    if args.export:
+        from ..data import KittiDataset
+        from ..jobs.authors import export_authors
+
+        written, left = export_authors(KittiDataset(args.dataset, args.split), res.scored, args.output, args.export[1])
+        print(f"  exported {len(written)} score files to {args.export[1]}"
+              + (f" ({len(left)} scans without a sample token left out)" if left else ""))
     if args.plot:
         png = plot_scan(args.dataset, res, args.plot, args.plot_frame, args.output)
         print(f"  wrote {png}")

@@ -43,7 +43,9 @@ from ..data import KittiDataset
 from ..data.kitti import POINT_CLASS_IDS
 from ..metrics import auroc
 
-MODES = ("map", "reference")
+# "window" was called "reference" before the authors' own rule came in as
+# "authors"; "reference" is still accepted and means "window".
+MODES = ("map", "window", "reference", "authors")
 
 
 @dataclass
@@ -124,7 +126,8 @@ def _check_settings(out: Path, params: dict) -> None:
 def run_ppscore_job(root, *, mode: str = "map", radius: float = 0.3, split: str | None = None, frames=None,
                     output: str = "ppscore", match_distance: float = 3.0, horizon: float = 70.0, step: float = 2.0,
                     workers: int | None = None, num_threads: int | None = None, progress: bool = True,
-                    report: bool = True, backend: str | None = None, backend_options: dict | None = None) -> JobResult:
+                    report: bool = True, backend: str | None = None, backend_options: dict | None = None,
+                    rule: str = "auto", radius_rule: str | None = None, neighbours=None) -> JobResult:
     """Compute and store the PP-scores of the scans of `root` (all scans in
     traversals.json, or those of ImageSets/`split`, or the frame ids in
     `frames`). Every traversal of the dataset serves as history, whatever
@@ -138,6 +141,11 @@ def run_ppscore_job(root, *, mode: str = "map", radius: float = 0.3, split: str 
 
     if mode not in MODES:
         raise ValueError(f"unknown PP-score mode {mode!r}; choose one of {', '.join(MODES)}")
+    mode = "window" if mode == "reference" else mode
+    # The authors count neighbours within r (<= r), rote strictly inside (< r).
+    radius_rule = radius_rule or ("le" if mode == "authors" else "lt")
+    if mode == "authors" and (backend not in (None, "thread") or backend_options):
+        raise ValueError("authors mode runs its scans on threads of this process; it takes no other backend")
     if mode == "map" and (backend not in (None, "thread") or backend_options):
         raise ValueError("map mode runs in this process (one shared index, scans on threads); "
                          "use --mode reference to run on another backend such as a Ray cluster")
@@ -164,11 +172,36 @@ def run_ppscore_job(root, *, mode: str = "map", radius: float = 0.3, split: str 
         raise ValueError(f"no scan of split {split!r} is in traversals.json")
     out = ds.data_dir / output
     params = {"mode": mode, "radius": radius, "match_distance": match_distance}
-    if mode == "reference":
+    if mode == "window":
         params.update(horizon=horizon, step=step)
+    if radius_rule != "lt":
+        params.update(radius_rule=radius_rule)
+    if mode == "authors":
+        from .authors import pick_rule
+
+        rule = pick_rule(ctx.travs, rule)
+        params.update(rule=rule, neighbours=None if neighbours is None else str(neighbours))
     out.mkdir(parents=True, exist_ok=True)
     _check_settings(out, params)
 
+    if mode == "authors":
+        from ..data.importers import read_neighbours
+        from .authors import run_authors
+
+        res, scored, dropped = run_authors(ctx, frames, out, rule=rule, radius=radius, radius_rule=radius_rule,
+                                           match_distance=match_distance, workers=workers, num_threads=num_threads,
+                                           neighbours=None if neighbours is None else read_neighbours(neighbours),
+                                           progress=progress)
+        result = JobResult(out, mode, scored, res.ran, dropped, time.perf_counter() - t0)
+        if report and ds.has("point_labels"):
+            result.report = score_report(ds, scored, output=output)
+            result.report.update(mode=mode, radius=radius, scans=len(scored), dropped=len(dropped))
+            atomic_write_text(out / "report.json", json.dumps(result.report, indent=1) + "\n")
+        return result
+    if radius_rule == "le":
+        from .authors import effective_radius
+
+        radius = effective_radius(radius, "le")
     plans = [ctx.plan(f) for f in frames]
     dropped = [p.frame_id for p in plans if len(p.others) < 2]
     usable = [p for p in plans if len(p.others) >= 2]

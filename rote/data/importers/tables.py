@@ -292,6 +292,7 @@ def import_tables(flavour: str, src, out, *, tables=None, sweeps: bool = False, 
         tb.rows["location"] = tb.rows["locations"]
 
     records, order, skipped = [], [], []
+    sensor_to_ego = {}  # calibrated_sensor token -> C . K (rote's LiDAR frame -> ego)
     n = 0
     for scene in tqdm(scene_list, desc=f"{flavour}: read tables", unit="scene", disable=not progress):
         name = str(scene.get("name", scene["token"]))
@@ -330,13 +331,14 @@ def import_tables(flavour: str, src, out, *, tables=None, sweeps: bool = False, 
             except (KeyError, ValueError) as exc:
                 raise ImportDataError(f"{w}: bad ego_pose or calibrated_sensor ({exc})") from None
             pose = e @ c @ k
+            sensor_to_ego.setdefault(cs["token"], np.round(c @ k, 12).tolist())
             fid = f"{n:06d}"
             n += 1
             path = _resolve_file(src, tb.field("sample_data", sd, "filename"))
             is_key = bool(sd.get("is_key_frame", False))
             sample_tok = sd.get("sample_token", "") if is_key else ""
             info = {"sample_data_token": tok, "sample_token": sample_tok, "timestamp": sd.get("timestamp"),
-                    "keyframe": is_key}
+                    "keyframe": is_key, "calibrated_sensor": cs["token"]}
             if flavour == "ithaca365":
                 pt, hs = _bestpos(sd)
                 loc = sd.get("location_token", "")
@@ -378,7 +380,8 @@ def import_tables(flavour: str, src, out, *, tables=None, sweeps: bool = False, 
                "ppscores": None if pp_dir is None else str(pp_dir), "copy": bool(copy)}
     extras = {"frame_numbering": f"{flavour}: scenes in table order, {channel} "
                                  f"{'sample_data (sweeps included)' if sweeps else 'keyframes'} in driving order",
-              "tables": {"flavour": flavour, "folder": str(folder), "sweeps": bool(sweeps), "channel": channel}}
+              "tables": {"flavour": flavour, "folder": str(folder), "sweeps": bool(sweeps), "channel": channel},
+              "sensor_to_ego": sensor_to_ego}
     return write_layout(out, flavour, src, options, records, traversal_order=order, extras=extras, copy=copy,
                         skip_bad=skip_bad, progress=progress, workers=workers,
                         ppscores=None if pp_dir is None else pp_file, notes=notes, skipped=skipped)
