@@ -160,6 +160,40 @@ def test_authors_mode_reproduces_their_lyft_scores(lyft_set):
     assert np.mean(np.abs(a - b) <= 1e-3) < 0.9
 
 
+def test_idx_info_import(lyft_set, tmp_path):
+    """The authors' idx-info pickle (numpy int64 positions) -> neighbours.json -> the same scores as the rule."""
+    import pickle
+
+    pytest.importorskip("rote.safe_pickle")
+    root, tracks, out = lyft_set
+    train = root / "training"
+    xy, heads = {}, {}
+    for f in (f for t in tracks for f in t):
+        ox = np.array([float(v) for v in (train / "oxts" / f"{f:06d}.txt").read_text().split()])
+        xy[f], heads[f] = ox[:2], Rotation.from_euler("xyz", ox[3:]).as_matrix()[0]
+    info = {}
+    for a, track in enumerate(tracks):
+        for i, f in enumerate(track[:6]):
+            valid = authors_select(xy, heads, tracks, a, i)
+            if len(valid) >= 2:
+                info[f] = (a, i, [(s, np.array(idx, dtype=np.int64)) for s, idx in valid])
+    assert info
+    pk = tmp_path / "idx_info.pkl"
+    pk.write_bytes(pickle.dumps(info))
+    tl = tmp_path / "tl.json"
+    tl.write_text(json.dumps(tracks))
+    dst = tmp_path / "dst"
+    res = import_dataset("lyft-kitti", root, dst, track_list=tl, idx_info=pk, progress=False)
+    assert any("idx-info" in n for n in res.notes)
+    frames = [f"{f:06d}" for f in info]
+    a = run_ppscore_job(dst, mode="authors", frames=frames, output="pp_rule", progress=False, report=False)
+    b = run_ppscore_job(dst, mode="authors", frames=frames, output="pp_idx", neighbours=dst / "neighbours.json",
+                        progress=False, report=False)
+    assert sorted(a.scored) == sorted(b.scored) == sorted(frames)
+    for f in frames:
+        assert np.array_equal(np.load(a.output / f"{f}.npy"), np.load(b.output / f"{f}.npy"))
+
+
 def test_neighbours_file_and_export(lyft_set, tmp_path):
     root, tracks, out = lyft_set
     fid = f"{tracks[0][2]:06d}"

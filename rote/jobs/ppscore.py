@@ -1,13 +1,20 @@
 """The PP-score job: a PP-score for every point of every scan of a dataset,
 computed against the *other* traversals of the same place (SPEC sections 1-2).
 
-Two modes:
+Three modes:
 
-* ``reference`` -- the rule of the authors' Lyft code: for each scan, every
-  other traversal whose nearest pose lies within `match_distance` (3 m, 2-D)
-  contributes its frames from that nearest pose onwards, one every `step`
-  (2 m) of travel over `horizon` (70 m) ahead, full 360 degrees, brought into
-  the scan's frame; a neighbour index is built per scan.
+* ``authors`` -- the neighbour scans exactly as the authors' Lyft or
+  Ithaca365 code picks them (:mod:`rote.jobs.authors`), re-aggregated for
+  each scan; neighbours counted within r, as their code counts.
+* ``window`` (called ``reference`` before; that name still works) --
+  rote's per-scan rule: every other traversal whose nearest pose lies
+  within `match_distance` (3 m, 2-D) contributes its frames from that
+  nearest pose onwards, one every `step` (2 m) of distance travelled over
+  `horizon` (70 m) ahead, each frame once, full 360 degrees, brought into
+  the scan's frame; a neighbour index is built per scan. It differs from
+  the authors' selection (straight-line distances, independent slots that
+  can repeat a frame, ego instead of sensor positions, no drop of
+  traversals that stop short of 70 m): see docs/data-import.md.
 * ``map`` (default) -- each traversal's frames are brought into world
   coordinates once, over the whole route, as one column of a single
   :class:`rote.TraversalIndex`; every scan is moved into world coordinates
