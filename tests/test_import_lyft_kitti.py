@@ -106,6 +106,19 @@ def test_resume_and_settings(src, imported, tmp_path):
         import_dataset("lyft-kitti", root, out, track_list=tracks, copy=True, progress=False)
 
 
+def test_kitti2nu_variant(tmp_path):
+    """MODEST's nuScenes variant: the same formula with a 90-degree turn."""
+    root = tmp_path / "nus"
+    tl, _, _ = write_lyft_kitti(world(), root, kitti2nu=True)
+    res = import_dataset("lyft-kitti", root, tmp_path / "out", track_list=tl, kitti2nu=True, progress=False)
+    ds, truth = KittiDataset(tmp_path / "out"), KittiDataset(world())
+    assert res.frames == len(truth)
+    for fid in truth.frame_ids[::9]:
+        assert np.abs(ds.pose(fid) - truth.pose(fid)).max() < 1e-4
+    with pytest.raises(ImportDataError, match="matches with --kitti2nu"):
+        import_dataset("lyft-kitti", root, tmp_path / "out2", track_list=tl, progress=False)
+
+
 def test_class_map_and_dynamic(tmp_path):
     root = tmp_path / "dyn"
     tracks, _, _ = write_lyft_kitti(world(), root, names="Dynamic")
