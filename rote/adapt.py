@@ -23,7 +23,8 @@ Run folder (``out``)::
     adapt.json                 the settings (a rerun must match them)
     round_00/                  the source model on the target val scans (no adaptation)
     round_RR/detections.pkl    the previous model on the target train scans
-    round_RR/pseudo.pkl        the pseudo-labels (+ refine_report.txt)
+    round_RR/pseudo.pkl        the pseudo-labels (+ refine_report.txt; filters.npz: which detections
+                               FB-F and PO-F kept, Rote-DA only)
     round_RR/train/            the fine-tuning run (rote train layout; model.pt)
     round_RR/val_result.pkl    the round's model on the target val scans
     round_RR/eval.json         the depth-range AP table (rote eval --by-range)
@@ -44,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from ._validate import as_positive_number
-from .batch import atomic_write_text
+from .batch import atomic_write_bytes, atomic_write_text
 
 METHODS = ("rote-da", "vanilla", "st3d")
 
@@ -206,6 +207,7 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
                 pseudo = refine(dets, tgt, fbf=fbf, pof=pof, beta=beta, percentile=percentile, threshold=threshold,
                                 source_counts=source_counts, source_scenes=source_scenes, progress=progress)
                 report = str(pseudo.report)
+                save_decisions(pseudo.decisions, rdir / "filters.npz")
                 pseudo = list(pseudo)
             elif method == "vanilla":
                 from .baselines import vanilla_pseudo_labels
@@ -252,6 +254,28 @@ def _st3d_round(out: Path, r: int) -> list:
     for k in range(1, r + 1):
         pseudo = bank.update(load_detections(out / f"round_{k:02d}" / "detections.pkl"))
     return pseudo
+
+
+def save_decisions(decisions, path: Path) -> None:
+    """:attr:`rote.refine.PseudoLabels.decisions` as one .npz (no pickle):
+    frame ids, detections per scan and the concatenated masks."""
+    import io
+
+    cat = {k: np.concatenate([d[k] for d in decisions]) if decisions else np.zeros(0, bool)
+           for k in ("fbf", "pof", "final")}
+    buf = io.BytesIO()
+    np.savez(buf, frame_id=np.array([str(d["frame_id"]) for d in decisions]),
+             count=np.array([len(d["final"]) for d in decisions], np.int64), **cat)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_decisions(path: Path) -> dict:
+    """{frame id: {"fbf", "pof", "final": masks of the scan's detections}} of :func:`save_decisions`."""
+    with np.load(path, allow_pickle=False) as z:
+        ends = np.cumsum(z["count"])
+        starts = ends - z["count"]
+        return {str(f): {k: z[k][a:b] for k in ("fbf", "pof", "final")}
+                for f, a, b in zip(z["frame_id"], starts, ends)}
 
 
 def _log(out: Path, rec: dict) -> None:

@@ -19,6 +19,9 @@ it, and a rerun reuses every folder whose key is unchanged):
                     target's mean car size, on target val
     adapt-<run>     self-training on the target (rote.adapt): rote-da, vanilla, st3d and the ablation
                     variants pof, fbf_fbs, pof_fbs, pof_fbf
+    size            the size diagnostic (rote.diagnose): does the detector measure box sizes? The source
+                    model on the held-out source world and on target val, In Domain and Rote-DA's last
+                    round on target val
     pvrcnn_*        with `pvrcnn_runs` (the `full` preset, `rote demo --pvrcnn`): PV-RCNN trained on
                     the source (pvrcnn_source_model), its No Adaptation (pvrcnn_no_adaptation) and
                     self-training (pvrcnn_adapt-<run>; rote-da is PO-F + FB-F, PV-RCNN has no FB-S)
@@ -44,6 +47,8 @@ from functools import partial
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
 from ._validate import as_positive_number
 from .batch import atomic_write_text
 
@@ -67,6 +72,9 @@ SOURCE_VAL_SEED = 1000
 # Self-training runs of PV-RCNN: no point-classification stage, so no FB-S
 # (SPEC 5); its rote-da run is PO-F + FB-F.
 PVRCNN_RUNS = ("rote-da", "vanilla", "st3d")
+# The size diagnostic reads this many scans of the held-out source world,
+# spread over it (its 3 passes per scan would cost more than a minute for all).
+SIZE_SOURCE_VAL_SCANS = 100
 ABLATION_RUNS = ("pof", "fbf_fbs", "pof_fbs", "pof_fbf")
 
 # Demo sizes. `small`: a 2-core CPU in about 20 minutes; `full`: the
@@ -75,8 +83,14 @@ PRESETS = {
     "small": {
         "seed": 0,
         "source": {"preset": "kitti-like", "traversals": 3, "route_length": 500.0, "split": "trainval"},
-        "target": {"preset": "lyft-like", "traversals": 3, "route_length": 300.0},
-        "source_val": {"preset": "kitti-like", "traversals": 3, "route_length": 300.0},
+        # 165 m of each drive for train (112 scans) as before, and 215 m for
+        # val (~146 scans, 2.9x the 75 m of before): the intervals of a
+        # difference shrink with the number of val objects.
+        "target": {"preset": "lyft-like", "traversals": 3, "route_length": 440.0, "val_fraction": 0.557},
+        # The held-out source-domain world has the target's traffic, so that
+        # the gap of a class is measured at the target's prevalence (AP
+        # rises with the share of true objects among the candidates).
+        "source_val": {"preset": "kitti-like", "traversals": 3, "route_length": 300.0, "traffic_of": "lyft-like"},
         "ppscore": {"mode": "map", "radius": 0.3},
         "config": "small",
         "config_overrides": {},
@@ -103,7 +117,7 @@ PRESETS = {
         "seed": 0,
         "source": {"preset": "kitti-like", "traversals": 5, "route_length": 500.0, "split": "trainval"},
         "target": {"preset": "lyft-like", "traversals": 5, "route_length": 500.0},
-        "source_val": {"preset": "kitti-like", "traversals": 3, "route_length": 500.0},
+        "source_val": {"preset": "kitti-like", "traversals": 3, "route_length": 500.0, "traffic_of": "lyft-like"},
         "ppscore": {"mode": "map", "radius": 0.3},
         "config": "paper",
         "config_overrides": {},
@@ -184,6 +198,8 @@ def _world_overrides(w: dict) -> dict:
     for k in ("val_fraction", "split_gap"):
         if w.get(k) is not None:
             out[k] = w[k]
+    if w.get("traffic_of"):
+        out["traffic"] = get_preset(w["traffic_of"]).traffic
     return out
 
 
@@ -281,6 +297,8 @@ def stages_of(s: dict) -> list[Stage]:
     for run in s["runs"]:
         out.append(Stage(f"adapt-{run}", ("source", "source_model", "ppscore", "no_adaptation"),
                          {**ADAPT_RUNS[run], **adapt_common}, partial(_run_adapt, ADAPT_RUNS[run])))
+    out.append(Stage("size", ("source_model", "source_val", "target", "in_domain", "adapt-rote-da"),
+                     {"max_source_val_scans": SIZE_SOURCE_VAL_SCANS}, _run_size))
     if s["pvrcnn_runs"]:
         pv, pv_cfg = "pvrcnn_", pvrcnn_config(s)
         out.append(Stage(pv + "source_model", ("source",),
@@ -560,3 +578,27 @@ def _run_adapt(run: dict, ctx: Context, folder: Path, prefix: str = "") -> dict:
                     lr=s["self_training_lr"])
     return {"rounds": len(records) - 1, "ap_bev_0_80_last": {c: v["0-80"] for c, v in
                                                                records[-1]["ap_bev_r40_strict"].items()}}
+
+
+def _run_size(ctx: Context, folder: Path) -> dict:
+    """The size diagnostic (rote.diagnose) of the source model on the held-out
+    source world and on target val, and of In Domain and Rote-DA's last
+    round on target val: size.json, {name: summary}."""
+    from .data import KittiDataset
+    from .diagnose import diagnose_size
+
+    home = ctx.data("source_val")
+    ids = KittiDataset(home, "trainval").frame_ids
+    spread = [ids[int(i)] for i in np.linspace(0, len(ids) - 1, min(SIZE_SOURCE_VAL_SCANS, len(ids)))]
+    last = ctx.folders["adapt-rote-da"] / "run" / f"round_{ctx.settings['rounds']:02d}" / "train" / "model.pt"
+    jobs = {"source_val": (_source_ckpt(ctx), home, "trainval", spread),
+            "no_adaptation": (_source_ckpt(ctx), ctx.data("target"), "val", None),
+            "in_domain": (ctx.folders["in_domain"] / "train" / "model.pt", ctx.data("target"), "val", None),
+            "adapt-rote-da": (last, ctx.data("target"), "val", None)}
+    out = {name: diagnose_size(ckpt, root, split=split, frame_ids=frames, progress=ctx.progress)
+           for name, (ckpt, root, split, frames) in jobs.items()}
+    atomic_write_text(folder / "size.json", json.dumps(out, indent=1))
+    car = {name: out[name]["Car"]["0-30"] for name in out}
+    return {"car_0_30_gt_roi_length": {k: v["gt_roi"]["length"].get("pred_mean") if v["n"] else None
+                                       for k, v in car.items()},
+            "car_0_30_stretch": {k: v.get("stretch_ratio") for k, v in car.items()}}

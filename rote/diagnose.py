@@ -26,6 +26,9 @@ import numpy as np
 import torch
 
 DEPTH_BINS = ((0.0, 15.0), (15.0, 30.0), (30.0, 50.0), (50.0, 80.0))
+# The summary's cells: the bins, then near objects (where the points can show
+# a size) and all.
+SUMMARY_BINS = DEPTH_BINS + ((0.0, 30.0), (0.0, 80.0))
 STRETCH = 1.2
 MATCH_IOU = 0.5
 
@@ -140,13 +143,13 @@ def _stats(true: np.ndarray, pred: np.ndarray) -> dict:
 
 
 def summarize_sizes(rows: dict, classes=None) -> dict:
-    """{class: {depth bin or "0-80": {"gt_roi"/"detection": {"length"/"width":
+    """{class: {depth bin, "0-30" or "0-80": {"gt_roi"/"detection": {"length"/"width":
     stats}, "stretch_ratio": mean, "n": count}}} from :func:`collect_sizes`."""
     classes = list(classes) if classes is not None else sorted(set(rows["cls"]))
     out = {}
     for c in classes:
         cells = {}
-        for lo, hi in list(DEPTH_BINS) + [(0.0, 80.0)]:
+        for lo, hi in SUMMARY_BINS:
             sel = (rows["cls"] == c) & (rows["depth"] >= lo) & (rows["depth"] < hi)
             cell = {"n": int(sel.sum())}
             if sel.any():
@@ -200,4 +203,4 @@ def format_size_table(summary: dict, title: str = "") -> str:
     return "\n".join(lines)
 
 
-__all__ = ["DEPTH_BINS", "STRETCH", "collect_sizes", "diagnose_size", "format_size_table", "summarize_sizes"]
+__all__ = ["DEPTH_BINS", "STRETCH", "SUMMARY_BINS", "collect_sizes", "diagnose_size", "format_size_table", "summarize_sizes"]

@@ -400,13 +400,18 @@ class RefineReport:
 class PseudoLabels(list):
     """The pseudo-labels of :func:`refine`: a list of per-scan dicts in the
     OpenPCDet layout (save with :func:`rote.io.save_detections`), plus
-    `report` (a :class:`RefineReport`)."""
+    `report` (a :class:`RefineReport`) and `decisions`: for every input scan
+    (in the detections' order) its ``frame_id`` and, per detection, whether
+    FB-F kept it (``fbf``), PO-F on its own kept it (``pof``) and whether it
+    became a pseudo-label (``final``); ``fbf`` / ``pof`` are all True when
+    that filter is off."""
 
     report: RefineReport
 
-    def __init__(self, items=(), report: RefineReport | None = None):
+    def __init__(self, items=(), report: RefineReport | None = None, decisions=None):
         super().__init__(items)
         self.report = report
+        self.decisions = decisions if decisions is not None else []
 
 
 # --------------------------------------------------------------------------- the per-scan job
@@ -838,6 +843,9 @@ def refine(detections, dataset, *, fbf=True, pof=True, beta=0.333, percentile=20
         if not scan_out[i]:
             continue
         out.append(select_boxes(d, final[offsets[i]:offsets[i + 1]]))
+    decisions = [{"frame_id": d["frame_id"], "fbf": fb_keep[offsets[i]:offsets[i + 1]].copy(),
+                  "pof": po_alone[offsets[i]:offsets[i + 1]].copy(), "final": final[offsets[i]:offsets[i + 1]].copy()}
+                 for i, d in enumerate(dets)]
     report = RefineReport(settings=settings, scans=len(frames), scans_out=n_target, scans_without_ppscore=no_pp,
                           caps={k: int(v) for k, v in caps_used.items()}, counts=counts_rep, no_points=no_points,
                           quality=quality, gt_scans=gt_scans, seconds=time.perf_counter() - t0,
@@ -845,4 +853,4 @@ def refine(detections, dataset, *, fbf=True, pof=True, beta=0.333, percentile=20
     if work is not None:
         report.timings["chunks_resumed"] = len(res.skipped)
         report.timings["chunks_computed"] = len(res.ran)
-    return PseudoLabels(out, report)
+    return PseudoLabels(out, report, decisions)

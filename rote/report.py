@@ -34,6 +34,10 @@ ABLATION = ((False, False, False, "adapt-vanilla"), (True, False, False, "adapt-
 RUN_LABELS = {"rote-da": "Rote-DA", "vanilla": "Vanilla ST", "st3d": "ST3D", "pof": "PO-F",
               "fbf_fbs": "FB-F + FB-S", "pof_fbs": "PO-F + FB-S", "pof_fbf": "PO-F + FB-F"}
 STRICT_BEV = {"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5}
+# The size diagnostic's tables: (the demo's size.json key, title).
+SIZE_ROWS = (("source_val", "The source model, held-out source-domain world"),
+             ("no_adaptation", "No Adaptation (the source model), target val"),
+             ("in_domain", "In Domain, target val"), ("adapt-rote-da", "Rote-DA, last round, target val"))
 # The targets' intervals: bootstrap resamples, and scans per block (8 scans,
 # about 40 m of driving: the scans that see the same objects are drawn together).
 BOOTSTRAP_N = 1000
@@ -324,7 +328,7 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
     from .eval import io as eval_io
     from .eval.kitti import evaluate_by_range
     from .io import load_detections
-    from .refine import class_caps, fb_filter, po_masks
+    from .diagnose import format_size_table
     from .sim.stats import count_objects
 
     out = Path(out)
@@ -369,6 +373,12 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
                                    ("bev", "loose", "AP_BEV, loose IoU (0.5 / 0.25 / 0.25)"),
                                    ("3d", "loose", "AP_3D, loose IoU (0.5 / 0.25 / 0.25)")):
         md += [f"### {title}", "", _ap_table(evals, table1, metric, overlap, prefix=("Method",)), ""]
+    closed = gap_closed(evals, CLASSES)
+    md += ["### The share of the No Adaptation to In Domain gap closed (AP_BEV strict, 0-80 m)", "",
+           _md_table(["Method", *CLASSES], [[label] + [_pct(closed[st][c]) for c in CLASSES]
+                                            for label, st in TABLE1[2:] if st in closed]), "",
+           "(AP - No Adaptation) / (In Domain - No Adaptation), in %; n/a where In Domain is not above No "
+           "Adaptation (no gap to close). The paper's Rote-DA closes 58 / 77 / 91 % on Lyft.", ""]
     if "pvrcnn_no_adaptation" in evals:
         md += ["PV-RCNN rows: the same source and target with PV-RCNN (`"
                + str(settings.get("pvrcnn_config")) + "` config); its Rote-DA is PO-F + FB-F, as PV-RCNN has no "
@@ -391,8 +401,10 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
                      + [["Gap: held-out source world minus No Adaptation"]
                         + [f"{domain_gap[c]['source_val']['strict'] - domain_gap[c]['no_adaptation']['strict']:+.1f}"
                            for c in CLASSES]]), "",
-           f"The held-out world is `{settings['source_val']['preset']}` simulated with another seed "
-           f"({w_h['scans']} scans; "
+           f"The held-out world is `{settings['source_val']['preset']}` simulated with another seed"
+           + (f" and the traffic of `{settings['source_val']['traffic_of']}` (the target's prevalence of each "
+              "class, on which AP depends)" if settings["source_val"].get("traffic_of") else "")
+           + f" ({w_h['scans']} scans; "
            + ", ".join(f"{c} {home_objects[c]['objects']} objects" for c in CLASSES)
            + "). A class whose gap is about 0 (or negative) has nothing for adaptation to win: the source model is "
              "as good on the target as at home, self-training can only keep it there, and In Domain need not "
@@ -491,18 +503,22 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
             dets = val_dets(st)
             shown[label] = next(d for d in dets if str(d["frame_id"]) == fid)
         pics["detections"] = plot_detections(val, fid, tau, gt, shown, figs / "bev_detections.png", 0.3)
-    r1 = folders["adapt-rote-da"] / "run" / "round_01" / "detections.pkl"
-    dets1 = [d for d in load_detections(r1) if (pp_data / "ppscore" / f"{d['frame_id']}.npy").is_file()]
-    if dets1:
-        caps = class_caps(target_scenes=len(dets1))
-        po = po_masks(dets1, caps)
-        i = train.frame_ids.index(_pick_scan(train, [str(d["frame_id"]) for d in dets1]))
-        fid = train.frame_ids[i]
-        j = [str(d["frame_id"]) for d in dets1].index(fid)
-        tau = np.load(pp_data / "ppscore" / f"{fid}.npy")
-        fb = fb_filter(train.points(fid)[:, :3], tau, dets1[j]["boxes_lidar"])
-        gt, _ = train.boxes(fid, CLASSES)
-        pics["filters"] = plot_filters(train, dets1[j], tau, fb, po[j], gt, figs / "bev_filters.png")
+    # The run's own round-1 decisions (filters.npz of rote.adapt): what FB-F
+    # and PO-F kept of the source model's detections, nothing recomputed.
+    r1 = folders["adapt-rote-da"] / "run" / "round_01"
+    if (r1 / "filters.npz").is_file():
+        from .adapt import load_decisions
+
+        decided = load_decisions(r1 / "filters.npz")
+        dets1 = [d for d in load_detections(r1 / "detections.pkl") if str(d["frame_id"]) in decided
+                 and (pp_data / "ppscore" / f"{d['frame_id']}.npy").is_file()]
+        if dets1:
+            fid = _pick_scan(train, [str(d["frame_id"]) for d in dets1])
+            det = next(d for d in dets1 if str(d["frame_id"]) == fid)
+            tau = np.load(pp_data / "ppscore" / f"{fid}.npy")
+            gt, _ = train.boxes(fid, CLASSES)
+            pics["filters"] = plot_filters(train, det, tau, decided[fid]["fbf"], decided[fid]["pof"], gt,
+                                           figs / "bev_filters.png")
     md += ["## Bird's-eye views of target scans", "",
            "Points coloured by PP-score (yellow: persistent background; dark: points that the other traversals "
            "did not see there, i.e. likely mobile objects).", ""]
@@ -513,6 +529,19 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
         md += ["Round 1 of Rote-DA on a target train scan: the source model's detections kept as pseudo-labels "
                "(cyan), removed by FB-F (red) and removed by PO-F only (orange):", "",
                "![filters](figures/bev_filters.png)", ""]
+
+    # Box sizes: does the detector measure them?
+    size_path = folders["size"] / "size.json" if "size" in folders else None
+    sizes = json.loads(size_path.read_text()) if size_path is not None and size_path.is_file() else None
+    if sizes:
+        md += ["## Box sizes: measured or a prior? (`rote diagnose size`)", "",
+               "Objects the camera's view leaves whole; predicted size with the true box as RoI (gt-RoI) and of "
+               "the matched detection (BEV IoU >= 0.5), mean +- std (correlation with the truth, objects); "
+               "stretch: the predicted length when the object's points are stretched x1.2 along its length, over "
+               "the length without (1.2 for a head that measures extent, 1.0 for a size prior).", ""]
+        for name, title in SIZE_ROWS:
+            if name in sizes:
+                md += [format_size_table(sizes[name], title), ""]
 
     # PP-score quality.
     rep_path = pp_data / "ppscore" / "report.json"
@@ -567,6 +596,7 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
     atomic_write_text(out / "report.md", text)
     atomic_write_text(out / "report.json", json.dumps(
         {"settings": settings, "evals": evals, "val_objects": val_objects, "domain_gap": domain_gap,
+         "gap_closed": closed, "sizes": sizes,
          "source_val_objects": home_objects, "targets": checks, "targets_pvrcnn": checks_pv,
          "ppscore": pp_rep, "pseudo_labels": quality,
          "rounds": curves, "stages": records, "machine": mach}, indent=1, default=str))
@@ -574,6 +604,24 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
         print("\n".join(line for line in md if not line.startswith("![")), flush=True)
         print(f"\nreport: {out / 'report.md'} (figures in {figs})", flush=True)
     return out / "report.md"
+
+
+def gap_closed(evals: dict, classes) -> dict:
+    """{stage: {class: share in % of the No Adaptation to In Domain gap of
+    AP_BEV strict 0-80 m that the stage closes, None where In Domain is not
+    above No Adaptation}} for every stage in `evals`."""
+    out = {}
+    for st in evals:
+        out[st] = {}
+        for c in classes:
+            na = _ap(evals["no_adaptation"], "bev", "strict", c, "0-80")
+            gap = _ap(evals["in_domain"], "bev", "strict", c, "0-80") - na
+            out[st][c] = 100.0 * (_ap(evals[st], "bev", "strict", c, "0-80") - na) / gap if gap > 0 else None
+    return out
+
+
+def _pct(v) -> str:
+    return "n/a" if v is None else f"{v:.0f} %"
 
 
 def _fmt3(v) -> str:

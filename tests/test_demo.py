@@ -91,6 +91,20 @@ def test_report_has_every_table_with_numbers_in_range(demo):
         assert rep["domain_gap"][c]["source_val"]["strict"] == rep["evals"]["source_val"]["ap"]["R40"]["strict"]["bev"][c]["0-80"]
         assert rep["domain_gap"][c]["no_adaptation"]["strict"] == pytest.approx(float(targets[i - 1][2]), abs=0.051)
     assert set(rep["source_val_objects"]) == {"Car", "Pedestrian", "Cyclist"}
+    # The share of the gap each method closes, from the same AP.
+    ap = {st: rep["evals"][st]["ap"]["R40"]["strict"]["bev"] for st in ("no_adaptation", "in_domain", "adapt-rote-da")}
+    for c in ("Car", "Pedestrian", "Cyclist"):
+        gap_c = ap["in_domain"][c]["0-80"] - ap["no_adaptation"][c]["0-80"]
+        want = None if gap_c <= 0 else 100 * (ap["adapt-rote-da"][c]["0-80"] - ap["no_adaptation"][c]["0-80"]) / gap_c
+        assert rep["gap_closed"]["adapt-rote-da"][c] == (None if want is None else pytest.approx(want))
+    assert "### The share of the No Adaptation to In Domain gap closed" in md
+    # The size diagnostic of four models, with every class's cells.
+    assert set(rep["sizes"]) == {"source_val", "no_adaptation", "in_domain", "adapt-rote-da"}
+    for summary in rep["sizes"].values():
+        assert set(summary) == {"Car", "Pedestrian", "Cyclist"} and "0-30" in summary["Car"]
+    assert "## Box sizes: measured or a prior?" in md and "| Car | 0-80 |" in md
+    # The filter picture shows the run's own round-1 decisions.
+    assert list((out / "cache").glob("adapt-rote-da-*/run/round_01/filters.npz"))
     auroc = _table(md, "## PP-score quality")
     assert auroc[0][0] == "mobile objects (all)" and 0.5 < float(auroc[0][1]) <= 1
     pl = _table(md, "## Pseudo-label precision and recall per round")
@@ -119,15 +133,16 @@ def test_second_run_reuses_everything(demo, capsys):
 def test_changed_setting_recomputes_only_dependents(demo):
     out, _ = demo
     base = stage_keys(stages_of(tiny_settings()))
-    # A PP-score setting changes the PP-scores and every self-training run, nothing else.
+    # A PP-score setting changes the PP-scores and every self-training run (and
+    # the size diagnostic, which reads Rote-DA's last round), nothing else.
     changed = stage_keys(stages_of(tiny_settings(ppscore={"mode": "map", "radius": 0.4})))
-    assert {n for n in base if base[n] != changed[n]} == {"ppscore"} | {f"adapt-{r}" for r in ADAPT_RUNS}
+    assert {n for n in base if base[n] != changed[n]} == {"ppscore", "size"} | {f"adapt-{r}" for r in ADAPT_RUNS}
     # The self-training learning rate: the PointRCNN self-training runs only.
     changed = stage_keys(stages_of(tiny_settings(self_training_lr=3e-4)))
-    assert {n for n in base if base[n] != changed[n]} == {f"adapt-{r}" for r in ADAPT_RUNS}
-    # The held-out source-domain world: that stage only.
+    assert {n for n in base if base[n] != changed[n]} == {"size"} | {f"adapt-{r}" for r in ADAPT_RUNS}
+    # The held-out source-domain world: that stage and the size diagnostic.
     changed = stage_keys(stages_of(tiny_settings(source_val={"preset": "kitti-like", **WORLD, "traversals": 3})))
-    assert {n for n in base if base[n] != changed[n]} == {"source_val"}
+    assert {n for n in base if base[n] != changed[n]} == {"source_val", "size"}
     changed = stage_keys(stages_of(tiny_settings(seed=1)))
     assert all(base[n] != changed[n] for n in base)
     # Run one: SN's epochs.

@@ -317,6 +317,24 @@ def test_refine_matches_composed_filters(world, order, assignment):
         assert row["final"] == sum((d["name"] == c).sum() for d in res)
         assert row["final"] <= min(row["fbf"], row["pof"]) and row["pof"] <= caps.get(c, 0)
     assert len(rep.scans_without_ppscore) == rep.scans - rep.scans_out > 0  # the job drops ends of the route
+    # The per-box decisions: one entry per input scan, final = what was kept.
+    assert [x["frame_id"] for x in res.decisions] == [d["frame_id"] for d in dets]
+    for x, d in zip(res.decisions, dets):
+        assert len(x["final"]) == len(x["fbf"]) == len(x["pof"]) == len(d["score"])
+        if x["frame_id"] in want:
+            np.testing.assert_array_equal(x["final"], want[x["frame_id"]])
+            if order == "reference":
+                np.testing.assert_array_equal(x["final"], x["fbf"] & x["pof"])
+        else:
+            assert not x["final"].any()
+    from rote.adapt import load_decisions, save_decisions
+
+    save_decisions(res.decisions, ds.root.parent / f"filters-{order}.npz")
+    back = load_decisions(ds.root.parent / f"filters-{order}.npz")
+    assert list(back) == [str(x["frame_id"]) for x in res.decisions]
+    for x in res.decisions:
+        for k in ("fbf", "pof", "final"):
+            np.testing.assert_array_equal(back[str(x["frame_id"])][k], x[k])
     text = rep.table()
     assert "pseudo-labels" in text and "strict" in text and "loose" in text
 
