@@ -81,7 +81,10 @@ def run_dataset(args) -> int:
           f"{f' ({done} already done)' if done else ''} in {res.seconds:.1f} s -> {res.output}")
     if res.timings:
         print("  " + ", ".join(f"{k.replace('_s', '')} {v:.1f} s" for k, v in res.timings.items()))
-    if res.dropped:
+    if res.dropped and res.mode == "authors":
+        print(f"  {len(res.dropped)} scan(s) not scored: fewer than 2 traversals qualify by the authors' rule, or "
+              f"(Ithaca365) not a keyframe with a location token and accurate bestpos (first: {res.dropped[0]})")
+    elif res.dropped:
         print(f"  {len(res.dropped)} scan(s) dropped: fewer than 2 other traversals within "
               f"{args.match_distance} m (first: {res.dropped[0]})")
     if res.report is not None:
