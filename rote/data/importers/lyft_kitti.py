@@ -112,7 +112,12 @@ def read_idx_info(path, tracks: list) -> dict:
     for key, val in raw.items():
         fid = f"{_as_int(key, f'{path}: key'):06d}"
         try:
-            _, _, valid = val
+            origin_seq, origin_pos, valid = val
+            origin_seq, origin_pos = _as_int(origin_seq, f"{path}: frame {fid}"), _as_int(origin_pos, f"{path}: frame {fid}")
+            if origin_seq >= len(tracks) or origin_pos >= len(tracks[origin_seq]) or \
+                    tracks[origin_seq][origin_pos] != int(fid):
+                raise ImportDataError(f"{path}: frame {fid} is not at position {origin_pos} of track {origin_seq} of "
+                                      "the track list: give the (train) track list that the idx-info was made from")
             entries = []
             for seq, idx in valid:
                 seq = _as_int(seq, f"{path}: frame {fid}")
