@@ -293,7 +293,8 @@ def write_layout(out, fmt: str, source, options: dict, records: list, *, travers
     if len(set(ids)) != len(ids):
         dup = next(f for f in ids if ids.count(f) > 1)
         raise ImportDataError(f"{source}: frame id {dup} occurs twice")
-    manifest = json.loads(json.dumps({"format_version": IMPORT_FORMAT, "format": fmt, "source": str(source),
+    manifest = json.loads(json.dumps({"format_version": IMPORT_FORMAT, "format": fmt,
+                                      "source": str(Path(source).resolve()),
                                       "options": options, "frames": len(records)}))
     root.mkdir(parents=True, exist_ok=True)
     _settings_check(root, manifest)
