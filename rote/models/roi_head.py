@@ -68,6 +68,8 @@ def random_axis_scales(n, ranges, generator=None, device=None):
     hi = torch.tensor([math.log(r[1]) for r in ranges])
     u = torch.rand(n, 3, generator=generator)
     return torch.exp(lo + u * (hi - lo)).to(device)
+
+
 # Width of the layer that encodes the extent histogram for the box layers.
 EXTENT_CHANNELS = 64
 # RoIs encoded at a time in evaluation on a CPU (see RoIHead.forward).
