@@ -89,6 +89,8 @@ def _stage(name, kwargs, queue):
     from rote.jobs import run_ppscore_job
 
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # the interpreter and rote, before any work
+    ru0 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu0 = ru0.ru_utime + ru0.ru_stime
     t0 = time.perf_counter()
     if name == "import":
         res = import_dataset("lyft-kitti", kwargs["src"], kwargs["out"], track_list=kwargs["tracks"], progress=False)
@@ -98,6 +100,8 @@ def _stage(name, kwargs, queue):
                               workers=kwargs.get("workers"), progress=False, report=False)
         info = {"scans": len(res.scored), "dropped": len(res.dropped), "timings": res.timings}
     info["seconds"] = time.perf_counter() - t0
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    info["cpu_seconds"] = ru.ru_utime + ru.ru_stime - cpu0
     info["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     info["base_rss_mb"] = base
     queue.put(info)
@@ -108,7 +112,13 @@ def run_stage(name, **kwargs) -> dict:
     q = ctx.Queue()
     p = ctx.Process(target=_stage, args=(name, kwargs, q))
     p.start()
-    info = q.get()
+    while True:
+        try:
+            info = q.get(timeout=5)
+            break
+        except Exception:  # queue.Empty: is the stage still running?
+            if not p.is_alive():
+                raise RuntimeError(f"stage {name!r} ended without a result (exit code {p.exitcode})") from None
     p.join()
     return info
 
@@ -145,13 +155,17 @@ def main() -> int:
         out = Path(tmp) / "imported"
         n = sim.frames
 
+        cores = min(2, os.cpu_count() or 1)
+
         def show(name, info, scale):
             per = info["seconds"] / max(1, info["scans"])
+            idle = info["cpu_seconds"] / cores  # the wall time of the same work on idle cores
             print(f"{name:<24}{info['scans']:>7}{info['seconds']:>9.1f}s{per * 1e3:>9.0f}ms{info['peak_rss_mb']:>9.0f}MB"
-                  f"   {info['seconds'] * scale / 60:7.1f} min   (load {os.getloadavg()[0]:.1f})", flush=True)
+                  f"{info['cpu_seconds']:>9.1f}s   {info['seconds'] * scale / 60:7.1f} min {idle * scale / 60:9.1f} min"
+                  f"   (load {os.getloadavg()[0]:.1f})", flush=True)
 
-        print(f"\n{'stage':<24}{'scans':>7}{'time':>10}{'per scan':>11}{'peak RSS':>11}   projected to Lyft train",
-              flush=True)
+        print(f"\n{'':<65}projected to Lyft train\n{'stage':<24}{'scans':>7}{'wall':>10}{'per scan':>11}{'peak RSS':>11}"
+              f"{'CPU':>10}   {'(wall)':>11} {'(CPU / ' + str(cores) + ' cores)':>13}", flush=True)
         imp = run_stage("import", src=str(src), out=str(out), tracks=str(tracks))
         show("import lyft-kitti", imp, LYFT_TRAIN_TRACK_SCANS / n)
         mp_ = run_stage("map", out=str(out), workers=args.workers)
@@ -163,15 +177,18 @@ def main() -> int:
             au = run_stage("authors", out=str(out), frames=[ids[i] for i in pick], workers=args.workers)
             show("ppscore --mode authors", au, LYFT_TRAIN_SCANS / max(1, au["scans"]))
         map_min = mp_["seconds"] * LYFT_TRAIN_SCANS / n / 60
-        print(f"\nmap mode, projected to {LYFT_TRAIN_SCANS:,} scans: {map_min:.1f} min "
-              f"({'under' if map_min < 30 else 'OVER'} the 30-minute target)")
+        map_idle = mp_["cpu_seconds"] / cores * LYFT_TRAIN_SCANS / n / 60
+        print(f"\nmap mode, projected to {LYFT_TRAIN_SCANS:,} scans: {map_min:.1f} min of wall time here, "
+              f"{map_idle:.1f} min on {cores} idle cores (its CPU time / {cores}; "
+              f"{'under' if map_idle < 30 else 'OVER'} the 30-minute target)")
         grow = mp_["peak_rss_mb"] - mp_["base_rss_mb"]
         print(f"  its index holds every scan of the set: {grow:.0f} MB above the {mp_['base_rss_mb']:.0f} MB of the "
               f"process at {n:,} scans -> ~{(grow * LYFT_TRAIN_TRACK_SCANS / n + mp_['base_rss_mb']) / 1024:.1f} GB "
               f"peak for the {LYFT_TRAIN_TRACK_SCANS:,} scans of Lyft's train track list")
         if au is not None:
             print(f"authors' rule, projected to {LYFT_TRAIN_SCANS:,} scans: "
-                  f"{au['seconds'] * LYFT_TRAIN_SCANS / max(1, au['scans']) / 60:.1f} min "
+                  f"{au['seconds'] * LYFT_TRAIN_SCANS / max(1, au['scans']) / 60:.1f} min of wall time here, "
+                  f"{au['cpu_seconds'] / cores * LYFT_TRAIN_SCANS / max(1, au['scans']) / 60:.1f} min on idle cores "
                   f"({au['scans']} of {len(pick)} sampled scans scored, the rest dropped by the rule)")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
