@@ -6,7 +6,6 @@ import os
 import pickle
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -143,11 +142,11 @@ def test_rote_eval_refuses_an_evil_result_pkl(evil, tmp_path, capsys):
     assert main(["eval", "--gt", str(tmp_path / "label_2"), "--det", str(path)]) == 2
     err = capsys.readouterr().err
     assert str(path) in err and SYSTEM in err and "refused" in err
-    # The installed command line, in a fresh process, too.
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parents[1]),
-                                                       os.environ.get("PYTHONPATH", "")]))
+    # The command line in a fresh process, too: the rote the tests import
+    # (the installed package, or PYTHONPATH's), not the source folder, which
+    # has no compiled core in a fresh clone.
     run = subprocess.run([sys.executable, "-m", "rote", "eval", "--gt", str(tmp_path / "label_2"), "--det",
-                          str(path)], capture_output=True, text=True, env=env, timeout=300)
+                          str(path)], capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert run.returncode == 2 and str(path) in run.stderr and SYSTEM in run.stderr, run.stderr
     assert not marker.exists()
 
