@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from ...boxes import box_corners
 from ..kitti import Calibration, Labels
 from .base import (ITHACA365_CLASSES, LYFT_CLASSES, NUSCENES_CLASSES, BadScanError, ClassMap, ImportDataError,
                    ScanRecord, quat_to_matrix, rigid, rz, write_layout, yaw_of)
@@ -170,15 +171,6 @@ def read_native_points(path: Path, columns: int, flavour: str) -> np.ndarray:
     return np.ascontiguousarray(pts, dtype=np.float32)
 
 
-def box_corners_lidar(box) -> np.ndarray:
-    x, y, z, dx, dy, dz, h = box
-    c, s = np.cos(h), np.sin(h)
-    lx = np.array([1, 1, -1, -1, 1, 1, -1, -1]) * dx / 2
-    ly = np.array([1, -1, -1, 1, 1, -1, -1, 1]) * dy / 2
-    lz = np.array([-1, -1, -1, -1, 1, 1, 1, 1]) * dz / 2
-    return np.column_stack([x + c * lx - s * ly, y + s * lx + c * ly, z + lz])
-
-
 def boxes_to_labels(boxes: np.ndarray, names: list, calib: Calibration) -> Labels:
     """(K, 7) rote LiDAR boxes -> KITTI labels of the virtual camera."""
     if not len(boxes):
@@ -186,8 +178,9 @@ def boxes_to_labels(boxes: np.ndarray, names: list, calib: Calibration) -> Label
     loc, dims, ry = calib.boxes_lidar_to_camera(boxes)
     alpha = (ry - np.arctan2(loc[:, 0], loc[:, 2]) + np.pi) % (2 * np.pi) - np.pi
     bbox = np.zeros((len(boxes), 4))
-    for i, b in enumerate(boxes):
-        rect = calib.lidar_to_rect(box_corners_lidar(b))
+    corners = box_corners(boxes)
+    for i in range(len(boxes)):
+        rect = calib.lidar_to_rect(corners[i])
         if rect[:, 2].min() > 0.1:
             uv, _ = calib.rect_to_image(rect)
             x1, y1 = np.maximum(uv.min(axis=0), 0)
