@@ -162,7 +162,7 @@ def test_bad_input(src, tmp_path, capsys):
     # A traversal with one scan; a track list of the wrong shape.
     one = tmp_path / "one.json"
     one.write_text(json.dumps(frames + [[frames[0][0] + 10_000]]))
-    with pytest.raises(ImportDataError, match="track 3 has 1 scan"):
+    with pytest.raises(ImportDataError, match="track 3: 1 scan"):
         import_dataset("lyft-kitti", bad, tmp_path / "o5", track_list=one, progress=False)
     wrong = tmp_path / "wrong.json"
     wrong.write_text(json.dumps({"a": 1}))

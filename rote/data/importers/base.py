@@ -428,3 +428,16 @@ def format_result(res: ImportResult) -> str:
         lines.append(f"  ... {len(res.skipped) - 5} more skipped (see {res.root / 'import_skipped.json'})")
     lines += [f"  {n}" for n in res.notes]
     return "\n".join(lines)
+
+
+def left_out_as_too_short(where: str, n_scans: int, name: str, skip_bad: bool, skipped: list) -> bool:
+    """True when a traversal of fewer than 2 scans is left out (`skip_bad`:
+    recorded in `skipped` as (name, message)); an ImportDataError without
+    `skip_bad`; False for a traversal that can be scored."""
+    if n_scans >= 2:
+        return False
+    msg = f"{where}: {n_scans} scan(s); a traversal needs at least 2"
+    if not skip_bad:
+        raise ImportDataError(msg + " (--skip-bad leaves it out)")
+    skipped.append((name, msg))
+    return True

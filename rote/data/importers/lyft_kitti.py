@@ -38,7 +38,8 @@ from tqdm import tqdm
 
 from ..kitti import read_calib, read_labels
 from .base import (LYFT_CLASSES, BadScanError, ClassMap, ImportDataError, ScanRecord, check_rigid,
-                   euler_xyz_to_matrix, rigid, rz, write_layout, write_neighbours, yaw_of)
+                   euler_xyz_to_matrix, left_out_as_too_short, rigid, rz, write_layout, write_neighbours,
+                   yaw_of)
 
 # Native Lyft LiDAR coordinates = K . rote (KITTI) LiDAR coordinates.
 K_LYFT = rz(np.pi)
@@ -215,11 +216,7 @@ def import_lyft_kitti(src, out, *, track_list, idx_info=None, kitti2nu: bool = F
     n_checked = 0
     for seq, track in enumerate(tqdm(tracks, desc="lyft-kitti: read poses", unit="trav", disable=not progress)):
         name = str(seq)
-        if len(track) < 2:
-            msg = f"{track_list}: track {seq} has {len(track)} scan(s); a traversal needs at least 2"
-            if not skip_bad:
-                raise ImportDataError(msg + " (--skip-bad leaves it out)")
-            bad.append((name, msg))
+        if left_out_as_too_short(f"{track_list}: track {seq}", len(track), name, skip_bad, bad):
             continue
         order.append(name)
         for num in track:

@@ -35,7 +35,7 @@ from tqdm import tqdm
 from ...boxes import box_corners
 from ..kitti import Calibration, Labels
 from .base import (ITHACA365_CLASSES, LYFT_CLASSES, NUSCENES_CLASSES, BadScanError, ClassMap, ImportDataError,
-                   ScanRecord, quat_to_matrix, rigid, rz, write_layout, yaw_of)
+                   ScanRecord, left_out_as_too_short, quat_to_matrix, rigid, rz, write_layout, yaw_of)
 
 CORE_TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor", "log")
 LABEL_TABLES = ("sample_annotation", "instance", "category")
@@ -306,11 +306,7 @@ def import_tables(flavour: str, src, out, *, tables=None, sweeps: bool = False, 
                          scene_of=lambda r: sample_scene.get(r.get("sample_token")), scene=scene["token"])
         else:
             sds = keys
-        if len(sds) < 2:
-            msg = f"{where}: {len(sds)} scan(s); a traversal needs at least 2"
-            if not skip_bad:
-                raise ImportDataError(msg + " (--skip-bad leaves it out)")
-            skipped.append((name, msg))
+        if left_out_as_too_short(where, len(sds), name, skip_bad, skipped):
             continue
         order.append(name)
         for sd in sds:
