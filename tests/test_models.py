@@ -10,7 +10,7 @@ import torch
 
 from rote.models import PointRCNN, load_config
 from rote.models.box_coding import PointResidualCoder, RoIResidualCoder, box_corners, to_canonical
-from rote.models.pointnet2 import FeaturePropagation, SetAbstraction
+from rote.models.pointnet2 import FeaturePropagation, SetAbstraction, gather_points
 from _scenes import toy_scene
 
 
@@ -238,6 +238,47 @@ def test_roi_head_in_chunks_gives_the_numbers_of_one_pass():
 
 
 # --------------------------------------------------------------------------- PointNet++ blocks
+
+
+@pytest.mark.parametrize("channels", [1, 3, 4, 37])
+def test_gather_points_matches_a_loop_in_values_and_gradients(channels):
+    g = torch.Generator().manual_seed(channels)
+    values = torch.randn(3, 20, channels, generator=g, dtype=torch.float64, requires_grad=True)
+    idx = torch.randint(0, 20, (3, 6, 5), generator=g)
+    idx[1] = 19  # every index the same: gradients pile up on one row
+    out = gather_points(values, idx)
+    ref = torch.stack([values[b][idx[b]] for b in range(3)])
+    assert out.shape == (3, 6, 5, channels) and torch.equal(out, ref)
+    weights = torch.randn(out.shape, generator=g, dtype=torch.float64)
+    (grad,) = torch.autograd.grad((out * weights).sum(), values)
+    (ref_grad,) = torch.autograd.grad((ref * weights).sum(), values)
+    assert torch.allclose(grad, ref_grad, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("with_features", [True, False])
+def test_set_abstraction_equals_the_mlp_on_explicitly_grouped_points(with_features):
+    """SetAbstraction applies its first linear layer before grouping; the
+    reference groups (xyz - centre, features) first, as PointNet++ is written."""
+    from rote.models.pointnet2 import ball_query, furthest_point_sample
+
+    torch.manual_seed(0)
+    xyz = (torch.rand(2, 150, 3) * 6).double()
+    feats = torch.rand(2, 150, 5).double() if with_features else None
+    sa = SetAbstraction(20, [0.8, 1.6], [8, 16], 5 if with_features else 0, [[8, 16], [12, 8]]).double().eval()
+    for m in sa.modules():  # non-trivial running statistics
+        if isinstance(m, torch.nn.BatchNorm1d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+    new_xyz, new_f, centres = sa(xyz, feats)
+    assert torch.equal(centres, furthest_point_sample(xyz, 20))
+    outs = []
+    for radius, k, mlp in zip(sa.radii, sa.nsamples, sa.mlps):
+        idx, found = ball_query(xyz, new_xyz, radius, k)
+        grouped = torch.stack([torch.stack([torch.cat([xyz[b, idx[b, m]] - new_xyz[b, m]]
+                                                      + ([feats[b, idx[b, m]]] if with_features else []), dim=1)
+                                            for m in range(20)]) for b in range(2)])
+        outs.append(mlp(grouped).amax(dim=2) * found[..., None])
+    assert torch.allclose(new_f, torch.cat(outs, dim=2), rtol=1e-9, atol=1e-9)
 
 
 def test_set_abstraction_and_feature_propagation_shapes():

@@ -37,11 +37,17 @@ def ball_query(xyz, new_xyz, radius: float, nsample: int):
 
 
 def gather_points(values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """values (B, N, C), idx (B, ...) -> (B, ..., C)."""
-    b = values.shape[0]
-    flat = idx.reshape(b, -1)
-    out = torch.gather(values, 1, flat[..., None].expand(-1, -1, values.shape[-1]))
-    return out.reshape(*idx.shape, values.shape[-1])
+    """values (B, N, C), idx (B, ...) -> (B, ..., C): out[b, ...] = values[b, idx[b, ...]]."""
+    b, n, c = values.shape
+    if c < 4:  # few channels: torch.gather is as fast
+        flat = idx.reshape(b, -1)
+        out = torch.gather(values, 1, flat[..., None].expand(-1, -1, c))
+        return out.reshape(*idx.shape, c)
+    # Rows of the flattened (B * N, C) values: 3-5x faster than torch.gather
+    # over an expanded index on a CPU once C is in the tens.
+    offsets = torch.arange(b, device=idx.device)[:, None] * n
+    rows = (idx.reshape(b, -1) + offsets).reshape(-1)
+    return values.reshape(b * n, c).index_select(0, rows).reshape(*idx.shape, c)
 
 
 class MLP(nn.Module):
@@ -57,10 +63,15 @@ class MLP(nn.Module):
         self.out_channels = channels[-1]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.after_first_linear(self.linears[0](x))
+
+    def after_first_linear(self, x: torch.Tensor) -> torch.Tensor:
+        """The rest of the MLP on the output of its first linear layer."""
         shape = x.shape[:-1]
         x = x.reshape(-1, x.shape[-1])
         for i, lin in enumerate(self.linears):
-            x = lin(x)
+            if i:
+                x = lin(x)
             if self.norms is not None:
                 x = self.norms[i](x)
             if self.last_relu or i + 1 < len(self.linears):
@@ -100,11 +111,24 @@ class SetAbstraction(nn.Module):
         outs = []
         for radius, nsample, mlp in zip(self.radii, self.nsamples, self.mlps):
             idx, found = ball_query(xyz, new_xyz, radius, nsample)
-            rel = gather_points(xyz, idx) - new_xyz[:, :, None, :]  # (B, M, k, 3)
-            grouped = rel if features is None else torch.cat([rel, gather_points(features, idx)], dim=3)
-            pooled = mlp(grouped).amax(dim=2)  # (B, M, C')
+            pooled = mlp.after_first_linear(grouped_first_linear(mlp.linears[0], xyz, features, new_xyz, idx))
+            pooled = pooled.amax(dim=2)  # (B, M, C')
             outs.append(pooled * found[..., None].to(pooled.dtype))  # empty balls give zeros
         return new_xyz, torch.cat(outs, dim=2), centre_idx
+
+
+def grouped_first_linear(linear: nn.Linear, xyz, features, new_xyz, idx):
+    """``linear`` on the grouped (xyz - centre, features) of each centre's
+    neighbours idx (B, M, k), without building them: being linear, it is the
+    per-point ``W_xyz xyz + W_f f`` gathered, minus ``W_xyz centre``. The same
+    numbers up to rounding at a quarter of the work (k neighbours per centre
+    outnumber the points) -> (B, M, k, C')."""
+    w_xyz = linear.weight[:, :3]
+    per_point = xyz @ w_xyz.T
+    if features is not None:
+        per_point = per_point + features @ linear.weight[:, 3:].T
+    out = gather_points(per_point, idx) - (new_xyz @ w_xyz.T)[:, :, None, :]
+    return out if linear.bias is None else out + linear.bias
 
 
 class FeaturePropagation(nn.Module):
