@@ -22,7 +22,7 @@ model:
     focal_gamma: 2.0
     cls_weight: 1.0
     reg_weight: 1.0
-    fbs: {tau_l: 0.2, tau_u: 0.8, preset: paper}   # FB-S (SPEC 4), used when the batch has PP-scores
+    fbs: {tau_l: 0.2, tau_u: 0.8, preset: paper}   # FB-S (docs/method.md §4), used when the batch has PP-scores
   proposal:
     train: {nms_pre: 9000, nms_post: 512, nms_thresh: 0.8}
     test: {nms_pre: 9000, nms_post: 100, nms_thresh: 0.85}

@@ -23,14 +23,16 @@ model:
     focal_gamma: 2.0
     cls_weight: 1.0
     reg_weight: 1.0
-    fbs: {tau_l: 0.2, tau_u: 0.8, preset: paper}   # FB-S (SPEC 4), used when the batch has PP-scores
+    fbs: {tau_l: 0.2, tau_u: 0.8, preset: paper}   # FB-S (docs/method.md §4), used when the batch has PP-scores
   # Proposals are NMS'd over all classes at once, and a car's points give many
-  # near-duplicate boxes: with 128 proposals a scan kept one near only 33% of
-  # the pedestrians. 512 in training (as the paper config) and 256 at test:
-  # pedestrians 11.3 -> 25.8 AP_BEV on a held-out source world (README).
+  # near-duplicate boxes that crowd out the small classes: 512 in training (as
+  # the paper config) and 256 at test; test NMS at 0.8, as near-duplicate
+  # proposals at 0.85 left objects without one. Measurements:
+  # docs/experiments/2026-12-14-small-demo-runs.md ("The proposal fix") and
+  # docs/experiments/2026-12-13-detector-competence.md.
   proposal:
     train: {nms_pre: 2048, nms_post: 512, nms_thresh: 0.8}
-    test: {nms_pre: 2048, nms_post: 256, nms_thresh: 0.8}   # 0.8: fewer, near-duplicate proposals miss objects (55.9 -> 63.8 Car AP_BEV)
+    test: {nms_pre: 2048, nms_post: 256, nms_thresh: 0.8}
   roi_head:
     num_points: 128
     pool_extra_width: 1.0       # metres added on every side of a proposal before pooling

@@ -83,7 +83,7 @@ data:
 
 train:                                # adam_onecycle
   batch_size: 2
-  epochs: 12                          # Car AP_BEV 62.6 on kitti-like val in 17 min on 2 CPU cores (README)
+  epochs: 12                          # competence: docs/experiments/2026-12-13-detector-competence.md
   lr: 0.003
   weight_decay: 0.01
   div_factor: 10.0
