@@ -46,6 +46,7 @@ import numpy as np
 
 from ._validate import as_positive_number
 from .batch import atomic_write_bytes, atomic_write_text
+from .lockfile import holds_folder_lock
 
 METHODS = ("rote-da", "vanilla", "st3d")
 
@@ -93,6 +94,7 @@ def _settings(**kw) -> dict:
     return {k: (str(v) if isinstance(v, Path) else v) for k, v in kw.items()}
 
 
+@holds_folder_lock("out")  # one run per folder
 def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, pof=True, fbs=None,
           continue_weights=False, epochs_per_round=1, train_split="train", val_split="val", beta=0.333,
           percentile=20, threshold=0.5, score_threshold=0.6, max_scans=None, device=None, progress=True,

@@ -51,6 +51,7 @@ import numpy as np
 
 from ._validate import as_positive_number
 from .batch import atomic_write_text
+from .lockfile import holds_folder_lock
 
 CLASSES = ("Car", "Pedestrian", "Cyclist")
 
@@ -331,6 +332,7 @@ def _say(msg: str) -> None:
     print(msg, flush=True)
 
 
+@holds_folder_lock("out")  # one run per folder
 def run_demo(out, settings: dict, *, only=None, redo=(), device=None, progress=True, report=True) -> dict:
     """Run (or resume) the demo into `out`; returns ``{"stages": {name:
     record}, "report": path or None}``. `only`: stage names to run (with

@@ -63,6 +63,7 @@ def _json_arg(text, what):
 def run(args) -> int:
     from ..batch import atomic_write_text
     from ..io import load_detections, save_detections
+    from ..lockfile import folder_lock
     from ..refine import refine
 
     out = Path(args.out)
@@ -77,17 +78,20 @@ def run(args) -> int:
     caps = _json_arg(args.caps, "--caps")
     dets = load_detections(args.detections)
     work = out.parent / f".{out.name}.work"
-    res = refine(dets, args.dataset, fbf=not args.no_fbf, pof=not args.no_pof, beta=args.beta,
-                 percentile=args.percentile, threshold=args.threshold, order=args.order, assignment=args.assignment,
-                 caps=caps, source_counts=source_counts, source_scenes=source_scenes, cap_rule=args.cap_rule,
-                 ppscore_dir=args.ppscore_dir, missing_ppscore=args.missing_ppscore, metric=args.metric,
-                 workers=args.workers, backend=args.backend, address=args.address, chunk_size=args.chunk_size,
-                 work_dir=work, progress=not args.no_progress)
-    save_detections(res, out)
-    rep = res.report
-    if args.report_json:
-        atomic_write_text(args.report_json, rep.to_json() + "\n")
-    shutil.rmtree(work, ignore_errors=True)  # the output is complete: partial results are no longer needed
+    with folder_lock(work):  # one run per output: the lock sits in its folder of partial results
+        for tmp in out.parent.glob(f".{out.name}.*.tmp"):  # left by a killed run: none other can be writing
+            tmp.unlink(missing_ok=True)
+        res = refine(dets, args.dataset, fbf=not args.no_fbf, pof=not args.no_pof, beta=args.beta,
+                     percentile=args.percentile, threshold=args.threshold, order=args.order,
+                     assignment=args.assignment, caps=caps, source_counts=source_counts, source_scenes=source_scenes,
+                     cap_rule=args.cap_rule, ppscore_dir=args.ppscore_dir, missing_ppscore=args.missing_ppscore,
+                     metric=args.metric, workers=args.workers, backend=args.backend, address=args.address,
+                     chunk_size=args.chunk_size, work_dir=work, progress=not args.no_progress)
+        save_detections(res, out)
+        rep = res.report
+        if args.report_json:
+            atomic_write_text(args.report_json, rep.to_json() + "\n")
+        shutil.rmtree(work, ignore_errors=True)  # the output is complete: partial results are no longer needed
     print(rep.table())
     resumed = rep.timings.get("chunks_resumed", 0)
     note = f" ({resumed} chunk(s) resumed from an earlier run)" if resumed else ""

@@ -48,6 +48,7 @@ from .. import ppscore as pp
 from ..batch import Task, atomic_save_npy, atomic_write_text, run_batch
 from ..data import KittiDataset
 from ..data.kitti import POINT_CLASS_IDS
+from ..lockfile import folder_lock
 from ..metrics import auroc
 
 # "window" was called "reference" before the authors' own rule came in as
@@ -188,82 +189,83 @@ def run_ppscore_job(root, *, mode: str = "map", radius: float = 0.3, split: str 
 
         rule = pick_rule(ctx.travs, rule)
         params.update(rule=rule, neighbours=None if neighbours is None else str(neighbours))
-    out.mkdir(parents=True, exist_ok=True)
-    _check_settings(out, params)
+    # One run at a time per output folder (a second one is refused).
+    with folder_lock(out):
+        _check_settings(out, params)
 
-    if mode == "authors":
-        from ..data.importers import read_neighbours
-        from .authors import run_authors
+        if mode == "authors":
+            from ..data.importers import read_neighbours
+            from .authors import run_authors
 
-        res, scored, dropped = run_authors(ctx, frames, out, rule=rule, radius=radius, radius_rule=radius_rule,
-                                           match_distance=match_distance, workers=workers, num_threads=num_threads,
-                                           neighbours=None if neighbours is None else read_neighbours(neighbours),
-                                           progress=progress)
-        result = JobResult(out, mode, scored, res.ran, dropped, time.perf_counter() - t0)
+            res, scored, dropped = run_authors(ctx, frames, out, rule=rule, radius=radius, radius_rule=radius_rule,
+                                               match_distance=match_distance, workers=workers, num_threads=num_threads,
+                                               neighbours=None if neighbours is None else read_neighbours(neighbours),
+                                               progress=progress)
+            result = JobResult(out, mode, scored, res.ran, dropped, time.perf_counter() - t0)
+            if report and ds.has("point_labels"):
+                result.report = score_report(ds, scored, output=output)
+                result.report.update(mode=mode, radius=radius, scans=len(scored), dropped=len(dropped))
+                atomic_write_text(out / "report.json", json.dumps(result.report, indent=1) + "\n")
+            return result
+        if radius_rule == "le":
+            from .authors import effective_radius
+
+            radius = effective_radius(radius, "le")
+        plans = [ctx.plan(f) for f in frames]
+        dropped = [p.frame_id for p in plans if len(p.others) < 2]
+        usable = [p for p in plans if len(p.others) >= 2]
+        if not usable:
+            raise ValueError(f"no scan has 2 other traversals with a pose within {match_distance} m; are the poses of "
+                             "all traversals in one world frame (and is --match-distance large enough)?")
+        tasks = [Task(p.frame_id, (p,), [out / f"{p.frame_id}.npy"]) for p in usable]
+        timings = {}
+        todo = [t for t in tasks if not t.done()]
+        if mode == "map":
+            if todo:
+                tb = time.perf_counter()
+                index = _build_map(ctx, radius, num_threads, progress)
+                timings["build_s"] = time.perf_counter() - tb
+
+                # Scans in parallel threads, one core each (the C++ core releases
+                # the GIL): no idle cores while a scan is read or saved.
+                if workers is None:
+                    workers = os.cpu_count() or 1
+                per_scan = 1 if num_threads is None else num_threads
+
+                def score(plan: ScanPlan) -> int:
+                    q = _to_world(ds.points(plan.frame_id), ctx.poses[plan.frame_id])
+                    counts = index.counts(q, num_threads=per_scan)
+                    # The scan's own traversal (and any that never comes near)
+                    # is left out of the entropy (SPEC 1).
+                    tau = pp.entropy_score(np.ascontiguousarray(counts[:, plan.others]))
+                    atomic_save_npy(out / f"{plan.frame_id}.npy", tau.astype(np.float32))
+                    return len(tau)
+
+                tq = time.perf_counter()
+                res = run_batch(score, tasks, workers=workers, backend="thread", desc="ppscore (map)",
+                                progress=progress)
+                timings["query_s"] = time.perf_counter() - tq
+                del index
+            else:
+                res = run_batch(lambda p: 0, tasks, workers=1, progress=False)
+        else:
+            if workers is None:
+                workers = os.cpu_count() or 1
+            threads = num_threads if num_threads is not None else (1 if workers > 1 else None)
+            tq = time.perf_counter()
+            res = run_batch(_reference_task, tasks, workers=workers, initializer=_init_reference,
+                            initargs=(str(ds.root.resolve()), split, match_distance, radius, horizon, step,
+                                      str(out.resolve()), threads),
+                            desc="ppscore (reference)", progress=progress, backend=backend,
+                            backend_options=backend_options)
+            timings["query_s"] = time.perf_counter() - tq
+        scored = [t.key for t in tasks]
+        result = JobResult(out, mode, scored, res.ran, dropped, time.perf_counter() - t0, timings)
         if report and ds.has("point_labels"):
             result.report = score_report(ds, scored, output=output)
             result.report.update(mode=mode, radius=radius, scans=len(scored), dropped=len(dropped))
             atomic_write_text(out / "report.json", json.dumps(result.report, indent=1) + "\n")
         return result
-    if radius_rule == "le":
-        from .authors import effective_radius
-
-        radius = effective_radius(radius, "le")
-    plans = [ctx.plan(f) for f in frames]
-    dropped = [p.frame_id for p in plans if len(p.others) < 2]
-    usable = [p for p in plans if len(p.others) >= 2]
-    if not usable:
-        raise ValueError(f"no scan has 2 other traversals with a pose within {match_distance} m; are the poses of "
-                         "all traversals in one world frame (and is --match-distance large enough)?")
-    tasks = [Task(p.frame_id, (p,), [out / f"{p.frame_id}.npy"]) for p in usable]
-    timings = {}
-    todo = [t for t in tasks if not t.done()]
-    if mode == "map":
-        if todo:
-            tb = time.perf_counter()
-            index = _build_map(ctx, radius, num_threads, progress)
-            timings["build_s"] = time.perf_counter() - tb
-
-            # Scans in parallel threads, one core each (the C++ core releases
-            # the GIL): no idle cores while a scan is read or saved.
-            if workers is None:
-                workers = os.cpu_count() or 1
-            per_scan = 1 if num_threads is None else num_threads
-
-            def score(plan: ScanPlan) -> int:
-                q = _to_world(ds.points(plan.frame_id), ctx.poses[plan.frame_id])
-                counts = index.counts(q, num_threads=per_scan)
-                # The scan's own traversal (and any that never comes near)
-                # is left out of the entropy (SPEC 1).
-                tau = pp.entropy_score(np.ascontiguousarray(counts[:, plan.others]))
-                atomic_save_npy(out / f"{plan.frame_id}.npy", tau.astype(np.float32))
-                return len(tau)
-
-            tq = time.perf_counter()
-            res = run_batch(score, tasks, workers=workers, backend="thread", desc="ppscore (map)",
-                            progress=progress)
-            timings["query_s"] = time.perf_counter() - tq
-            del index
-        else:
-            res = run_batch(lambda p: 0, tasks, workers=1, progress=False)
-    else:
-        if workers is None:
-            workers = os.cpu_count() or 1
-        threads = num_threads if num_threads is not None else (1 if workers > 1 else None)
-        tq = time.perf_counter()
-        res = run_batch(_reference_task, tasks, workers=workers, initializer=_init_reference,
-                        initargs=(str(ds.root.resolve()), split, match_distance, radius, horizon, step,
-                                  str(out.resolve()), threads),
-                        desc="ppscore (reference)", progress=progress, backend=backend,
-                        backend_options=backend_options)
-        timings["query_s"] = time.perf_counter() - tq
-    scored = [t.key for t in tasks]
-    result = JobResult(out, mode, scored, res.ran, dropped, time.perf_counter() - t0, timings)
-    if report and ds.has("point_labels"):
-        result.report = score_report(ds, scored, output=output)
-        result.report.update(mode=mode, radius=radius, scans=len(scored), dropped=len(dropped))
-        atomic_write_text(out / "report.json", json.dumps(result.report, indent=1) + "\n")
-    return result
 
 
 # --------------------------------------------------------------------------- map mode

@@ -21,6 +21,7 @@ from ..batch import Task, atomic_write_text, run_batch
 from ..data.kitti import (Calibration, Labels, write_calib, write_labels, write_point_labels, write_pose,
                           write_velodyne)
 from ..data.traversals import Traversal, read_traversals, write_traversals
+from ..lockfile import LOCK_NAME, holds_folder_lock
 from . import objects as obj
 from .lidar import Lidar, make_layer
 from .presets import Preset, get_preset
@@ -239,6 +240,7 @@ class SimulationResult:
     seconds: float
 
 
+@holds_folder_lock("out")
 def simulate(out, preset="lyft-like", *, seed: int = 0, traversals: int | None = None,
              route_length: float | None = None, workers: int | None = None, progress: bool = True,
              **overrides) -> SimulationResult:
@@ -264,7 +266,7 @@ def simulate(out, preset="lyft-like", *, seed: int = 0, traversals: int | None =
             raise ValueError(f"{root} already holds a dataset made with other settings "
                              f"(preset {old.get('preset') if old else '?'}, seed {old.get('seed') if old else '?'}); "
                              "choose another --out or delete it")
-    elif root.exists() and any(root.iterdir()):
+    elif root.exists() and any(p.name != LOCK_NAME for p in root.iterdir()):
         raise ValueError(f"{root} exists and is not empty (and is not a rote simulate output); choose another --out")
 
     t0 = time.perf_counter()
@@ -285,10 +287,11 @@ def simulate(out, preset="lyft-like", *, seed: int = 0, traversals: int | None =
         instances.append(by_cat)
     persistent = [c.instance for c in world.persistent]
     root.mkdir(parents=True, exist_ok=True)
-    for name, ids in splits(world, frames).items():
-        atomic_write_text(root / "ImageSets" / f"{name}.txt", "".join(f"{i}\n" for i in ids))
+    # traversals.json first: it is what lets a resumed run recognise the folder as its own.
     write_traversals(meta, travs, generator=info, persistent_instances=persistent, instances=instances,
                      route_s={f[0]: round(f[4], 3) for f in frames})
+    for name, ids in splits(world, frames).items():
+        atomic_write_text(root / "ImageSets" / f"{name}.txt", "".join(f"{i}\n" for i in ids))
 
     tasks = [Task(fid, (str(root), fid, t, k), [root / d / f"{fid}{ext}" for d, ext in FILES])
              for fid, t, k, _, _ in frames]

@@ -24,6 +24,7 @@ import torch
 
 from .._validate import as_positive_number
 from ..batch import atomic_open, atomic_write_text
+from ..lockfile import holds_folder_lock
 from ..models.detectors import get_detector, load_checkpoint, resolve_detector
 from ..safe_pickle import load_checkpoint_file
 from .data import DetectionDataset, GTDatabase, collate, pipeline_config, to_device
@@ -57,6 +58,7 @@ def latest_checkpoint(out) -> Path | None:
     return ckpts[-1] if ckpts else None
 
 
+@holds_folder_lock("out")
 def train(config, dataset, out, *, split="train", labels=None, init=None, use_ppscore=False, epochs=None,
           device=None, progress=True, frame_ids=None, transform=None, gt_labels_for_db=True,
           detector=None, lr=None, trust_checkpoint=False) -> Path:
@@ -158,6 +160,7 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
         sched.load_state_dict(state["scheduler"])
         start = state["epoch"]
     log_path = out / "log.jsonl"
+    keep_log_of_finished_epochs(log_path, start)
     log = open(log_path, "a", encoding="utf-8")
 
     def write(record):
@@ -207,19 +210,41 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
             record = {"event": "epoch", "epoch": epoch + 1, "seconds": time.perf_counter() - t0,
                       "scans_per_s": steps_per_epoch * t["batch_size"] / max(time.perf_counter() - t0, 1e-9),
                       **{k: sums[k] / n for k in loss_keys}}
+            # The record before the checkpoint: a run killed between the two
+            # redoes the epoch, and the resume drops the record with the rest of it.
+            write(record)
             save_checkpoint(out / "checkpoints" / f"epoch_{epoch + 1:03d}.pt",
                             {"model": model.state_dict(), "optimizer": opt.state_dict(),
                              "scheduler": sched.state_dict(), "epoch": epoch + 1, "config": cfg,
                              "format": det.checkpoint_format})  # `rote predict` takes these too
-            write(record)
     finally:
         log.close()
-    save_checkpoint(final, model.checkpoint())
+    # The plot before model.pt: a finished run (model.pt there) is never entered again.
     try:
         plot_losses(log_path, out / "losses.png", loss_keys)
     except Exception as exc:  # a plot is a convenience, never a reason to lose a run
         print(f"(no loss plot: {exc})")
+    save_checkpoint(final, model.checkpoint())
     return final
+
+
+def keep_log_of_finished_epochs(log_path: Path, epochs: int) -> None:
+    """Rewrite a run's log with the records of its first `epochs` epochs
+    (those its checkpoint holds) and its start records: a killed run's
+    records of the epoch it did not finish, and a line the kill cut short,
+    would otherwise stay next to the records of that epoch done again."""
+    if not log_path.is_file():
+        return
+    kept = []
+    for line in log_path.read_text(encoding="utf-8").splitlines():
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue  # cut short by a kill
+        if isinstance(rec, dict) and rec.get("event") in ("iter", "epoch") and rec.get("epoch", 0) > epochs:
+            continue
+        kept.append(line + "\n")
+    atomic_write_text(log_path, "".join(kept))
 
 
 def read_log(path) -> list[dict]:

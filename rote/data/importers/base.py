@@ -36,6 +36,7 @@ from typing import Callable
 import numpy as np
 
 from ...batch import Task, atomic_save_npy, atomic_write_text, run_batch
+from ...lockfile import LOCK_NAME
 from ..kitti import Calibration, Labels, write_calib, write_labels, write_pose, write_velodyne
 from ..traversals import Traversal, write_traversals
 
@@ -266,7 +267,7 @@ def _settings_check(root: Path, manifest: dict) -> None:
             raise ImportDataError(f"{root} already holds an import made from another source or with other options "
                                   f"(see {path}); choose another --out or delete it")
         return
-    if root.exists() and any(p.name not in ("import.json",) for p in root.iterdir()):
+    if root.exists() and any(p.name not in ("import.json", LOCK_NAME) for p in root.iterdir()):
         raise ImportDataError(f"{root} exists and is not empty (and holds no rote import); choose another --out")
     atomic_write_text(path, json.dumps(manifest, indent=1) + "\n")
 

@@ -29,6 +29,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..kitti import Calibration
+from ...lockfile import holds_folder_lock
 from .base import ImportDataError, ScanRecord, check_rigid, write_layout, yaw_of
 
 # Camera axes -> rote's LiDAR-like axes: x_l = z_c, y_l = -x_c, z_l = -y_c.
@@ -148,6 +149,7 @@ def icp_align(source_files, source_poses, target_files, target_poses, *, voxel: 
     return t, float(res.fitness), float(res.inlier_rmse)
 
 
+@holds_folder_lock("out")
 def import_kitti_odometry(src, out, *, sequences=None, poses_frame: str = "camera", align: str = "none",
                           match_distance: float = 3.0, min_overlap: float = 0.5, min_fitness: float = 0.6,
                           max_rmse: float = 0.3, copy: bool = False, skip_bad: bool = False, progress: bool = True,

@@ -37,6 +37,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..kitti import read_calib, read_labels
+from ...lockfile import holds_folder_lock
 from .base import (LYFT_CLASSES, BadScanError, ClassMap, ImportDataError, ScanRecord, check_rigid,
                    euler_xyz_to_matrix, left_out_as_too_short, rigid, rz, write_layout, write_neighbours,
                    yaw_of)
@@ -190,6 +191,7 @@ def _training_dir(src: Path) -> Path:
                           "(nor velodyne/ and oxts/)")
 
 
+@holds_folder_lock("out")
 def import_lyft_kitti(src, out, *, track_list, idx_info=None, kitti2nu: bool = False, class_map=None,
                       labels: str = "label_2", ppscores=None, copy: bool = False, skip_bad: bool = False,
                       progress: bool = True, workers: int = 1):

@@ -34,6 +34,7 @@ from tqdm import tqdm
 
 from ...boxes import box_corners
 from ..kitti import Calibration, Labels
+from ...lockfile import holds_folder_lock
 from .base import (ITHACA365_CLASSES, LYFT_CLASSES, NUSCENES_CLASSES, BadScanError, ClassMap, ImportDataError,
                    ScanRecord, left_out_as_too_short, quat_to_matrix, rigid, rz, write_layout, yaw_of)
 
@@ -229,6 +230,7 @@ def _resolve_file(root: Path, filename: str) -> Path:
     return p
 
 
+@holds_folder_lock("out")
 def import_tables(flavour: str, src, out, *, tables=None, sweeps: bool = False, scenes=None, class_map=None,
                   channel: str = "LIDAR_TOP", ppscores=None, copy: bool = False, skip_bad: bool = False,
                   progress: bool = True, workers: int = 1):
