@@ -99,7 +99,7 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
           continue_weights=False, epochs_per_round=1, train_split="train", val_split="val", beta=0.333,
           percentile=20, threshold=0.5, score_threshold=0.6, max_scans=None, device=None, progress=True,
           batch_size=4, source_counts=None, source_scenes=None, detector=None, lr=None,
-          trust_checkpoint=False) -> list[dict]:
+          trust_checkpoint=False, eval_rounds="all") -> list[dict]:
     """Run (or resume) the self-training loop; returns one record per round
     (round 0 is the source model). See the module docstring for the files.
 
@@ -118,6 +118,11 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
     objects per class and number of scans for PO-F's caps (SPEC 3.2; see
     :func:`rote.refine.source_statistics`); default: KITTI's train split.
 
+    `eval_rounds`: ``"all"`` evaluates every round on the target's val
+    split; ``"last"`` only the last one (and round 0), which saves a
+    prediction pass over val per round when only the outcome is wanted.
+    Rounds not evaluated have no AP fields in their records.
+
     `trust_checkpoint`: load the source checkpoint (and the rounds' models)
     even if ``torch.load(weights_only=True)`` refuses it, which may run code
     it holds (``rote adapt --trust-checkpoint``)."""
@@ -133,6 +138,8 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
         raise ValueError(f"rounds must be a positive integer, got {rounds!r}")
     if lr is not None:
         lr = as_positive_number(lr, "lr")  # refused before any work
+    if eval_rounds not in ("all", "last"):
+        raise ValueError(f"eval_rounds must be 'all' or 'last', got {eval_rounds!r}")
     source_ckpt = Path(source_ckpt)
     # Read now: a clear error before any work, and the detector it holds.
     det = resolve_detector(detector, ckpt=load_checkpoint(source_ckpt, trust=trust_checkpoint))
@@ -154,6 +161,8 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
                          threshold=threshold, score_threshold=score_threshold, max_scans=max_scans)
     if lr is not None:
         settings["lr"] = lr
+    if eval_rounds != "all":  # absent when "all": runs from before the option resume
+        settings["eval_rounds"] = eval_rounds
     if source_counts is not None or source_scenes is not None:
         settings.update(source_counts=dict(source_counts or {}), source_scenes=source_scenes)
     out.mkdir(parents=True, exist_ok=True)
@@ -227,8 +236,10 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
         model_path = train(None, target, rdir / "train", split=train_split, labels=labels, init=init,
                            use_ppscore=use_fbs, epochs=epochs_per_round, device=device, progress=progress,
                            frame_ids=ids, detector=det.name, lr=lr, trust_checkpoint=trust_checkpoint)
-        ev = _eval_round(model_path, target, val_split, rdir, device=device, progress=progress,
-                         batch_size=batch_size)
+        ev = {}
+        if eval_rounds == "all" or r == rounds:
+            ev = _eval_round(model_path, target, val_split, rdir, device=device, progress=progress,
+                             batch_size=batch_size)
         n_pseudo = int(sum(len(d["name"]) for d in pseudo))
         rec = {"round": r, "model": str(model_path), "detections": int(sum(len(d["name"]) for d in dets)),
                "pseudo_labels": n_pseudo, "seconds": time.perf_counter() - t0, **ev, "time": time.time()}
@@ -236,7 +247,7 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
         _log(out, rec)
         records.append(rec)
         if progress:
-            print(f"round {r}: {n_pseudo} pseudo-labels\n{ev['table']}")
+            print(f"round {r}: {n_pseudo} pseudo-labels\n{ev.get('table', '(not evaluated)')}")
     try:
         plot_rounds(records, out / "rounds.png", title=f"{method} on {Path(target).name}")
     except Exception as exc:
@@ -280,6 +291,11 @@ def load_decisions(path: Path) -> dict:
                 for f, a, b in zip(z["frame_id"], starts, ends)}
 
 
+def evaluated(records: list[dict]) -> list[dict]:
+    """The round records that carry AP (all of them unless ``eval_rounds="last"``)."""
+    return [rec for rec in records if "ap_bev_r40_strict" in rec]
+
+
 def _log(out: Path, rec: dict) -> None:
     line = {k: v for k, v in rec.items() if k != "table"}
     with open(out / "log.jsonl", "a", encoding="utf-8") as f:
@@ -295,6 +311,7 @@ def plot_rounds(records, png, title="") -> Path:
     from .batch import atomic_open
 
     fig, ax = plt.subplots(figsize=(6, 4))
+    records = evaluated(records)
     classes = list(records[0]["ap_bev_r40_strict"])
     rounds = [rec["round"] for rec in records]
     for c in classes:

@@ -296,8 +296,11 @@ def stages_of(s: dict) -> list[Stage]:
                                                            "split": s["source"].get("split", "train")}, _run_sn),
     ]
     for run in s["runs"]:
+        # The ablation rows (Table 3) report the last round only: evaluating
+        # their earlier rounds would cost a pass over target val each.
+        spec = ADAPT_RUNS[run] if run in MAIN_RUNS else {**ADAPT_RUNS[run], "eval_rounds": "last"}
         out.append(Stage(f"adapt-{run}", ("source", "source_model", "ppscore", "no_adaptation"),
-                         {**ADAPT_RUNS[run], **adapt_common}, partial(_run_adapt, ADAPT_RUNS[run])))
+                         {**spec, **adapt_common}, partial(_run_adapt, spec)))
     out.append(Stage("size", ("source_model", "source_val", "target", "in_domain", "adapt-rote-da"),
                      {"max_source_val_scans": SIZE_SOURCE_VAL_SCANS}, _run_size))
     if s["pvrcnn_runs"]:
@@ -577,7 +580,7 @@ def _run_adapt(run: dict, ctx: Context, folder: Path, prefix: str = "") -> dict:
                     fbf=run.get("fbf", True), pof=run.get("pof", True), fbs=run.get("fbs", True),
                     epochs_per_round=s["epochs_per_round"], max_scans=s["max_target_scans"], device=ctx.device,
                     progress=ctx.progress, source_counts=counts, source_scenes=scenes,
-                    lr=s["self_training_lr"])
+                    lr=s["self_training_lr"], eval_rounds=run.get("eval_rounds", "all"))
     return {"rounds": len(records) - 1, "ap_bev_0_80_last": {c: v["0-80"] for c, v in
                                                                records[-1]["ap_bev_r40_strict"].items()}}
 

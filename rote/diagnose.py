@@ -59,12 +59,12 @@ def _stretched(points: torch.Tensor, boxes: np.ndarray, factor: float) -> torch.
 
 
 @torch.no_grad()
-def _gt_roi_sizes(model, points: torch.Tensor, boxes: np.ndarray, labels: np.ndarray) -> np.ndarray:
-    """(K, 3) sizes the second stage predicts for one scan's true boxes used as RoIs."""
+def _gt_roi_sizes(model, stage_one, boxes: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """(K, 3) sizes the second stage predicts for one scan's true boxes used
+    as RoIs, from the scan's stage-one outputs (``model._stage_one``)."""
     if not len(boxes):
         return np.zeros((0, 3))
-    batch = points[None]
-    xyz, point_features, cls_logits, _ = model._stage_one(batch)
+    xyz, point_features, cls_logits, _ = stage_one
     scores = torch.sigmoid(cls_logits).amax(dim=2)
     rois = torch.from_numpy(boxes).float()
     lab = torch.from_numpy(labels).long()
@@ -119,14 +119,16 @@ def collect_sizes(model, dataset, *, split=None, frame_ids=None, progress=True) 
             continue
         boxes, labels = gt[:, :7], gt[:, 7].astype(np.int64)
         points = torch.from_numpy(sample["points"])
-        with torch.no_grad():
-            det = model(collate([sample]))[0]
+        with torch.no_grad():  # one stage-one pass gives the detections and the gt-RoI sizes
+            stage_one = model._stage_one(collate([sample])["points"])
+            det = model.detect(*stage_one)[0]
+            stretched = model._stage_one(_stretched(points, boxes, STRETCH)[None])
         rows["cls"].append(np.array(model.classes)[labels - 1])
         rows["depth"].append(boxes[:, 0])
         rows["true"].append(boxes[:, 3:6])
-        rows["gt_roi"].append(_gt_roi_sizes(model, points, boxes, labels))
+        rows["gt_roi"].append(_gt_roi_sizes(model, stage_one, boxes, labels))
         rows["detection"].append(_match_detections(boxes, labels, det, model.classes))
-        rows["stretched"].append(_gt_roi_sizes(model, _stretched(points, boxes, STRETCH), boxes, labels))
+        rows["stretched"].append(_gt_roi_sizes(model, stretched, boxes, labels))
     if not rows["cls"]:
         raise ValueError(f"{ds}: no labelled object that the camera's view leaves whole")
     return {k: np.concatenate(v) for k, v in rows.items()}

@@ -71,6 +71,11 @@ def _rounds(folder: Path) -> list[dict]:
     return recs
 
 
+def _evaluated_rounds(folder: Path) -> list[dict]:
+    """The rounds of an adapt stage that were evaluated (every one unless it ran with eval_rounds="last")."""
+    return [r for r in _rounds(folder) if "ap_bev_r40_strict" in r]
+
+
 ADAPT_STAGES = ("adapt-", "pvrcnn_adapt-")  # prefixes of the self-training stages (PointRCNN, PV-RCNN)
 
 
@@ -474,7 +479,7 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
         md += ["PV-RCNN (Rote-DA = PO-F + FB-F):", "", targets_table(checks_pv), ""]
 
     # Figure 3: rounds.
-    curves = {r: _rounds(folders[f"adapt-{r}"]) for r in runs}
+    curves = {r: _evaluated_rounds(folders[f"adapt-{r}"]) for r in runs}
     base = {"No Adaptation": {c: ap080("no_adaptation", c) for c in CLASSES},
             "In Domain": {c: ap080("in_domain", c) for c in CLASSES},
             "SN": {c: ap080("sn", c) for c in CLASSES}}

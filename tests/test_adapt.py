@@ -90,11 +90,16 @@ def test_vanilla_and_st3d(source_ckpt, target, tmp_path):
     pseudo = load_detections(tmp_path / "van" / "round_01" / "pseudo.pkl")
     assert sum(len(d["name"]) for d in pseudo) == sum(len(d["name"]) for d in dets)  # threshold 0: no filtering
     assert main(adapt_args(source_ckpt, target, tmp_path / "st3d", "--rounds", "2", "--method", "st3d",
-                           "--continue-weights")) == 0
+                           "--continue-weights", "--eval-rounds", "last")) == 0
     pseudo = load_detections(tmp_path / "st3d" / "round_02" / "pseudo.pkl")
     assert all("ignored" in d for d in pseudo)
     rec = json.loads((tmp_path / "st3d" / "round_02" / "round.json").read_text())
     assert rec["model"].endswith("round_02/train/model.pt")
+    # --eval-rounds last: round 1 trained but not evaluated, round 2 evaluated.
+    first = json.loads((tmp_path / "st3d" / "round_01" / "round.json").read_text())
+    assert "ap_bev_r40_strict" not in first and not (tmp_path / "st3d" / "round_01" / "eval.json").exists()
+    assert "ap_bev_r40_strict" in rec and (tmp_path / "st3d" / "round_02" / "eval.json").is_file()
+    assert (tmp_path / "st3d" / "rounds.png").is_file()
 
 
 def test_adapt_input_errors(source_ckpt, target, tmp_path, capsys):

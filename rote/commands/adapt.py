@@ -46,6 +46,8 @@ def register(subparsers) -> None:
     p.add_argument("--source-split", default="train", help="split of --source-dataset (default train)")
     p.add_argument("--train-split", default="train")
     p.add_argument("--val-split", default="val")
+    p.add_argument("--eval-rounds", choices=("all", "last"), default="all",
+                   help="evaluate every round on --val-split (default), or only the last one")
     p.add_argument("--max-scans", type=int, default=None, help="use the first N target train scans only")
     p.add_argument("--device", default=None)
     p.add_argument("--no-progress", action="store_true")
@@ -53,7 +55,7 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from ..adapt import adapt
+    from ..adapt import adapt, evaluated
 
     if args.epochs_per_round < 1:
         raise ValueError("--epochs-per-round must be positive")
@@ -73,9 +75,9 @@ def run(args) -> int:
                     percentile=args.percentile, threshold=args.threshold, score_threshold=args.score_threshold,
                     max_scans=args.max_scans, device=args.device, progress=not args.no_progress,
                     source_counts=counts, source_scenes=scenes, lr=args.lr,
-                    trust_checkpoint=args.trust_checkpoint)
+                    trust_checkpoint=args.trust_checkpoint, eval_rounds=args.eval_rounds)
     print("\nround  " + "  ".join(f"{c:>10}" for c in records[0]["ap_bev_r40_strict"]) + "   (AP_BEV R40 strict, 0-80 m)")
-    for rec in records:
+    for rec in evaluated(records):
         aps = rec["ap_bev_r40_strict"]
         print(f"{rec['round']:>5}  " + "  ".join(f"{aps[c]['0-80']:>10.1f}" for c in aps))
     print(f"adapt: {len(records) - 1} rounds in {args.out} (rounds.png, log.jsonl)")

@@ -131,12 +131,20 @@ class PointRCNN(Checkpointed, nn.Module):
         if points.dim() != 3 or points.shape[2] != 3 + self.num_point_features:
             raise ValueError(f"points must be (B, N, {3 + self.num_point_features}) for this config, "
                              f"got {tuple(points.shape)}")
-        xyz, point_features, cls_logits, box_codes = self._stage_one(points)
+        stage_one = self._stage_one(points)
+        if not self.training:
+            return self.detect(*stage_one)
+        xyz, point_features, cls_logits, box_codes = stage_one
         point_scores = torch.sigmoid(cls_logits).amax(dim=2)
         rois, roi_labels, roi_scores, index = self.proposals(xyz, cls_logits.detach(), box_codes.detach())
-        if self.training:
-            return self._losses(batch, xyz, point_features, point_scores, cls_logits, box_codes,
-                                rois, roi_labels, index)
+        return self._losses(batch, xyz, point_features, point_scores, cls_logits, box_codes,
+                            rois, roi_labels, index)
+
+    def detect(self, xyz, point_features, cls_logits, box_codes):
+        """Stage two and post-processing on stage one's outputs (eval mode):
+        per scan, a dict of boxes (LiDAR frame), scores and 1-based labels."""
+        point_scores = torch.sigmoid(cls_logits).amax(dim=2)
+        rois, roi_labels, roi_scores, index = self.proposals(xyz, cls_logits, box_codes)
         cls, codes = self.roi_head(xyz, point_features, point_scores, rois, index)
         boxes = self.roi_head.decode(codes, rois, roi_labels)
         return self._postprocess(boxes, torch.sigmoid(cls), roi_labels, index, xyz.shape[0])
