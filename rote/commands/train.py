@@ -11,7 +11,9 @@ def register(subparsers) -> None:
         description="Train PointRCNN (default) or PV-RCNN (--detector pvrcnn) with Adam and a one-cycle "
                     "schedule on the labelled scans of a KITTI-layout dataset. A checkpoint is written after "
                     "every epoch; rerunning the same command resumes from the last one. The run folder gets "
-                    "config.yaml, log.jsonl, losses.png and model.pt.")
+                    "config.yaml, log.jsonl, losses.png and model.pt. Data parallel on several processes: "
+                    "torchrun --nproc_per_node N -m rote train ... (train.batch_size is then per process; "
+                    "docs/scale.md).")
     p.add_argument("--detector", choices=sorted(DETECTORS), default=None,
                    help="pointrcnn or pvrcnn (default: the --init checkpoint's or the --config file's, "
                         "else pointrcnn)")
@@ -33,7 +35,10 @@ def register(subparsers) -> None:
                    help="Statistical Normalization: scale the source cars to the mean Car size of this "
                         "dataset's labels (split train)")
     p.add_argument("--max-scans", type=int, default=None, help="train on the first N scans of the split only")
-    p.add_argument("--device", default=None, help="torch device (default cuda if available, else cpu)")
+    p.add_argument("--device", default=None,
+                   help="torch device (default cuda if available, else cpu; under torchrun each process's own GPU)")
+    p.add_argument("--sync-bn", action="store_true",
+                   help="under torchrun on GPUs: BatchNorm statistics over the global batch (SyncBatchNorm)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -42,7 +47,7 @@ def run(args) -> int:
     import numpy as np
 
     from ..data import KittiDataset
-    from ..training import train
+    from ..training import distributed, train
 
     ds = KittiDataset(args.dataset, args.split)
     ids = None
@@ -56,11 +61,14 @@ def run(args) -> int:
 
         transform = sn_transform(args.sn_target, args.dataset, source_split=args.split)
         src, tgt = transform.sizes
-        print(f"SN: source Car size {np.round(src, 2).tolist()} -> target {np.round(tgt, 2).tolist()}")
+        if distributed.current_world().is_main:
+            print(f"SN: source Car size {np.round(src, 2).tolist()} -> target {np.round(tgt, 2).tolist()}")
     config = args.config if args.config is not None or args.init is not None else "small"
     path = train(config, args.dataset, args.out,
                  split=args.split, init=args.init, use_ppscore=args.fbs, epochs=args.epochs, device=args.device,
                  progress=not args.no_progress, frame_ids=ids, transform=transform, detector=args.detector,
-                 trust_checkpoint=args.trust_checkpoint)
-    print(f"train: model written to {path}")
+                 trust_checkpoint=args.trust_checkpoint, sync_bn=args.sync_bn)
+    if distributed.current_world().is_main:
+        print(f"train: model written to {path}")
+    distributed.finish()
     return 0

@@ -10,6 +10,15 @@ Run folder layout (``out``)::
     model.pt                  the final model (what `rote predict` takes)
     gt_database.pkl           the ground-truth sampling database, when enabled
     losses.png                the loss curves
+
+Under ``torchrun`` (:mod:`rote.training.distributed`) every process trains
+on its share of each epoch's shuffled scans (a ``DistributedSampler``
+seeded by ``train.seed`` and the epoch) with ``train.batch_size`` scans per
+step, so the global batch is ``world_size x batch_size``; gradients are
+averaged across the processes (DistributedDataParallel). Rank 0 alone
+writes the files above; config.yaml then ends with a ``distributed``
+section (world size, global batch, SyncBatchNorm) that a resume must match,
+and every rank resumes from rank 0's last checkpoint.
 """
 
 from __future__ import annotations
@@ -27,6 +36,7 @@ from ..batch import atomic_open, atomic_write_text
 from ..lockfile import holds_folder_lock
 from ..models.detectors import get_detector, load_checkpoint, resolve_detector
 from ..safe_pickle import load_checkpoint_file
+from . import distributed
 from .data import DetectionDataset, GTDatabase, collate, pipeline_config, to_device
 
 
@@ -61,7 +71,7 @@ def latest_checkpoint(out) -> Path | None:
 @holds_folder_lock("out")
 def train(config, dataset, out, *, split="train", labels=None, init=None, use_ppscore=False, epochs=None,
           device=None, progress=True, frame_ids=None, transform=None, gt_labels_for_db=True,
-          detector=None, lr=None, trust_checkpoint=False) -> Path:
+          detector=None, lr=None, trust_checkpoint=False, sync_bn=False) -> Path:
     """Train (or fine-tune, with `init` a checkpoint) a detector; returns the
     path of ``out/model.pt``. Rerunning with the same arguments after a crash
     resumes from the last finished epoch; a finished run returns at once.
@@ -81,6 +91,13 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
     * `trust_checkpoint`: load `init` and the run's epoch checkpoints even if
       ``torch.load(weights_only=True)`` refuses them (``weights_only=False``,
       which may run code they hold; :func:`rote.models.pointrcnn.read_checkpoint`).
+    * `sync_bn`: under torchrun, BatchNorm statistics over the global batch
+      (SyncBatchNorm; CUDA only, as torch's). No effect in one process.
+
+    Under torchrun each process joins the run (:mod:`rote.training.distributed`):
+    ``train.batch_size`` is per process, the learning rate is the config's
+    (docs/scale.md has the scaling rule), rank 0 writes the run folder (which
+    every node must see) and all ranks return once ``model.pt`` exists.
 
     A PV-RCNN config describes the network only: the data pipeline and the
     ``train.workers`` / ``train.log_every`` settings come from
@@ -108,13 +125,20 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
         cfg["train"]["lr"] = as_positive_number(lr, "lr")
     pipe = pipeline_config(cfg)  # cfg plus the data/train settings a PV-RCNN config leaves out
     t = pipe["train"]
-    device = torch.device(device) if device is not None else default_device()
+    world, device = distributed.start(device)
+    if sync_bn and world.distributed and device.type != "cuda":
+        raise ValueError(f"--sync-bn: torch's SyncBatchNorm runs on CUDA devices only, not {device}; on CPUs "
+                         "leave it out (each process then normalises by its own batch)")
     out.mkdir(parents=True, exist_ok=True)
     cfg_path = out / "config.yaml"
-    text = _yaml_dump(cfg)
-    if cfg_path.is_file() and cfg_path.read_text(encoding="utf-8") != text:
-        raise ValueError(f"{out} holds a run with a different config ({cfg_path}); use another --out")
-    atomic_write_text(cfg_path, text)
+    text = _yaml_dump(cfg) + _distributed_section(world, t["batch_size"], sync_bn)
+    _check_same_run(cfg_path, text)
+    if world.is_main:
+        atomic_write_text(cfg_path, text)
+    distributed.barrier()
+    if not cfg_path.is_file():
+        raise ValueError(f"rank {world.rank} does not see {cfg_path}, which rank 0 wrote: the run folder must be "
+                         "on a filesystem that every node shares")
     final = out / "model.pt"
     if final.is_file():
         return final
@@ -124,27 +148,34 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
     gt_db = None
     if pipe["data"]["augment"]["gt_sampling"]["enabled"]:
         db_path = out / "gt_database.pkl"
-        if db_path.is_file():
-            gt_db = GTDatabase.load(db_path)
-            if gt_db.with_ppscore != bool(use_ppscore):  # pragma: no cover - a hand-edited run folder
-                raise ValueError(f"{db_path} was built {'with' if gt_db.with_ppscore else 'without'} PP-scores; "
-                                 "delete it or use another --out")
-        else:
+        if world.is_main and not db_path.is_file():  # built by rank 0 alone, read by the others
             from ..data import KittiDataset
 
             ds = KittiDataset(dataset, split)
             gt_db = GTDatabase.build(ds, cfg["model"]["classes"], labels=labels, with_ppscore=use_ppscore,
                                      frame_ids=frame_ids, transform=transform, progress=progress)
             gt_db.save(db_path)
+        distributed.barrier()
+        if gt_db is None:
+            gt_db = GTDatabase.load(db_path)
+            if gt_db.with_ppscore != bool(use_ppscore):  # pragma: no cover - a hand-edited run folder
+                raise ValueError(f"{db_path} was built {'with' if gt_db.with_ppscore else 'without'} PP-scores; "
+                                 "delete it or use another --out")
     data = DetectionDataset(dataset, cfg, split=split, train=True, labels=labels, use_ppscore=use_ppscore,
                             gt_database=gt_db, seed=seed, transform=transform, frame_ids=frame_ids)
-    if len(data) < t["batch_size"]:
-        raise ValueError(f"{len(data)} training scans is fewer than one batch of {t['batch_size']}")
+    global_batch = t["batch_size"] * world.world_size
+    if len(data) < global_batch:
+        raise ValueError(f"{len(data)} training scans is fewer than one batch of {t['batch_size']}" +
+                         (f" on each of {world.world_size} processes" if world.distributed else ""))
 
     model = det.model_class(cfg).to(device)
     if init_ckpt is not None:
         model.load_state_dict(init_ckpt["model"])
-    steps_per_epoch = len(data) // t["batch_size"]
+    net = model
+    if world.distributed:
+        net = _data_parallel(model, device, sync_bn)
+        model = net.module  # the SyncBatchNorm copy, when converted
+    steps_per_epoch = len(data) // global_batch
     total = steps_per_epoch * t["epochs"]
     opt = torch.optim.AdamW(model.parameters(), lr=t["lr"], betas=(t["moms"][0], 0.99),
                             weight_decay=t["weight_decay"])
@@ -152,7 +183,7 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
                                                 div_factor=t["div_factor"], base_momentum=t["moms"][1],
                                                 max_momentum=t["moms"][0], cycle_momentum=True)
     start = 0
-    last = latest_checkpoint(out)
+    last = distributed.broadcast(latest_checkpoint(out))  # every rank resumes from rank 0's last checkpoint
     if last is not None:
         state = load_checkpoint_file(last, device, trust=trust_checkpoint)  # tensors and plain data only
         model.load_state_dict(state["model"])
@@ -160,32 +191,34 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
         sched.load_state_dict(state["scheduler"])
         start = state["epoch"]
     log_path = out / "log.jsonl"
-    keep_log_of_finished_epochs(log_path, start)
-    log = open(log_path, "a", encoding="utf-8")
+    log = None
+    if world.is_main:
+        keep_log_of_finished_epochs(log_path, start)
+        log = open(log_path, "a", encoding="utf-8")
 
     def write(record):
-        log.write(json.dumps(record) + "\n")
-        log.flush()
+        if log is not None:
+            log.write(json.dumps(record) + "\n")
+            log.flush()
 
     loss_keys = det.loss_keys
     write({"event": "start", "epoch": start, "detector": det.name, "device": str(device), "scans": len(data),
-           "time": time.time()})
+           "world_size": world.world_size, "global_batch": global_batch, "time": time.time()})
+    progress = progress and world.is_main
     skipped = 0
     try:
         for epoch in range(start, t["epochs"]):
-            seed_everything(seed + 1000 * epoch)
+            seed_everything(seed + 1000 * epoch + 1_000_000 * world.rank)  # the model's draws: a stream per rank
             data.set_epoch(epoch)
-            gen = torch.Generator().manual_seed(seed + epoch)
-            loader = torch.utils.data.DataLoader(data, batch_size=t["batch_size"], shuffle=True, drop_last=True,
-                                                 collate_fn=collate, num_workers=t["workers"], generator=gen)
-            model.train()
+            loader = _loader(data, t, epoch, seed, world)
+            net.train()
             sums = {k: 0.0 for k in loss_keys}
             t0 = time.perf_counter()
             bar = tqdm(loader, desc=f"epoch {epoch + 1}/{t['epochs']}", disable=not progress, unit="batch")
             for it, batch in enumerate(bar):
-                losses = model(to_device(batch, device))
+                losses = net(to_device(batch, device))
                 loss = losses["loss"]
-                if not torch.isfinite(loss):
+                if not distributed.all_true(torch.isfinite(loss)):  # every rank skips the step, or none
                     skipped += 1
                     opt.zero_grad(set_to_none=True)
                     if skipped > max(3, total // 10):
@@ -197,35 +230,97 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
                 grad = torch.nn.utils.clip_grad_norm_(model.parameters(), t["grad_clip"])
                 opt.step()
                 sched.step()
-                vals = {k: float(losses[k].detach()) for k in loss_keys}
+                vals = distributed.mean_over_ranks({k: float(losses[k].detach()) for k in loss_keys})
                 for k in loss_keys:
                     sums[k] += vals[k]
                 bar.set_postfix(loss=f"{vals['loss']:.3f}")
                 if it % t["log_every"] == 0:
                     # The model's other outputs are foreground counts (point_fg, roi_fg, ...).
-                    counts = {k: float(v) for k, v in losses.items() if k not in loss_keys}
+                    counts = distributed.mean_over_ranks({k: float(v) for k, v in losses.items()
+                                                          if k not in loss_keys})
                     write({"event": "iter", "epoch": epoch + 1, "iter": it, "step": epoch * steps_per_epoch + it,
                            "lr": sched.get_last_lr()[0], "grad_norm": float(grad), **counts, **vals})
             n = max(1, steps_per_epoch)
             record = {"event": "epoch", "epoch": epoch + 1, "seconds": time.perf_counter() - t0,
-                      "scans_per_s": steps_per_epoch * t["batch_size"] / max(time.perf_counter() - t0, 1e-9),
+                      "scans_per_s": steps_per_epoch * global_batch / max(time.perf_counter() - t0, 1e-9),
                       **{k: sums[k] / n for k in loss_keys}}
             # The record before the checkpoint: a run killed between the two
             # redoes the epoch, and the resume drops the record with the rest of it.
             write(record)
-            save_checkpoint(out / "checkpoints" / f"epoch_{epoch + 1:03d}.pt",
-                            {"model": model.state_dict(), "optimizer": opt.state_dict(),
-                             "scheduler": sched.state_dict(), "epoch": epoch + 1, "config": cfg,
-                             "format": det.checkpoint_format})  # `rote predict` takes these too
+            if world.is_main:
+                save_checkpoint(out / "checkpoints" / f"epoch_{epoch + 1:03d}.pt",
+                                {"model": model.state_dict(), "optimizer": opt.state_dict(),
+                                 "scheduler": sched.state_dict(), "epoch": epoch + 1, "config": cfg,
+                                 "format": det.checkpoint_format})  # `rote predict` takes these too
     finally:
-        log.close()
-    # The plot before model.pt: a finished run (model.pt there) is never entered again.
-    try:
-        plot_losses(log_path, out / "losses.png", loss_keys)
-    except Exception as exc:  # a plot is a convenience, never a reason to lose a run
-        print(f"(no loss plot: {exc})")
-    save_checkpoint(final, model.checkpoint())
+        if log is not None:
+            log.close()
+    if world.is_main:
+        # The plot before model.pt: a finished run (model.pt there) is never entered again.
+        try:
+            plot_losses(log_path, out / "losses.png", loss_keys)
+        except Exception as exc:  # a plot is a convenience, never a reason to lose a run
+            print(f"(no loss plot: {exc})")
+        save_checkpoint(final, model.checkpoint())
+    distributed.barrier()  # the other ranks return once model.pt is there
     return final
+
+
+def _distributed_section(world, batch_size: int, sync_bn: bool) -> str:
+    """What config.yaml records of a data-parallel run (nothing for one process)."""
+    if not world.distributed:
+        return ""
+    return _yaml_dump({"distributed": {"world_size": world.world_size, "batch_per_process": int(batch_size),
+                                       "global_batch": world.world_size * int(batch_size), "sync_bn": bool(sync_bn)}})
+
+
+def _check_same_run(cfg_path: Path, text: str) -> None:
+    """Refuse a run folder that holds another config, or the same config
+    trained by another number of processes (its schedule has other steps)."""
+    if not cfg_path.is_file():
+        return
+    old = cfg_path.read_text(encoding="utf-8")
+    if old == text:
+        return
+    config_of, section_of = (lambda s: s.split("\ndistributed:")[0]), (lambda s: s.partition("\ndistributed:")[2])
+    if config_of(old) == config_of(text):
+        import yaml
+
+        def said(section):
+            d = yaml.safe_load("distributed:" + section)["distributed"] if section else None
+            return "1 process" if not d else (f"{d['world_size']} processes (global batch {d['global_batch']}"
+                                              f"{', SyncBatchNorm' if d.get('sync_bn') else ''})")
+        raise ValueError(f"{cfg_path.parent} holds a run trained by {said(section_of(old))}, not "
+                         f"{said(section_of(text))}: resume it as it was launched, or use another --out")
+    raise ValueError(f"{cfg_path.parent} holds a run with a different config ({cfg_path}); use another --out")
+
+
+def _loader(data, t, epoch: int, seed: int, world):
+    """The epoch's batches: one shuffle of every scan seeded by ``seed + epoch``;
+    in a data-parallel run each rank takes every world_size-th scan of it, so
+    step k of all ranks together covers the scans of step k of one process
+    whose batch is the global batch."""
+    gen = torch.Generator().manual_seed(seed + epoch)
+    if not world.distributed:
+        return torch.utils.data.DataLoader(data, batch_size=t["batch_size"], shuffle=True, drop_last=True,
+                                           collate_fn=collate, num_workers=t["workers"], generator=gen)
+    sampler = torch.utils.data.DistributedSampler(data, num_replicas=world.world_size, rank=world.rank,
+                                                  shuffle=True, seed=seed, drop_last=True)
+    sampler.set_epoch(epoch)
+    return torch.utils.data.DataLoader(data, batch_size=t["batch_size"], sampler=sampler, drop_last=True,
+                                       collate_fn=collate, num_workers=t["workers"], generator=gen)
+
+
+def _data_parallel(model, device, sync_bn: bool):
+    """`model` wrapped for DistributedDataParallel (its BatchNorm layers made
+    SyncBatchNorm first when asked). Unused parameters are looked for: a
+    batch without foreground RoIs leaves the box layers out of the graph."""
+    if sync_bn:
+        model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+    ids = None
+    if device.type == "cuda":
+        ids = [device.index if device.index is not None else torch.cuda.current_device()]
+    return torch.nn.parallel.DistributedDataParallel(model, device_ids=ids, find_unused_parameters=True)
 
 
 def keep_log_of_finished_epochs(log_path: Path, epochs: int) -> None:
