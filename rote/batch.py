@@ -20,15 +20,24 @@ same signature, added with :func:`register_backend`; callers do not change.
 Backend options (the Ray cluster's ``address``) go through
 ``run_batch(..., backend_options={...})``; :func:`add_backend_arguments`
 gives a command line the matching ``--workers/--backend/--address`` flags.
+
+On a Ray cluster the tasks read and write files on the nodes they run on,
+so inputs and outputs must be on a filesystem that every node mounts at the
+same path as the driver. The backend checks it: every worker first looks
+for the batch's ``inputs`` (a clear error names the node and the file it
+cannot see), and an output that a worker wrote but the driver does not see
+stops the batch. :attr:`BatchResult.nodes` records where each task ran.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import inspect
 import io
 import multiprocessing
 import os
 import tempfile
+import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
 from contextlib import contextmanager
@@ -120,10 +129,13 @@ class Task:
 class BatchResult:
     """What :func:`run_batch` did. `results` maps the key of every task that
     ran to its return value; skipped tasks (outputs already there) are
-    listed in `skipped`."""
+    listed in `skipped`. `nodes` maps the key of every task that ran to the
+    machine it ran on, for backends that spread over several (Ray: the
+    node id); it is empty for the local backends."""
 
     results: dict = field(default_factory=dict)
     skipped: list = field(default_factory=list)
+    nodes: dict = field(default_factory=dict)
 
     @property
     def ran(self) -> list:
@@ -150,8 +162,11 @@ class BackendUnavailable(ValueError):
 
 # A backend: (fn, tasks, workers, initializer, initargs, on_done, **options)
 # -> None, calling on_done(task, result) once per finished task, in any
-# order, and raising BatchError on the first failure. `workers` is None only
-# for backends that size themselves (Ray: the cluster's CPUs).
+# order (a backend that spreads over machines adds node=<where it ran>), and
+# raising BatchError on the first failure. `workers` is None only for
+# backends that size themselves (Ray: the cluster's CPUs). A backend whose
+# workers may run on other machines takes an `inputs` keyword too: paths
+# each worker must see before its first task (see run_batch).
 Backend = Callable[..., None]
 BACKENDS: dict[str, Backend] = {}
 
@@ -218,28 +233,95 @@ def _import_ray():
 
 
 class _RayWorker:
-    """One Ray actor: runs the initializer once, then tasks one at a time."""
+    """One Ray actor: checks that it sees the batch's inputs, runs the
+    initializer once, then tasks one at a time."""
 
     def __init__(self, fn, initializer, initargs):
-        if initializer is not None:
-            initializer(*initargs)
         self.fn = fn
+        self.initializer = initializer
+        self.initargs = initargs
 
-    def run(self, args):
-        return _call_with_traceback(self.fn, args)
+    def setup(self, cwd: str, inputs: list) -> dict:
+        import socket
+
+        import ray
+
+        here = {"node": ray.get_runtime_context().get_node_id(), "host": socket.gethostname()}
+        missing = [p for p in inputs if not os.path.exists(p)]
+        if missing:
+            return {**here, "missing": missing}
+        # Relative paths in the tasks mean what they mean to the driver
+        # (where that folder exists here too, as on a shared filesystem).
+        if os.path.isdir(cwd):
+            os.chdir(cwd)
+        if self.initializer is not None:
+            _call_with_traceback(self.initializer, self.initargs)
+        return {**here, "missing": []}
+
+    def run(self, args, outputs):
+        result = _call_with_traceback(self.fn, args)
+        # Which outputs this node sees: the driver compares with its own view.
+        return result, [os.path.exists(p) for p in outputs]
 
 
-def _ray(fn, tasks, workers, initializer, initargs, on_done, address=None) -> None:
+def _ray_failure(key, exc, finished):
+    cause = getattr(exc, "cause", None) or exc
+    details = getattr(cause, "rote_traceback", "") or str(exc)
+    return BatchError(key, cause, details, finished)
+
+
+def _ray_connect(ray, address, workers):
     import logging
 
+    opts = {"include_dashboard": False, "logging_level": logging.WARNING, "log_to_driver": False}
+    if not address:
+        ray.init(num_cpus=workers or (os.cpu_count() or 1), **opts)
+        return
+    if str(address).startswith("ray://"):
+        try:
+            import grpc  # noqa: F401  (Ray Client's transport)
+        except ImportError:
+            raise BackendUnavailable(f"--address {address}: ray:// addresses go through Ray Client, which needs "
+                                     "pip install 'ray[client]' (included in pip install 'rote[ray]')") from None
+    try:
+        ray.init(address=address, **opts)
+    except (ConnectionError, TimeoutError) as exc:
+        raise BackendUnavailable(f"cannot reach the Ray cluster at --address {address}: {exc} (is it running? "
+                                 "`ray status` on the head node tells; 'auto' joins the cluster this machine is a "
+                                 "node of)") from None
+
+
+# A network filesystem may show a file written on another node a little
+# later (cached directory listings): how long an output that a worker wrote
+# may stay invisible here before the batch stops as "no shared filesystem".
+OUTPUT_GRACE_S = 60.0
+
+
+def _check_outputs_seen(unseen: dict, grace: float, wait: bool = False) -> None:
+    """Drop the outputs of `unseen` ({path: (task key, node, reported at)})
+    that this machine sees now; raise if one has stayed invisible for more
+    than `grace` seconds (with `wait`, poll until all are seen or that)."""
+    while unseen:
+        for p in [p for p in unseen if os.path.exists(p)]:
+            del unseen[p]
+        if not unseen:
+            return
+        path, (key, node, since) = min(unseen.items(), key=lambda kv: kv[1][2])
+        if time.monotonic() - since > grace:
+            raise FileNotFoundError(
+                f"task {key!r} wrote {path} on Ray node {node[:12]}, but this machine does not see it "
+                f"{grace:.0f} s later: the ray backend needs the outputs on a filesystem that every node mounts "
+                "at the same path as this machine")
+        if not wait:
+            return
+        time.sleep(0.2)
+
+
+def _ray(fn, tasks, workers, initializer, initargs, on_done, address=None, inputs=()) -> None:
     ray = _import_ray()
     started = False
     if not ray.is_initialized():
-        opts = {"include_dashboard": False, "logging_level": logging.WARNING, "log_to_driver": False}
-        if address:
-            ray.init(address=address, **opts)
-        else:
-            ray.init(num_cpus=workers or (os.cpu_count() or 1), **opts)
+        _ray_connect(ray, address, workers)
         started = True
     actors = []
     try:
@@ -248,13 +330,30 @@ def _ray(fn, tasks, workers, initializer, initargs, on_done, address=None) -> No
         n = max(1, min(int(workers), len(tasks)))
         remote_worker = ray.remote(num_cpus=1)(_RayWorker)
         actors = [remote_worker.remote(fn, initializer, initargs) for _ in range(n)]
+        # Every actor checks the inputs on its node and runs the initializer
+        # before any task is sent.
+        cwd, paths = os.getcwd(), [os.path.abspath(p) for p in inputs]
+        node_of = {}
+        for actor, ref in [(a, a.setup.remote(cwd, paths)) for a in actors]:
+            try:
+                info = ray.get(ref)
+            except Exception as exc:
+                raise _ray_failure("worker set-up (the batch's initializer)", exc, 0) from exc
+            if info["missing"]:
+                raise FileNotFoundError(
+                    f"Ray node {info['node'][:12]} (host {info['host']}) cannot see {info['missing'][0]}"
+                    + (f" (and {len(info['missing']) - 1} more input(s))" if len(info["missing"]) > 1 else "")
+                    + ": the ray backend needs the data on a filesystem that every node of the cluster mounts at "
+                      "the same path as this machine")
+            node_of[actor] = info["node"]
         queue = list(reversed(tasks))
         pending = {}
+        unseen = {}  # outputs a worker wrote that this machine has not seen yet
 
         def submit(actor):
             if queue:
                 task = queue.pop()
-                pending[actor.run.remote(task.args)] = (task, actor)
+                pending[actor.run.remote(task.args, [str(p) for p in task.outputs])] = (task, actor)
 
         for actor in actors:  # two in flight per actor hide the round trip
             submit(actor)
@@ -265,14 +364,17 @@ def _ray(fn, tasks, workers, initializer, initargs, on_done, address=None) -> No
             ref = ready[0]
             task, actor = pending.pop(ref)
             try:
-                result = ray.get(ref)
+                result, seen = ray.get(ref)
             except Exception as exc:
-                cause = getattr(exc, "cause", None) or exc
-                details = getattr(cause, "rote_traceback", "") or str(exc)
-                raise BatchError(task.key, cause, details, finished) from exc
+                raise _ray_failure(task.key, exc, finished) from exc
+            for p, there in zip(task.outputs, seen):
+                if there:
+                    unseen.setdefault(str(p), (task.key, node_of[actor], time.monotonic()))
             finished += 1
-            on_done(task, result)
+            on_done(task, result, node=node_of[actor])
             submit(actor)
+            _check_outputs_seen(unseen, grace=OUTPUT_GRACE_S)
+        _check_outputs_seen(unseen, grace=OUTPUT_GRACE_S, wait=True)
     finally:
         for actor in actors:
             try:
@@ -324,14 +426,15 @@ def add_backend_arguments(parser, *, workers_help: str | None = None) -> None:
                         help="where tasks run: process (a local process pool, the default), ray (a Ray cluster, "
                              "see --address; needs pip install 'rote[ray]') or serial (this process)")
     parser.add_argument("--address", default=None,
-                        help="with --backend ray: the cluster to join (e.g. auto, or ray://HEAD:10001); "
-                             "default: start a local Ray instance for this run")
+                        help="with --backend ray: the cluster to join (auto: the cluster this machine is a node "
+                             "of; HEAD:6379; or ray://HEAD:10001 through Ray Client); default: start a local Ray "
+                             "instance for this run. The nodes must see the data at the same paths as this machine")
 
 
 def run_batch(fn: Callable[..., Any], tasks: Iterable[Task], *, workers: int | None = None, backend: str | None = None,
               initializer: Callable | None = None, initargs: tuple = (), desc: str = "", progress: bool = True,
               on_result: Callable[[Task, Any], None] | None = None,
-              backend_options: dict | None = None) -> BatchResult:
+              backend_options: dict | None = None, inputs: Sequence = ()) -> BatchResult:
     """Run ``fn(*task.args)`` for every task whose outputs are not all there.
 
     `workers`: processes for the "process" backend (default: the CPU count);
@@ -341,6 +444,10 @@ def run_batch(fn: Callable[..., Any], tasks: Iterable[Task], *, workers: int | N
     `on_result(task, result)` is called in this process as tasks finish.
     `backend_options`: extra keyword arguments of the backend (for "ray":
     ``address``, the cluster to join; default a local instance).
+    `inputs`: files or folders the tasks read; a backend whose workers may
+    run on other machines (Ray) checks on every worker that they are there
+    before the first task, so that data missing from a node's filesystem is
+    a clear error rather than a failure deep inside a task.
     """
     tasks = list(tasks)
     keys = [t.key for t in tasks]
@@ -377,15 +484,20 @@ def run_batch(fn: Callable[..., Any], tasks: Iterable[Task], *, workers: int | N
     bar = tqdm(total=len(tasks), initial=len(out.skipped), desc=desc or None, unit="task", disable=not progress,
                dynamic_ncols=True)
 
-    def on_done(task, result):
+    def on_done(task, result, node=None):
         out.results[task.key] = result
+        if node is not None:
+            out.nodes[task.key] = node
         if on_result is not None:
             on_result(task, result)
         bar.update(1)
 
     try:
         n = None if workers is None else min(int(workers), len(todo))
-        BACKENDS[backend](fn, todo, n, initializer, initargs, on_done, **options)
+        run = BACKENDS[backend]
+        if inputs and "inputs" in inspect.signature(run).parameters:
+            options["inputs"] = [str(p) for p in inputs]
+        run(fn, todo, n, initializer, initargs, on_done, **options)
     finally:
         bar.close()
     return out

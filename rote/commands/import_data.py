@@ -24,7 +24,16 @@ def register(subparsers) -> None:
     p.add_argument("--ppscores", metavar="DIR", default=None,
                    help="PP-score files of the authors' code to take in (NNNNNN.npy for lyft-kitti, "
                         "<sample_token>.npy for the table formats): stored as DST/ppscore_authors/")
-    p.add_argument("--workers", type=int, default=1, help="scans written in parallel threads (default 1)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="scans written in parallel: threads (default 1), or with --backend ray Ray workers "
+                        "(default: the cluster's CPUs)")
+    p.add_argument("--backend", choices=("serial", "thread", "ray"), default=None,
+                   help="where the scans are written: threads of this process (thread, the default with --workers "
+                        "above 1; serial for one) or a Ray cluster (ray, see --address; its nodes must see SRC and "
+                        "--out at the same paths)")
+    p.add_argument("--address", default=None,
+                   help="with --backend ray: the cluster to join (auto, HOST:PORT or ray://HOST:10001); default: "
+                        "a local Ray instance for this run")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     g = p.add_argument_group("lyft-kitti")
     g.add_argument("--track-list", metavar="FILE", default=None,
@@ -57,8 +66,11 @@ def register(subparsers) -> None:
 def run(args) -> int:
     from ..data.importers import format_result, import_dataset
 
+    if args.address and args.backend != "ray":
+        raise ValueError("--address is the Ray cluster to join: give it with --backend ray")
     common = {"copy": args.copy, "skip_bad": args.skip_bad, "progress": not args.no_progress,
-              "workers": args.workers}
+              "workers": args.workers, "backend": args.backend,
+              "backend_options": {"address": args.address} if args.address else None}
     if args.format == "lyft-kitti":
         opts = {"track_list": args.track_list, "idx_info": args.idx_info, "kitti2nu": args.kitti2nu,
                 "class_map": args.class_map, "labels": args.labels, "ppscores": args.ppscores}

@@ -79,6 +79,8 @@ def run_dataset(args) -> int:
     done = len(res.scored) - len(res.computed)
     print(f"ppscore ({res.mode} mode, r = {args.radius} m): {len(res.scored)} scans scored"
           f"{f' ({done} already done)' if done else ''} in {res.seconds:.1f} s -> {res.output}")
+    if res.nodes:
+        print(f"  on Ray: {len(res.nodes)} scan(s) computed on {len(set(res.nodes.values()))} node(s)")
     if res.timings:
         print("  " + ", ".join(f"{k.replace('_s', '')} {v:.1f} s" for k, v in res.timings.items()))
     if res.dropped and res.mode == "authors":

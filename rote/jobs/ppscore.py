@@ -74,6 +74,7 @@ class JobResult:
     seconds: float
     timings: dict = field(default_factory=dict)
     report: dict | None = None
+    nodes: dict = field(default_factory=dict)  # frame id -> Ray node id of the scans computed on Ray
 
 
 class _Context:
@@ -156,7 +157,7 @@ def run_ppscore_job(root, *, mode: str = "map", radius: float = 0.3, split: str 
         raise ValueError("authors mode runs its scans on threads of this process; it takes no other backend")
     if mode == "map" and (backend not in (None, "thread") or backend_options):
         raise ValueError("map mode runs in this process (one shared index, scans on threads); "
-                         "use --mode reference to run on another backend such as a Ray cluster")
+                         "use --mode window to run on another backend such as a Ray cluster")
     radius = as_radius(radius)
     match_distance = as_radius(match_distance, "match_distance")
     horizon = as_radius(horizon, "horizon")
@@ -249,18 +250,20 @@ def run_ppscore_job(root, *, mode: str = "map", radius: float = 0.3, split: str 
             else:
                 res = run_batch(lambda p: 0, tasks, workers=1, progress=False)
         else:
-            if workers is None:
+            if workers is None and backend != "ray":  # Ray sizes itself: one worker per CPU of the cluster
                 workers = os.cpu_count() or 1
-            threads = num_threads if num_threads is not None else (1 if workers > 1 else None)
+            threads = num_threads if num_threads is not None else (1 if workers is None or workers > 1 else None)
             tq = time.perf_counter()
+            # What a worker reads: checked on every node of a Ray cluster first.
+            inputs = [ds.root / "traversals.json", out] + ([ds.path("velodyne", todo[0].key)] if todo else [])
             res = run_batch(_reference_task, tasks, workers=workers, initializer=_init_reference,
                             initargs=(str(ds.root.resolve()), split, match_distance, radius, horizon, step,
                                       str(out.resolve()), threads),
                             desc="ppscore (reference)", progress=progress, backend=backend,
-                            backend_options=backend_options)
+                            backend_options=backend_options, inputs=inputs)
             timings["query_s"] = time.perf_counter() - tq
         scored = [t.key for t in tasks]
-        result = JobResult(out, mode, scored, res.ran, dropped, time.perf_counter() - t0, timings)
+        result = JobResult(out, mode, scored, res.ran, dropped, time.perf_counter() - t0, timings, nodes=res.nodes)
         if report and ds.has("point_labels"):
             result.report = score_report(ds, scored, output=output)
             result.report.update(mode=mode, radius=radius, scans=len(scored), dropped=len(dropped))

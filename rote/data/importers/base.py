@@ -29,7 +29,7 @@ import json
 import os
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -222,6 +222,7 @@ class ImportResult:
     skipped: list  # (frame id, reason) of scans left out (--skip-bad)
     seconds: float
     notes: list = field(default_factory=list)
+    nodes: dict = field(default_factory=dict)  # frame id -> Ray node id of the scans written on Ray
 
 
 def _link_or_copy(src: Path, dst: Path, copy: bool) -> None:
@@ -274,17 +275,32 @@ def _settings_check(root: Path, manifest: dict) -> None:
 
 def write_layout(out, fmt: str, source, options: dict, records: list, *, traversal_order: list | None = None,
                  extras: dict | None = None, copy: bool = False, skip_bad: bool = False, progress: bool = True,
-                 workers: int = 1, ppscores: Callable[[ScanRecord], Path | None] | None = None,
+                 workers: int | None = 1, ppscores: Callable[[ScanRecord], Path | None] | None = None,
                  ppscore_name: str = "ppscore_authors", notes: list | None = None,
-                 skipped: list = ()) -> ImportResult:
+                 skipped: list = (), backend: str | None = None, backend_options: dict | None = None) -> ImportResult:
     """Write `records` as rote's layout under `out` (see the module docstring).
 
     `traversal_order`: traversal names in the order traversals.json lists
     them (default: first appearance). `extras`: more top-level fields of
     traversals.json. `ppscores(record)`: the path of an outside PP-score
     file for the scan (float32, one value per point of the raw scan), or
-    None; found files are checked and stored as ``ppscore_name/``."""
+    None; found files are checked and stored as ``ppscore_name/``.
+
+    The scans are written by `workers` threads of this process (``backend``
+    ``"serial"`` or ``"thread"``, the default) or on a Ray cluster
+    (``backend="ray"``, ``backend_options={"address": ...}``, `workers`
+    None for one per CPU of the cluster), whose nodes must see `source` and
+    `out` at the same paths. On Ray the labels are made here, from the
+    metadata already read, and each worker reads, converts and writes (or
+    links) the points and the outside PP-scores of its scans."""
     t0 = time.perf_counter()
+    if backend is None:
+        backend = "serial" if workers in (None, 1) else "thread"
+    if backend not in ("serial", "thread", "ray"):
+        raise ImportDataError(f"an import runs on backend 'serial', 'thread' or 'ray', not {backend!r} (its scan "
+                              "readers are closures over the source's metadata, which a process pool cannot take)")
+    if workers is None and backend != "ray":
+        workers = 1
     root = Path(out)
     if root.exists() and not root.is_dir():
         raise ImportDataError(f"{root} exists and is not a folder; choose another --out")
@@ -306,7 +322,7 @@ def write_layout(out, fmt: str, source, options: dict, records: list, *, travers
     skipped = [tuple(x) for x in skipped]
     bad_path = root / "import_skipped.json"
 
-    def do(rec: ScanRecord) -> str:
+    def do(rec: ScanRecord, labels_made: bool = False, made=None) -> str:
         vel = root / "velodyne" / f"{rec.frame_id}.bin"
         try:
             if rec.link is not None:
@@ -316,7 +332,9 @@ def write_layout(out, fmt: str, source, options: dict, records: list, *, travers
                 pts = check_points(rec.points(), rec.source)
                 n = len(pts)
                 write_velodyne(vel, pts.astype(np.float32))
-            labels = rec.labels() if rec.labels is not None else None
+            if labels_made and isinstance(made, ImportDataError):
+                raise made  # reading the labels failed in the driver (see below)
+            labels = made if labels_made else (rec.labels() if rec.labels is not None else None)
             if ppscores is not None:
                 src = ppscores(rec)
                 if src is not None:
@@ -337,9 +355,23 @@ def write_layout(out, fmt: str, source, options: dict, records: list, *, travers
         return "ok"
 
     tasks = [Task(r.frame_id, (r,), [root / "poses" / f"{r.frame_id}.txt"]) for r in records]
+    inputs = ()
+    if backend == "ray":
+        # A label reader may close over every table of the source: run it
+        # here and send the labels, not the tables, with each scan.
+        for t in tasks:
+            rec = t.args[0]
+            if not t.done():
+                try:
+                    made = rec.labels() if rec.labels is not None else None
+                except ImportDataError as exc:  # raised by the scan's task, as on the local backends
+                    made = exc
+                t.args = (replace(rec, labels=None), True, made)
+        first = next((t.args[0] for t in tasks if not t.done()), None)
+        inputs = [root] + ([first.link or first.source] if first is not None else [])
     try:
-        res = run_batch(do, tasks, workers=workers, backend="serial" if workers == 1 else "thread",
-                        desc=f"import {fmt}", progress=progress)
+        res = run_batch(do, tasks, workers=workers, backend=backend, backend_options=backend_options,
+                        desc=f"import {fmt}", progress=progress, inputs=inputs)
     except Exception as exc:
         cause = getattr(exc, "cause", None)
         if isinstance(cause, ImportDataError):
@@ -383,7 +415,7 @@ def write_layout(out, fmt: str, source, options: dict, records: list, *, travers
     atomic_write_text(root / "ImageSets" / "all.txt", "".join(f"{f}\n" for f in kept))
     return ImportResult(root, fmt, len(kept), len(travs), len(res.ran) - sum(1 for s in res.results.values()
                                                                              if s.startswith("skip:")),
-                        len(res.skipped), skipped, time.perf_counter() - t0, list(notes or []))
+                        len(res.skipped), skipped, time.perf_counter() - t0, list(notes or []), dict(res.nodes))
 
 
 def write_neighbours(path, frames: dict, *, source: str, rule: str) -> Path:
@@ -428,6 +460,8 @@ def format_result(res: ImportResult) -> str:
     if len(res.skipped) > 5:
         lines.append(f"  ... {len(res.skipped) - 5} more skipped (see {res.root / 'import_skipped.json'})")
     lines += [f"  {n}" for n in res.notes]
+    if res.nodes:
+        lines.append(f"  on Ray: {len(res.nodes)} scan(s) written on {len(set(res.nodes.values()))} node(s)")
     return "\n".join(lines)
 
 

@@ -153,7 +153,7 @@ def icp_align(source_files, source_poses, target_files, target_poses, *, voxel: 
 def import_kitti_odometry(src, out, *, sequences=None, poses_frame: str = "camera", align: str = "none",
                           match_distance: float = 3.0, min_overlap: float = 0.5, min_fitness: float = 0.6,
                           max_rmse: float = 0.3, copy: bool = False, skip_bad: bool = False, progress: bool = True,
-                          workers: int = 1):
+                          workers: int | None = 1, backend: str | None = None, backend_options: dict | None = None):
     src = Path(src)
     if not src.is_dir():
         raise ImportDataError(f"source folder not found: {src}")
@@ -253,4 +253,5 @@ def import_kitti_odometry(src, out, *, sequences=None, poses_frame: str = "camer
     if alignment:
         extras["alignment"] = alignment
     return write_layout(out, "kitti-odometry", src, options, records, traversal_order=names, extras=extras,
-                        copy=copy, skip_bad=skip_bad, progress=progress, workers=workers, notes=notes)
+                        copy=copy, skip_bad=skip_bad, progress=progress, workers=workers, notes=notes,
+                        backend=backend, backend_options=backend_options)

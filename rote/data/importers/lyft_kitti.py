@@ -194,7 +194,8 @@ def _training_dir(src: Path) -> Path:
 @holds_folder_lock("out")
 def import_lyft_kitti(src, out, *, track_list, idx_info=None, kitti2nu: bool = False, class_map=None,
                       labels: str = "label_2", ppscores=None, copy: bool = False, skip_bad: bool = False,
-                      progress: bool = True, workers: int = 1):
+                      progress: bool = True, workers: int | None = 1,
+                      backend: str | None = None, backend_options: dict | None = None):
     src = Path(src)
     if not src.is_dir():
         raise ImportDataError(f"source folder not found: {src}")
@@ -285,7 +286,8 @@ def import_lyft_kitti(src, out, *, track_list, idx_info=None, kitti2nu: bool = F
                else str(class_map), "labels": labels, "ppscores": None if pp_dir is None else str(pp_dir),
                "copy": bool(copy)}
     res = write_layout(out, "lyft-kitti", src, options, records, traversal_order=order, extras=extras, copy=copy,
-                       skip_bad=skip_bad, progress=progress, workers=workers,
+                       skip_bad=skip_bad, progress=progress, workers=workers, backend=backend,
+                       backend_options=backend_options,
                        ppscores=None if pp_dir is None else
                        (lambda r: (pp_dir / f"{r.frame_id}.npy") if (pp_dir / f"{r.frame_id}.npy").is_file() else None),
                        notes=notes, skipped=bad)

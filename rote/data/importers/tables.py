@@ -233,7 +233,8 @@ def _resolve_file(root: Path, filename: str) -> Path:
 @holds_folder_lock("out")
 def import_tables(flavour: str, src, out, *, tables=None, sweeps: bool = False, scenes=None, class_map=None,
                   channel: str = "LIDAR_TOP", ppscores=None, copy: bool = False, skip_bad: bool = False,
-                  progress: bool = True, workers: int = 1):
+                  progress: bool = True, workers: int | None = 1,
+                  backend: str | None = None, backend_options: dict | None = None):
     if flavour not in FLAVOURS:
         raise ImportDataError(f"unknown table flavour {flavour!r}; known: {', '.join(FLAVOURS)}")
     fl = FLAVOURS[flavour]
@@ -374,7 +375,8 @@ def import_tables(flavour: str, src, out, *, tables=None, sweeps: bool = False, 
               "tables": {"flavour": flavour, "folder": str(folder), "sweeps": bool(sweeps), "channel": channel},
               "sensor_to_ego": sensor_to_ego}
     return write_layout(out, flavour, src, options, records, traversal_order=order, extras=extras, copy=copy,
-                        skip_bad=skip_bad, progress=progress, workers=workers,
+                        skip_bad=skip_bad, progress=progress, workers=workers, backend=backend,
+                        backend_options=backend_options,
                         ppscores=None if pp_dir is None else pp_file, notes=notes, skipped=skipped)
 
 
