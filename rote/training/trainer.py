@@ -12,7 +12,7 @@ Run folder layout (``out``)::
     losses.png                the loss curves
 
 Under ``torchrun`` (:mod:`rote.training.distributed`) every process trains
-on its share of each epoch's shuffled scans (a ``DistributedSampler``
+on its share of each epoch's shuffled scans (:class:`GlobalBatchShare`,
 seeded by ``train.seed`` and the epoch) with ``train.batch_size`` scans per
 step, so the global batch is ``world_size x batch_size``; gradients are
 averaged across the processes (DistributedDataParallel). Rank 0 alone
@@ -274,6 +274,16 @@ def _distributed_section(world, batch_size: int, sync_bn: bool) -> str:
                                        "global_batch": world.world_size * int(batch_size), "sync_bn": bool(sync_bn)}})
 
 
+def _split_distributed(text: str) -> tuple[str, dict | None]:
+    """config.yaml's text without its ``distributed`` section, and the section."""
+    import yaml
+
+    head, sep, tail = text.partition("\ndistributed:")
+    if not sep:
+        return text, None
+    return head + "\n", yaml.safe_load("distributed:" + tail)["distributed"]
+
+
 def _check_same_run(cfg_path: Path, text: str) -> None:
     """Refuse a run folder that holds another config, or the same config
     trained by another number of processes (its schedule has other steps)."""
@@ -282,33 +292,54 @@ def _check_same_run(cfg_path: Path, text: str) -> None:
     old = cfg_path.read_text(encoding="utf-8")
     if old == text:
         return
-    config_of, section_of = (lambda s: s.split("\ndistributed:")[0]), (lambda s: s.partition("\ndistributed:")[2])
-    if config_of(old) == config_of(text):
-        import yaml
-
-        def said(section):
-            d = yaml.safe_load("distributed:" + section)["distributed"] if section else None
+    (old_cfg, old_section), (cfg, section) = _split_distributed(old), _split_distributed(text)
+    if old_cfg == cfg:
+        def said(d):
             return "1 process" if not d else (f"{d['world_size']} processes (global batch {d['global_batch']}"
                                               f"{', SyncBatchNorm' if d.get('sync_bn') else ''})")
-        raise ValueError(f"{cfg_path.parent} holds a run trained by {said(section_of(old))}, not "
-                         f"{said(section_of(text))}: resume it as it was launched, or use another --out")
+        raise ValueError(f"{cfg_path.parent} holds a run trained by {said(old_section)}, not {said(section)}: "
+                         "resume it as it was launched, or use another --out")
     raise ValueError(f"{cfg_path.parent} holds a run with a different config ({cfg_path}); use another --out")
 
 
+class GlobalBatchShare(torch.utils.data.DistributedSampler):
+    """A rank's share of the epoch's batches: the batches one process would
+    draw with a batch of ``world_size x batch_size`` (the same shuffle, seeded
+    by ``seed + epoch``), each cut into world_size contiguous pieces, piece r
+    to rank r. So step k of all ranks together is step k of that process,
+    scan for scan and in order. (torch's own DistributedSampler shuffles
+    with the same seed but not the same draws as a shuffling DataLoader.)"""
+
+    def __init__(self, data, batch_size: int, world, seed: int):
+        super().__init__(data, num_replicas=world.world_size, rank=world.rank, shuffle=True, seed=seed,
+                         drop_last=True)
+        self.batch_size = int(batch_size)
+
+    def _global_batches(self):
+        gen = torch.Generator().manual_seed(self.seed + self.epoch)
+        return torch.utils.data.DataLoader(range(len(self.dataset)), batch_size=self.batch_size * self.num_replicas,
+                                           shuffle=True, drop_last=True, generator=gen)
+
+    def __iter__(self):
+        lo = self.rank * self.batch_size
+        for batch in self._global_batches():
+            yield from batch[lo:lo + self.batch_size].tolist()
+
+    def __len__(self) -> int:
+        return len(self.dataset) // (self.batch_size * self.num_replicas) * self.batch_size
+
+
 def _loader(data, t, epoch: int, seed: int, world):
-    """The epoch's batches: one shuffle of every scan seeded by ``seed + epoch``;
-    in a data-parallel run each rank takes every world_size-th scan of it, so
-    step k of all ranks together covers the scans of step k of one process
-    whose batch is the global batch."""
-    gen = torch.Generator().manual_seed(seed + epoch)
+    """The epoch's batches, shuffled by a generator seeded by ``seed + epoch``;
+    in a data-parallel run, this rank's share of them (:class:`GlobalBatchShare`)."""
     if not world.distributed:
+        gen = torch.Generator().manual_seed(seed + epoch)
         return torch.utils.data.DataLoader(data, batch_size=t["batch_size"], shuffle=True, drop_last=True,
                                            collate_fn=collate, num_workers=t["workers"], generator=gen)
-    sampler = torch.utils.data.DistributedSampler(data, num_replicas=world.world_size, rank=world.rank,
-                                                  shuffle=True, seed=seed, drop_last=True)
+    sampler = GlobalBatchShare(data, t["batch_size"], world, seed)
     sampler.set_epoch(epoch)
     return torch.utils.data.DataLoader(data, batch_size=t["batch_size"], sampler=sampler, drop_last=True,
-                                       collate_fn=collate, num_workers=t["workers"], generator=gen)
+                                       collate_fn=collate, num_workers=t["workers"])
 
 
 def _data_parallel(model, device, sync_bn: bool):
