@@ -80,7 +80,10 @@ def _check_scan(det, where: str) -> dict:
             raise ValueError(f"{where}: missing field {key!r} (an OpenPCDet result needs frame_id, name, score, "
                              "boxes_lidar)")
     out = dict(det)  # unknown keys: the same objects, untouched
-    frame_key(det["frame_id"])
+    try:
+        frame_key(det["frame_id"])
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}") from None
     try:
         names = np.asarray(det["name"])
     except Exception:
@@ -219,22 +222,23 @@ def _from_npz(arrays: dict, path) -> list[dict]:
     fmt = arrays.get("__format__")
     if fmt is None or str(fmt) != _NPZ_FORMAT:
         raise ValueError(f"{path}: not a rote detections .npz (no __format__ = {_NPZ_FORMAT!r})")
-    counts = arrays["__counts__"].astype(np.int64)
-    if counts.ndim != 1 or (counts < 0).any():
-        raise ValueError(f"{path}: __counts__ must be a 1-D array of non-negative counts")
+    counts = arrays.get("__counts__")
+    if counts is None or counts.ndim != 1 or counts.dtype.kind not in "iu" or (counts < 0).any():
+        raise ValueError(f"{path}: __counts__ must be a 1-D array of non-negative whole counts")
+    counts = counts.astype(np.int64)
     offsets = np.concatenate([[0], np.cumsum(counts)])
     scans = [{} for _ in counts]
     for key, value in arrays.items():
         if key.startswith("box/"):
             name = key[4:]
-            if value.shape[0] != offsets[-1]:
-                raise ValueError(f"{path}: {key} has {value.shape[0]} rows for {offsets[-1]} boxes")
+            if value.ndim == 0 or value.shape[0] != offsets[-1]:
+                raise ValueError(f"{path}: {key} has {value.shape[0] if value.ndim else 'no'} rows for {offsets[-1]} boxes")
             for i, s in enumerate(scans):
                 s[name] = value[offsets[i]:offsets[i + 1]]
         elif key.startswith("scan/"):
             name = key[5:]
-            if value.shape[0] != len(scans):
-                raise ValueError(f"{path}: {key} has {value.shape[0]} rows for {len(scans)} scans")
+            if value.ndim == 0 or value.shape[0] != len(scans):
+                raise ValueError(f"{path}: {key} has {value.shape[0] if value.ndim else 'no'} rows for {len(scans)} scans")
             for i, s in enumerate(scans):
                 v = value[i]
                 s[name] = v.item() if isinstance(v, np.generic) else v

@@ -19,9 +19,7 @@
 from __future__ import annotations
 
 import hashlib
-import io
 import json
-import re
 import math
 import os
 import time
@@ -418,7 +416,6 @@ class PseudoLabels(list):
 
 
 _STATE: dict = {}
-_NPY_HEADER = re.compile(r"\{'descr': '<f4', 'fortran_order': False, 'shape': \((\d+),\), \}")
 
 
 def _init_worker(root: str, ppscore_dir: str, percentile: float, assignment: str, with_fbf: bool, metric: str,
@@ -430,30 +427,9 @@ def _init_worker(root: str, ppscore_dir: str, percentile: float, assignment: str
                   with_fbf=with_fbf, metric=metric, threads=num_threads)
 
 
-def _read_ppscore(path: Path) -> np.ndarray:
-    """A PP-score .npy file: the common case (1-D little-endian float32,
-    version 1 header) read without numpy's slow header parser."""
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise ValueError(f"{path}: cannot read ({exc})") from None
-    if raw[:8] == b"\x93NUMPY\x01\x00" and len(raw) >= 10:
-        hlen = int.from_bytes(raw[8:10], "little")
-        header = raw[10:10 + hlen].decode("latin1")
-        m = _NPY_HEADER.fullmatch(header.strip())
-        if m:
-            n = int(m.group(1))
-            body = raw[10 + hlen:]
-            if len(body) == 4 * n:
-                return np.frombuffer(body, "<f4")
-    try:
-        return np.load(io.BytesIO(raw), allow_pickle=False)
-    except Exception as exc:
-        raise ValueError(f"{path}: not a readable .npy file ({type(exc).__name__}: {exc})") from None
-
-
 def _scan_result(fid: str, boxes: np.ndarray, scores: np.ndarray, names: np.ndarray):
     from ._validate import as_points, as_threads
+    from .data.kitti import read_ppscore
 
     st = _STATE
     ds = st["ds"]
@@ -467,11 +443,7 @@ def _scan_result(fid: str, boxes: np.ndarray, scores: np.ndarray, names: np.ndar
             missing = True
         else:
             pts = as_points(ds.points(fid), str(ds.path("velodyne", fid)))
-            tau = _read_ppscore(path)
-            if tau.ndim != 1 or tau.shape[0] != len(pts):
-                raise ValueError(f"{path} has {tau.shape} PP-scores for a scan of {len(pts)} points "
-                                 f"({ds.path('velodyne', fid)}); recompute them with `rote ppscore`")
-            tau = _as_ppscore(tau, len(pts), str(path)).astype(np.float64)
+            tau = read_ppscore(path, len(pts)).astype(np.float64)
             if nb:
                 order = np.argsort(-scores, kind="stable")
                 b = as_lidar_boxes(boxes[order])

@@ -26,7 +26,10 @@ Checkpoints load through :func:`load_checkpoint_file`: ``torch.load`` with
 ``weights_only=True`` (tensors, containers and scalars only); a file that
 needs more is refused with a message that names it and the trust flag
 (``--trust-checkpoint``, ``trust=True``), which loads it with
-``weights_only=False`` and so may run its code.
+``weights_only=False`` and so may run its code. Before either, the CRC-32
+of every record of the checkpoint's zip archive is checked (torch.load does
+not check them), so a damaged file is refused rather than loaded with other
+weights.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ import io
 import os
 import pickle
 import re
+import zipfile
 
 import numpy as np
 
@@ -181,12 +185,23 @@ class _SafeUnpickler(pickle._Unpickler):
                 if isinstance(part, np.dtype):
                     self._ready_dtype(part)
             inst.__setstate__(state)
+            _check_characters(inst)
         else:
             inst.__setstate__(state)  # a new dtype nothing uses yet, checked before anything can
             self._plain_dtype(inst)
         del self._unbuilt[id(inst)]
 
     dispatch[pickle.BUILD[0]] = load_build
+
+
+def _check_characters(arr: np.ndarray) -> None:
+    """A str array's code points are characters (a damaged file can hold
+    others, on which every string operation fails with a SystemError)."""
+    if arr.dtype.kind == "U" and arr.size:
+        order = arr.dtype.byteorder if arr.dtype.byteorder in "<>" else "="
+        codes = np.ascontiguousarray(arr).view(f"{order}u4")
+        if codes.max() > 0x10FFFF:
+            raise ValueError(f"a str array holds the code point {int(codes.max()):#x}, which is no character")
 
 
 def _load(f, source: str):
@@ -214,6 +229,25 @@ def loads(data: bytes, source: str = "<bytes>"):
     return _load(io.BytesIO(data), source)
 
 
+def _check_archive(path: str) -> None:
+    """Check the CRC-32 that torch.save stores for every record of its zip
+    archive: torch.load does not, so a flipped byte in the weights would load
+    silently. Legacy (pickle, not zip) checkpoints carry none."""
+    if not zipfile.is_zipfile(path):
+        return
+    try:
+        with zipfile.ZipFile(path) as archive:
+            for info in archive.infolist():
+                if info.CRC == 0 and info.file_size:
+                    continue  # saved with torch's CRC-32 turned off (set_crc32_options)
+                with archive.open(info) as record:
+                    while record.read(1 << 20):
+                        pass
+    except Exception as exc:
+        raise ValueError(f"{path}: not a readable checkpoint (a damaged archive: {type(exc).__name__}: {exc})") \
+            from None
+
+
 _GLOBAL = re.compile(r"[Uu]nsupported (?:global: GLOBAL |GLOBAL |class )([\w.]+)")  # torch 2.0 to 2.13
 
 
@@ -227,6 +261,7 @@ def load_checkpoint_file(path, map_location="cpu", *, trust: bool = False):
     import torch
 
     path = os.fspath(path)
+    _check_archive(path)
     try:
         return torch.load(path, map_location=map_location, weights_only=not trust)
     except Exception as exc:

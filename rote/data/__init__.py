@@ -6,8 +6,8 @@ See :mod:`rote.data.kitti` for the file formats and
 
 from .dataset import Frame, KittiDataset
 from .kitti import (OBJECT_POINT_CLASSES, POINT_CLASS_IDS, POINT_CLASSES, Calibration, Labels, format_labels,
-                    read_calib, read_labels, read_point_labels, read_pose, read_velodyne, write_calib, write_labels,
-                    write_point_labels, write_pose, write_velodyne)
+                    read_calib, read_labels, read_point_labels, read_pose, read_ppscore, read_velodyne, write_calib,
+                    write_labels, write_point_labels, write_pose, write_velodyne)
 from .traversals import Traversal, TraversalSet, read_traversals, write_traversals
 
 __all__ = [
@@ -25,6 +25,7 @@ __all__ = [
     "read_labels",
     "read_point_labels",
     "read_pose",
+    "read_ppscore",
     "read_traversals",
     "read_velodyne",
     "write_calib",

@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .kitti import (Calibration, Labels, read_calib, read_labels, read_point_labels, read_pose, read_velodyne)
+from .kitti import (Calibration, Labels, read_calib, read_labels, read_point_labels, read_pose, read_ppscore,
+                    read_velodyne)
 from .traversals import TraversalSet, read_traversals
 
 
@@ -72,9 +73,10 @@ class KittiDataset:
                 have = sorted(p.stem for p in sets.glob("*.txt")) if sets.is_dir() else []
                 raise FileNotFoundError(f"split {split!r} not found: no {path}"
                                         + (f" (splits here: {', '.join(have)})" if have else " (no ImageSets/ folder)"))
-            self.frame_ids = [line.strip() for line in path.read_text().splitlines() if line.strip()]
+            self.frame_ids = _read_split(path)
         if not self.frame_ids:
-            raise ValueError(f"{self.root}: split {split!r} has no scans")
+            where = self.data_dir / "velodyne" if split is None else self.root / "ImageSets" / f"{split}.txt"
+            raise ValueError(f"{where}: split {split!r} has no scans")
         self._index = {f: i for i, f in enumerate(self.frame_ids)}
         self._traversals = None
 
@@ -139,14 +141,26 @@ class KittiDataset:
     def pose(self, frame_id) -> np.ndarray:
         return read_pose(self.path("poses", frame_id))
 
+    def num_points(self, frame_id) -> int | None:
+        """The scan's number of points, from the size of its velodyne file (None without one)."""
+        path = self.path("velodyne", frame_id)
+        return path.stat().st_size // 16 if path.is_file() else None
+
     def point_labels(self, frame_id) -> tuple[np.ndarray, np.ndarray]:
-        return read_point_labels(self.path("point_labels", frame_id))
+        path = self.path("point_labels", frame_id)
+        cls, inst = read_point_labels(path)
+        n = self.num_points(frame_id)
+        if n is not None and len(cls) != n:
+            raise ValueError(f"{path} has {len(cls)} labels for a scan of {n} points "
+                             f"({self.path('velodyne', frame_id)})")
+        return cls, inst
 
     def ppscore(self, frame_id, name: str = "ppscore") -> np.ndarray:
+        """The scan's PP-scores, checked against its number of points."""
         path = self.path(name, frame_id)
         if not path.is_file():
             raise FileNotFoundError(f"missing PP-scores: {path} (run `rote ppscore {self.root}`)")
-        return np.load(path, allow_pickle=False)
+        return read_ppscore(path, self.num_points(frame_id))
 
     @property
     def traversals(self) -> TraversalSet | None:
@@ -171,13 +185,26 @@ class KittiDataset:
             boxes = labels.select(keep).boxes_lidar(calib)
             names = labels.names[keep]
         pose = self.pose(fid) if self.path("poses", fid).is_file() else None
-        plabels = None
-        if self.path("point_labels", fid).is_file():
-            plabels = self.point_labels(fid)
-            if len(plabels[0]) != len(points):
-                raise ValueError(f"{self.path('point_labels', fid)} has {len(plabels[0])} labels "
-                                 f"for a scan of {len(points)} points")
+        plabels = self.point_labels(fid) if self.path("point_labels", fid).is_file() else None
         return Frame(fid, points, calib, labels, boxes, names, pose, plabels)
 
     def __repr__(self) -> str:
         return f"KittiDataset({str(self.root)!r}, split={self.split!r}, scans={len(self)})"
+
+
+def _read_split(path: Path) -> list:
+    """The frame ids of an ImageSets/*.txt file, one per line, each once."""
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not a text file (byte {exc.start} is not UTF-8)") from None
+    ids, seen = [], {}
+    for lineno, line in enumerate(text.splitlines(), 1):
+        fid = line.strip()
+        if not fid:
+            continue
+        if fid in seen:
+            raise ValueError(f"{path}:{lineno}: frame {fid!r} is listed twice (first on line {seen[fid]})")
+        seen[fid] = lineno
+        ids.append(fid)
+    return ids

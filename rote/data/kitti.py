@@ -19,10 +19,21 @@ rote's additions (same frame numbering):
 * ``point_labels/NNNNNN.bin``: one uint32 per point of the scan, in its point
   order: the class id (:data:`POINT_CLASSES`) in the low 16 bits and the
   instance id (0 = none) in the high 16 bits, as SemanticKITTI stores them.
+* ``ppscore/NNNNNN.npy``: the scan's PP-scores (``rote ppscore``), one float
+  in [0, 1] per point, in its point order.
+
+A file that breaks its format is a ValueError naming the file (a missing one
+a FileNotFoundError): sizes that are not whole records, text that is not
+UTF-8, NaN or inf anywhere, rotations that are not rotations, class ids and
+occlusion levels outside their sets, points farther than
+:data:`MAX_POINT_DISTANCE` (a corrupt file, or float64 values read as
+float32). See docs/reliability.md, "Broken files".
 """
 
 from __future__ import annotations
 
+import io
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -49,10 +60,41 @@ POINT_CLASS_IDS = {name: cid for cid, name in POINT_CLASSES.items()}
 OBJECT_POINT_CLASSES = (10, 11, 12)  # Car, Pedestrian, Cyclist
 
 
+# No LiDAR return is 10 km from its sensor: a larger coordinate in a scan
+# means a corrupt file (or float64 values read as float32).
+MAX_POINT_DISTANCE = 10_000.0
+# How far R^T R of a stored rotation may be from I (files keep 6+ digits).
+ROTATION_TOLERANCE = 1e-3
+
+
 def _require(path: Path, what: str) -> Path:
     if not path.is_file():
         raise FileNotFoundError(f"missing {what}: {path}")
     return path
+
+
+def _read_text(path: Path) -> str:
+    try:
+        return path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not a text file (byte {exc.start} is not UTF-8)") from None
+
+
+def _rotation_error(rot: np.ndarray) -> str | None:
+    """Why `rot` (3x3) is not a rotation, or None."""
+    err = float(np.abs(rot.T @ rot - np.eye(3)).max())
+    if err > ROTATION_TOLERANCE:
+        return f"R^T R differs from I by {err:.3g}"
+    if np.linalg.det(rot) < 0:
+        return "it is a reflection (determinant -1)"
+    return None
+
+
+def _whole_records(path: Path, record: int, what: str) -> int:
+    size = path.stat().st_size
+    if size % record:
+        raise ValueError(f"{path}: size {size} bytes is not a multiple of {record} ({what})")
+    return size // record
 
 
 # --------------------------------------------------------------------------- velodyne
@@ -61,10 +103,17 @@ def _require(path: Path, what: str) -> Path:
 def read_velodyne(path) -> np.ndarray:
     """float32 (N, 4): x y z intensity, LiDAR frame."""
     path = _require(Path(path), "velodyne scan")
-    raw = np.fromfile(path, dtype="<f4")
-    if raw.size % 4:
-        raise ValueError(f"{path}: size {raw.size * 4} bytes is not a multiple of 16 (float32 x y z intensity)")
-    return raw.reshape(-1, 4).astype(np.float32, copy=False)
+    _whole_records(path, 16, "float32 x y z intensity")
+    pts = np.fromfile(path, dtype="<f4").reshape(-1, 4).astype(np.float32, copy=False)
+    bad = ~np.isfinite(pts).all(axis=1)
+    if bad.any():
+        raise ValueError(f"{path}: point {int(np.flatnonzero(bad)[0])} has a NaN or inf value")
+    far = np.abs(pts[:, :3]).max(axis=1, initial=0.0) > MAX_POINT_DISTANCE
+    if far.any():
+        i = int(np.flatnonzero(far)[0])
+        raise ValueError(f"{path}: point {i} lies {np.abs(pts[i, :3]).max():.3g} m from the sensor, more than "
+                         f"{MAX_POINT_DISTANCE:g} m (a corrupt file, or float64 values read as float32)")
+    return pts
 
 
 def write_velodyne(path, points) -> Path:
@@ -101,6 +150,10 @@ class Calibration:
             if not np.isfinite(m).all():
                 raise ValueError(f"calibration {name} has non-finite values")
             setattr(self, name, m)
+        for name, rot in (("R0_rect", self.R0_rect), ("Tr_velo_to_cam", self.Tr_velo_to_cam[:, :3])):
+            why = _rotation_error(rot)
+            if why:
+                raise ValueError(f"calibration {name} is not a rotation ({why})")
 
     # LiDAR -> rectified camera as one 4x4 matrix.
     @property
@@ -165,17 +218,22 @@ def _wrap_angle(a):
 def read_calib(path) -> Calibration:
     path = _require(Path(path), "calibration file")
     mats = {}
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(_read_text(path).splitlines(), 1):
         line = line.strip()
         if not line:
             continue
         key, sep, rest = line.partition(":")
+        key = key.strip()
         if not sep:
             raise ValueError(f"{path}:{lineno}: expected 'NAME: values', got {line[:60]!r}")
+        if key in mats:
+            raise ValueError(f"{path}:{lineno}: {key} is given twice")
         try:
-            mats[key.strip()] = np.array([float(v) for v in rest.split()], dtype=np.float64)
+            mats[key] = np.array([float(v) for v in rest.split()], dtype=np.float64)
         except ValueError:
-            raise ValueError(f"{path}:{lineno}: non-numeric value in {key.strip()}") from None
+            raise ValueError(f"{path}:{lineno}: non-numeric value in {key}") from None
+        if not np.isfinite(mats[key]).all():
+            raise ValueError(f"{path}:{lineno}: {key} has a NaN or inf value")
     # Some converted sets name the matrices R_rect / Tr_velo_cam.
     aliases = {"R0_rect": ("R0_rect", "R_rect"), "Tr_velo_to_cam": ("Tr_velo_to_cam", "Tr_velo_cam")}
     found = {}
@@ -186,7 +244,10 @@ def read_calib(path) -> Calibration:
         if mats[key].size != shape[0] * shape[1]:
             raise ValueError(f"{path}: {key} has {mats[key].size} values, expected {shape[0] * shape[1]}")
         found[name] = mats.pop(key).reshape(shape)
-    return Calibration(found["P2"], found["R0_rect"], found["Tr_velo_to_cam"], extra=mats)
+    try:
+        return Calibration(found["P2"], found["R0_rect"], found["Tr_velo_to_cam"], extra=mats)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
 
 
 def write_calib(path, calib: Calibration) -> Path:
@@ -242,16 +303,20 @@ class Labels:
 def read_labels(path) -> Labels:
     path = _require(Path(path), "label file")
     rows = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(_read_text(path).splitlines(), 1):
         parts = line.split()
         if not parts:
             continue
         if len(parts) not in (15, 16):
             raise ValueError(f"{path}:{lineno}: a KITTI label line has 15 fields (16 with a score), got {len(parts)}")
         try:
-            rows.append((parts[0], [float(v) for v in parts[1:]]))
+            values = [float(v) for v in parts[1:]]
         except ValueError:
             raise ValueError(f"{path}:{lineno}: non-numeric field in {line[:60]!r}") from None
+        why = label_line_error(parts[0], values)
+        if why:
+            raise ValueError(f"{path}:{lineno}: {why}")
+        rows.append((parts[0], values))
     if not rows:
         return Labels.empty()
     if len({len(v) for _, v in rows}) != 1:
@@ -260,6 +325,19 @@ def read_labels(path) -> Labels:
     v = np.array([r for _, r in rows], dtype=np.float64)
     return Labels(names, v[:, 0], v[:, 1].astype(int), v[:, 2], v[:, 3:7], v[:, 7:10], v[:, 10:13], v[:, 13],
                   v[:, 14] if v.shape[1] == 15 else None)
+
+
+def label_line_error(name: str, values) -> str | None:
+    """Why the numbers of a KITTI label line (after the type) are out of
+    their ranges, or None: all finite, ``occluded`` a whole number in -1..3
+    (-1 for DontCare), sizes not negative (but DontCare's -1)."""
+    if not all(np.isfinite(values)):
+        return "a field is NaN or inf"
+    if values[1] != int(values[1]) or not -1 <= values[1] <= 3:
+        return f"occluded must be 0, 1, 2 or 3 (-1 for DontCare), got {values[1]:g}"
+    if name != "DontCare" and min(values[7:10]) < 0:
+        return f"negative box size (h w l = {' '.join(f'{v:g}' for v in values[7:10])})"
+    return None
 
 
 def format_labels(labels: Labels) -> str:
@@ -288,7 +366,7 @@ def read_pose(path) -> np.ndarray:
     """(4, 4) float64 sensor-to-world pose (rows of the file: 4 x 4, or 3 x 4)."""
     path = _require(Path(path), "pose file")
     try:
-        v = np.array(path.read_text().split(), dtype=np.float64)
+        v = np.array([float(t) for t in _read_text(path).split()], dtype=np.float64)
     except ValueError:
         raise ValueError(f"{path}: non-numeric value in the pose") from None
     if v.size not in (12, 16):
@@ -297,6 +375,11 @@ def read_pose(path) -> np.ndarray:
     pose[: v.size // 4] = v.reshape(-1, 4)
     if not np.isfinite(pose).all():
         raise ValueError(f"{path}: the pose has non-finite values")
+    if np.abs(pose[3] - [0, 0, 0, 1]).max() > ROTATION_TOLERANCE:
+        raise ValueError(f"{path}: the last row of a 4x4 pose must be 0 0 0 1, got {pose[3]}")
+    why = _rotation_error(pose[:3, :3])
+    if why:
+        raise ValueError(f"{path}: the pose's rotation is not a rotation ({why})")
     return pose
 
 
@@ -313,8 +396,15 @@ def write_pose(path, pose) -> Path:
 def read_point_labels(path) -> tuple[np.ndarray, np.ndarray]:
     """(class_id uint16 (N,), instance_id uint16 (N,)) of every point."""
     path = _require(Path(path), "point-label file")
+    _whole_records(path, 4, "one uint32 per point")
     raw = np.fromfile(path, dtype="<u4")
-    return (raw & 0xFFFF).astype(np.uint16), (raw >> 16).astype(np.uint16)
+    cls = (raw & 0xFFFF).astype(np.uint16)
+    unknown = ~np.isin(cls, list(POINT_CLASSES))
+    if unknown.any():
+        i = int(np.flatnonzero(unknown)[0])
+        raise ValueError(f"{path}: point {i} has class id {int(cls[i])}, not one of rote's point classes "
+                         f"({', '.join(map(str, POINT_CLASSES))})")
+    return cls, (raw >> 16).astype(np.uint16)
 
 
 def write_point_labels(path, class_id, instance_id) -> Path:
@@ -326,3 +416,44 @@ def write_point_labels(path, class_id, instance_id) -> Path:
         raise ValueError("class and instance ids must fit in 16 bits (0..65535)")
     packed = c.astype(np.uint32) | (i.astype(np.uint32) << 16)
     return atomic_write_bytes(path, packed.astype("<u4").tobytes())
+
+
+# --------------------------------------------------------------------------- PP-scores
+
+# The header numpy writes for a 1-D little-endian float32 array (what `rote ppscore` saves).
+_NPY_F4_HEADER = re.compile(r"\{'descr': '<f4', 'fortran_order': False, 'shape': \((\d+),\), \}")
+
+
+def _load_npy(path: Path, raw: bytes) -> np.ndarray:
+    """The array of a .npy file's bytes; the common case (1-D float32,
+    version 1 header) without numpy's slow header parser."""
+    if raw[:8] == b"\x93NUMPY\x01\x00" and len(raw) >= 10:
+        hlen = int.from_bytes(raw[8:10], "little")
+        m = _NPY_F4_HEADER.fullmatch(raw[10:10 + hlen].decode("latin1").strip())
+        if m and len(raw) - 10 - hlen == 4 * int(m.group(1)):
+            return np.frombuffer(raw[10 + hlen:], "<f4")
+    try:
+        return np.load(io.BytesIO(raw), allow_pickle=False)
+    except Exception as exc:
+        raise ValueError(f"{path}: not a readable .npy file ({type(exc).__name__}: {exc})") from None
+
+
+def read_ppscore(path, num_points: int | None = None) -> np.ndarray:
+    """The PP-scores of one scan (1-D float, one per point, each in [0, 1]);
+    `num_points`: the scan's number of points, which the file must match."""
+    path = _require(Path(path), "PP-score file")
+    tau = _load_npy(path, path.read_bytes())
+    if tau.ndim != 1 or tau.dtype.kind != "f":
+        raise ValueError(f"{path}: PP-scores are a 1-D float array, got shape {tau.shape} of {tau.dtype}")
+    if num_points is not None and len(tau) != num_points:
+        raise ValueError(f"{path} has {len(tau)} PP-scores for a scan of {num_points} points; "
+                         "recompute them with `rote ppscore`")
+    bad = ~np.isfinite(tau)
+    if bad.any():
+        raise ValueError(f"{path} has {int(bad.sum())} non-finite PP-score(s) (NaN or inf), first at point "
+                         f"{int(np.flatnonzero(bad)[0])}; recompute them with `rote ppscore`")
+    out = (tau < 0) | (tau > 1)
+    if out.any():
+        i = int(np.flatnonzero(out)[0])
+        raise ValueError(f"{path}: PP-score {float(tau[i]):.3g} at point {i} is outside [0, 1]")
+    return tau

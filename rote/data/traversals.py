@@ -100,7 +100,9 @@ def read_traversals(path) -> TraversalSet:
     if not path.is_file():
         raise FileNotFoundError(f"missing traversal metadata: {path}")
     try:
-        doc = json.loads(path.read_text())
+        doc = json.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not a text file (byte {exc.start} is not UTF-8)") from None
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: not valid JSON ({exc})") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("traversals"), list):
@@ -108,13 +110,29 @@ def read_traversals(path) -> TraversalSet:
     fmt = doc.get("format", FORMAT)
     if fmt != FORMAT:
         raise ValueError(f"{path}: unknown format {fmt!r} (this rote reads {FORMAT!r})")
-    travs = []
-    for i, t in enumerate(doc["traversals"]):
-        if not isinstance(t, dict) or "frames" not in t or "positions" not in t:
-            raise ValueError(f"{path}: traversal {i} needs 'frames' and 'positions'")
-        travs.append(Traversal(str(t.get("name", i)), t["frames"], t["positions"]))
-    extra = {k: v for k, v in doc.items() if k not in ("format", "traversals")}
-    return TraversalSet(travs, extra)
+    try:
+        travs = [_traversal_of(t, i) for i, t in enumerate(doc["traversals"])]
+        extra = {k: v for k, v in doc.items() if k not in ("format", "traversals")}
+        return TraversalSet(travs, extra)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+
+
+def _traversal_of(entry, i: int) -> Traversal:
+    """A traversal of traversals.json: frames a list of str, positions a list of [x, y, z] numbers."""
+    if not isinstance(entry, dict) or "frames" not in entry or "positions" not in entry:
+        raise ValueError(f"traversal {i} needs 'frames' and 'positions'")
+    name, frames, positions = entry.get("name", i), entry["frames"], entry["positions"]
+    if not isinstance(name, (str, int)) or isinstance(name, bool):
+        raise ValueError(f"traversal {i}: 'name' must be a str, got {name!r}")
+    if not isinstance(frames, list) or not all(isinstance(f, str) and f for f in frames):
+        raise ValueError(f"traversal {i}: 'frames' must be a list of frame ids (non-empty str)")
+    rows_ok = isinstance(positions, list) and all(
+        isinstance(p, list) and len(p) == 3 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in p)
+        for p in positions)
+    if not rows_ok:
+        raise ValueError(f"traversal {i}: 'positions' must be a list of [x, y, z] numbers")
+    return Traversal(str(name), frames, np.array(positions, dtype=np.float64).reshape(-1, 3))
 
 
 def write_traversals(path, traversals, **extra) -> Path:

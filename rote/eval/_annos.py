@@ -70,9 +70,12 @@ def collect(annos, what: str, fields: Sequence[str]) -> Batch:
             if f not in anno:
                 raise ValueError(f"{what}[{s}] has no '{f}' field (needed for this evaluation)")
             try:
-                arr = np.asarray(anno[f], dtype=np.float64)
+                arr = np.asarray(anno[f])
             except (TypeError, ValueError):
                 raise ValueError(f"{what}[{s}]['{f}'] must hold numbers") from None
+            if arr.size and arr.dtype.kind not in "fiub":  # no strings, objects or complex numbers cast quietly
+                raise ValueError(f"{what}[{s}]['{f}'] must hold real numbers, got dtype {arr.dtype}")
+            arr = arr.astype(np.float64)
             cols = FIELD_COLUMNS[f]
             if f == "boxes_lidar" and arr.ndim == 2 and arr.shape[1] > cols:
                 arr = arr[:, :cols]  # e.g. nuScenes boxes with velocities

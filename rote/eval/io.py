@@ -13,7 +13,9 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from ..data.kitti import label_line_error
 from ..safe_pickle import load_pickle
+from ._annos import FIELD_COLUMNS, collect
 
 __all__ = ["read_label_file", "read_label_dir", "read_result_pkl", "read_split", "read_annos", "align",
            "camera_to_lidar_approx"]
@@ -36,8 +38,7 @@ def read_label_file(path) -> dict:
     x y z rotation_y [score]`` per line. Files with a score column (results)
     give a ``score`` field; a file mixing both raises ValueError."""
     path = os.fspath(path)
-    with open(path, encoding="utf-8") as f:
-        lines = [ln.split() for ln in f.read().splitlines()]
+    lines = [ln.split() for ln in _read_text(path).splitlines()]
     rows = [(i + 1, ln) for i, ln in enumerate(lines) if ln]
     lengths = {len(ln) for _, ln in rows}
     if not rows:
@@ -53,6 +54,10 @@ def read_label_file(path) -> dict:
         values = np.array([[float(v) for v in ln[1:]] for _, ln in rows], dtype=np.float64)
     except ValueError as exc:
         raise ValueError(f"{path}: non-numeric field ({exc})") from None
+    for (lineno, ln), v in zip(rows, values):
+        why = label_line_error(ln[0], v)
+        if why:
+            raise ValueError(f"{path}:{lineno}: {why}")
     anno = {
         "name": np.array([ln[0] for _, ln in rows]),
         "truncated": values[:, 0],
@@ -69,14 +74,22 @@ def read_label_file(path) -> dict:
     return anno
 
 
+def _read_text(path: str) -> str:
+    with open(path, "rb") as f:
+        raw = f.read()
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not a text file (byte {exc.start} is not UTF-8)") from None
+
+
 def _stem(path: str) -> str:
     return os.path.splitext(os.path.basename(path))[0]
 
 
 def read_split(path) -> list[str]:
     """Frame ids, one per line (an ImageSets/*.txt file)."""
-    with open(os.fspath(path), encoding="utf-8") as f:
-        ids = [ln.strip() for ln in f if ln.strip()]
+    ids = [ln.strip() for ln in _read_text(os.fspath(path)).splitlines() if ln.strip()]
     if not ids:
         raise ValueError(f"{path}: the split file lists no frame ids")
     return ids
@@ -134,6 +147,8 @@ def read_result_pkl(path) -> list[dict]:
         annos.append(anno)
     if not annos:
         raise ValueError(f"{path}: the result file lists no scans")
+    # Shapes and finite values now, so that an error names the file.
+    collect(annos, path, [f for f in FIELD_COLUMNS if any(f in a for a in annos)])
     return annos
 
 

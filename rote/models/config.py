@@ -10,6 +10,7 @@ wrongly typed key is a ValueError naming it.
 from __future__ import annotations
 
 import copy
+import math
 import os
 from pathlib import Path
 
@@ -23,8 +24,10 @@ def _read_yaml(path: Path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"config file not found: {path}")
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except yaml.YAMLError as exc:
+        data = yaml.safe_load(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not a text file (byte {exc.start} is not UTF-8)") from None
+    except (yaml.YAMLError, ValueError) as exc:  # ValueError: e.g. a date such as 2024-13-01
         raise ValueError(f"{path}: not valid YAML ({exc})") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path}: a config is a mapping of sections, got {type(data).__name__}")
@@ -73,6 +76,8 @@ def _check(value, ref, where: str) -> None:
         if ref and isinstance(ref[0], dict):
             for i, item in enumerate(value):
                 _check(item, ref[0], f"{where}[{i}]")
+        else:
+            _check_list(value, ref, where)
     elif ref is None or value is None:
         # Keys whose reference is null (a global set abstraction's npoint) take null or a number.
         if value is not None and _kind(value) != "number":
@@ -81,6 +86,38 @@ def _check(value, ref, where: str) -> None:
             raise ValueError(f"config: {where} must not be null")
     elif _kind(value) != _kind(ref):
         raise ValueError(f"config: {where} must be a {_kind(ref)}, got {_kind(value)} ({value!r})")
+    elif _kind(value) == "number":
+        _check_number(value, ref, where)
+
+
+def _leaves(value, depth=0):
+    """(depth, value) of every non-list item of nested lists."""
+    for item in value:
+        if isinstance(item, list):
+            yield from _leaves(item, depth + 1)
+        else:
+            yield depth, item
+
+
+def _check_list(value: list, ref: list, where: str) -> None:
+    """A list of numbers or names (nested or not) like the shipped one: the
+    same nesting and kinds of items, numbers finite, whole where it has whole numbers."""
+    shape = {(d, _kind(v)) for d, v in _leaves(ref)}
+    whole = bool(shape) and all(isinstance(v, int) and not isinstance(v, bool) for _, v in _leaves(ref))
+    for d, v in _leaves(value):
+        if shape and (d, _kind(v)) not in shape:
+            want = " or ".join(sorted({k for _, k in shape}))
+            raise ValueError(f"config: {where} must be a list like {ref!r} ({want} items), got {value!r}")
+        if _kind(v) == "number":
+            _check_number(v, 0 if whole else 0.0, where)
+
+
+def _check_number(value, ref, where: str) -> None:
+    """Finite, and whole where the shipped config has a whole number (counts, sizes, seeds)."""
+    if not math.isfinite(value):
+        raise ValueError(f"config: {where} must be a finite number, got {value!r}")
+    if isinstance(ref, int) and not isinstance(value, int):
+        raise ValueError(f"config: {where} must be a whole number, got {value!r}")
 
 
 def _check_values(cfg: dict) -> None:

@@ -104,10 +104,40 @@ def load_checkpoint(path, map_location="cpu", trust=False) -> dict:
 
 
 def load_model(ckpt, map_location="cpu", trust=False):
-    """The model (PointRCNN or PV-RCNN) of a checkpoint dict or file (`trust`: see :func:`load_checkpoint`)."""
+    """The model (PointRCNN or PV-RCNN) of a checkpoint dict or file (`trust`: see :func:`load_checkpoint`).
+    A checkpoint whose config, weight names, shapes or dtypes do not fit, or
+    whose weights hold NaN or inf, is a ValueError naming it."""
+    source = "the checkpoint" if isinstance(ckpt, dict) else os.fspath(ckpt)
     if not isinstance(ckpt, dict):
         ckpt = load_checkpoint(ckpt, map_location, trust)
-    return detector_of_checkpoint(ckpt).model_class.from_checkpoint(ckpt, map_location)
+    det = detector_of_checkpoint(ckpt, source)
+    if not isinstance(ckpt.get("config"), dict) or not isinstance(ckpt.get("model"), dict):
+        raise ValueError(f"{source}: a rote checkpoint holds a 'config' dict and a 'model' dict of weights")
+    try:
+        model = det.model_class(ckpt["config"])
+    except ValueError as exc:
+        raise ValueError(f"{source}: {exc}") from None
+    _check_weights(ckpt["model"], model.state_dict(), source)
+    model.load_state_dict(ckpt["model"])
+    return model
+
+
+def _check_weights(weights: dict, expected: dict, source: str) -> None:
+    """The weights of a checkpoint fit the model its config builds: the same
+    names, shapes and dtypes, finite values."""
+    import torch
+
+    missing, unknown = sorted(set(expected) - set(weights)), sorted(set(weights) - set(expected))
+    if missing or unknown:
+        what = f"no weight {missing[0]!r}" if missing else f"an unknown weight {unknown[0]!r}"
+        raise ValueError(f"{source}: the weights do not fit the model of its config ({what})")
+    for name, want in expected.items():
+        got = weights[name]
+        if not isinstance(got, torch.Tensor) or got.shape != want.shape or got.dtype != want.dtype:
+            found = f"{tuple(got.shape)} {got.dtype}" if isinstance(got, torch.Tensor) else type(got).__name__
+            raise ValueError(f"{source}: weight {name!r} is {found}, the model needs {tuple(want.shape)} {want.dtype}")
+        if got.is_floating_point() and not torch.isfinite(got).all():
+            raise ValueError(f"{source}: weight {name!r} holds NaN or inf")
 
 
 __all__ = ["DETECTORS", "Detector", "detector_of_checkpoint", "detector_of_config", "get_detector",
