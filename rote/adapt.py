@@ -34,6 +34,10 @@ Run folder (``out``)::
 
 A rerun after a crash skips finished rounds and finished steps of the
 unfinished one (fine-tuning resumes from its last epoch checkpoint).
+
+Under torchrun every rank predicts its share of the scans and trains
+(:mod:`rote.training.distributed`); rank 0 alone refines, evaluates and
+writes the round's files while the others wait at a barrier.
 """
 
 from __future__ import annotations
@@ -55,9 +59,9 @@ def _eval_round(model_path, target, split, out_dir: Path, *, device, progress, b
     from .data import KittiDataset
     from .eval import io as eval_io
     from .eval.kitti import evaluate_by_range
-    from .io import load_detections, save_detections
+    from .io import load_detections
     from .models import load_model
-    from .training import predict
+    from .training import distributed, predict_to_file
 
     res_path = out_dir / "val_result.pkl"
     ds = KittiDataset(target, split)
@@ -65,8 +69,9 @@ def _eval_round(model_path, target, split, out_dir: Path, *, device, progress, b
         dets = load_detections(res_path)
     else:
         model = load_model(model_path, map_location=device or "cpu", trust=trust)
-        dets = predict(model, ds, batch_size=batch_size, device=device, progress=progress)
-        save_detections(dets, res_path)
+        dets = predict_to_file(model, ds, res_path, batch_size=batch_size, device=device, progress=progress)
+    if not distributed.current_world().is_main:
+        return {}  # rank 0 evaluates
     gt = eval_io.read_label_dir(ds.data_dir / "label_2", [str(d["frame_id"]) for d in dets])
     classes = sorted({str(n) for a in gt for n in a["name"]} & {"Car", "Pedestrian", "Cyclist"},
                      key=["Car", "Pedestrian", "Cyclist"].index) or ["Car"]
@@ -130,7 +135,7 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
     from .io import load_detections, save_detections
     from .models import load_model
     from .models.detectors import load_checkpoint, resolve_detector
-    from .training import predict, train
+    from .training import distributed, predict_to_file, train
 
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
@@ -177,6 +182,8 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
     else:
         atomic_write_text(spath, json.dumps(settings, indent=1))
 
+    world, _ = distributed.start(device)  # under torchrun: rank 0 writes, all ranks predict and train
+    progress = progress and world.is_main
     records = []
     r0 = out / "round_00"
     r0.mkdir(exist_ok=True)
@@ -184,9 +191,11 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
     if not done.is_file():
         ev = _eval_round(source_ckpt, target, val_split, r0, device=device, progress=progress, batch_size=batch_size,
                          trust=trust_checkpoint)
-        rec = {"round": 0, "model": str(source_ckpt), **ev, "time": time.time()}
-        atomic_write_text(done, json.dumps(rec, indent=1))
-        _log(out, rec)
+        if world.is_main:
+            rec = {"round": 0, "model": str(source_ckpt), **ev, "time": time.time()}
+            atomic_write_text(done, json.dumps(rec, indent=1))
+            _log(out, rec)
+    distributed.barrier()
     records.append(json.loads(done.read_text()))
     if progress:
         print(f"round 0 (source model):\n{records[-1]['table']}")
@@ -205,12 +214,13 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
             dets = load_detections(det_path)
         else:
             model = load_model(prev, map_location=device or "cpu", trust=trust_checkpoint)
-            dets = predict(model, tgt, frame_ids=train_ids, batch_size=batch_size, device=device, progress=progress)
-            save_detections(dets, det_path)
+            dets = predict_to_file(model, tgt, det_path, frame_ids=train_ids, batch_size=batch_size, device=device,
+                                   progress=progress)
         pseudo_path = rdir / "pseudo.pkl"
+        pseudo = None
         if pseudo_path.is_file():
             pseudo = load_detections(pseudo_path)
-        else:
+        elif world.is_main:
             report = ""
             if method == "rote-da":
                 from .refine import refine
@@ -228,6 +238,9 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
                 pseudo = _st3d_round(out, r)
             save_detections(pseudo, pseudo_path)
             atomic_write_text(rdir / "refine_report.txt", report + "\n")
+        distributed.barrier()
+        if pseudo is None:  # another rank: rank 0's pseudo-labels
+            pseudo = load_detections(pseudo_path)
         labels = _labels_dict(pseudo)
         ids = [f for f in train_ids if f in labels and (not use_fbs or tgt.path("ppscore", f).is_file())]
         if not ids:
@@ -241,17 +254,20 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
             ev = _eval_round(model_path, target, val_split, rdir, device=device, progress=progress,
                              batch_size=batch_size)
         n_pseudo = int(sum(len(d["name"]) for d in pseudo))
-        rec = {"round": r, "model": str(model_path), "detections": int(sum(len(d["name"]) for d in dets)),
-               "pseudo_labels": n_pseudo, "seconds": time.perf_counter() - t0, **ev, "time": time.time()}
-        atomic_write_text(done, json.dumps(rec, indent=1))
-        _log(out, rec)
-        records.append(rec)
+        if world.is_main:
+            rec = {"round": r, "model": str(model_path), "detections": int(sum(len(d["name"]) for d in dets)),
+                   "pseudo_labels": n_pseudo, "seconds": time.perf_counter() - t0, **ev, "time": time.time()}
+            atomic_write_text(done, json.dumps(rec, indent=1))
+            _log(out, rec)
+        distributed.barrier()
+        records.append(rec if world.is_main else json.loads(done.read_text()))
         if progress:
             print(f"round {r}: {n_pseudo} pseudo-labels\n{ev.get('table', '(not evaluated)')}")
-    try:
-        plot_rounds(records, out / "rounds.png", title=f"{method} on {Path(target).name}")
-    except Exception as exc:
-        print(f"(no plot: {exc})")
+    if world.is_main:
+        try:
+            plot_rounds(records, out / "rounds.png", title=f"{method} on {Path(target).name}")
+        except Exception as exc:
+            print(f"(no plot: {exc})")
     return records
 
 

@@ -76,6 +76,12 @@ def run(args) -> int:
                     max_scans=args.max_scans, device=args.device, progress=not args.no_progress,
                     source_counts=counts, source_scenes=scenes, lr=args.lr,
                     trust_checkpoint=args.trust_checkpoint, eval_rounds=args.eval_rounds)
+    from ..training import distributed
+
+    reports = distributed.current_world().is_main  # under torchrun: rank 0 reports
+    distributed.finish()
+    if not reports:
+        return 0
     print("\nround  " + "  ".join(f"{c:>10}" for c in records[0]["ap_bev_r40_strict"]) + "   (AP_BEV R40 strict, 0-80 m)")
     for rec in evaluated(records):
         aps = rec["ap_bev_r40_strict"]
