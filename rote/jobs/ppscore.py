@@ -104,6 +104,7 @@ class _Context:
         self.travelled = [np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
                           for p in self.xy]
         self.match_distance = match_distance
+        self.bounds = None  # frame id -> world x-y bounds of its points, for map mode's tiles
 
     def plan(self, frame_id: str) -> ScanPlan:
         t, _ = self.travs.locate(frame_id)
@@ -223,30 +224,7 @@ def run_ppscore_job(root, *, mode: str = "map", radius: float = 0.3, split: str 
         todo = [t for t in tasks if not t.done()]
         if mode == "map":
             if todo:
-                tb = time.perf_counter()
-                index = _build_map(ctx, radius, num_threads, progress)
-                timings["build_s"] = time.perf_counter() - tb
-
-                # Scans in parallel threads, one core each (the C++ core releases
-                # the GIL): no idle cores while a scan is read or saved.
-                if workers is None:
-                    workers = os.cpu_count() or 1
-                per_scan = 1 if num_threads is None else num_threads
-
-                def score(plan: ScanPlan) -> int:
-                    q = _to_world(ds.points(plan.frame_id), ctx.poses[plan.frame_id])
-                    counts = index.counts(q, num_threads=per_scan)
-                    # The scan's own traversal (and any that never comes near)
-                    # is left out of the entropy (SPEC 1).
-                    tau = pp.entropy_score(np.ascontiguousarray(counts[:, plan.others]))
-                    atomic_save_npy(out / f"{plan.frame_id}.npy", tau.astype(np.float32))
-                    return len(tau)
-
-                tq = time.perf_counter()
-                res = run_batch(score, tasks, workers=workers, backend="thread", desc="ppscore (map)",
-                                progress=progress)
-                timings["query_s"] = time.perf_counter() - tq
-                del index
+                res = _run_map(ctx, tasks, todo, out, radius, workers, num_threads, progress, timings)
             else:
                 res = run_batch(lambda p: 0, tasks, workers=1, progress=False)
         else:
@@ -279,22 +257,106 @@ def _to_world(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return xyz.astype(np.float32)
 
 
-def _build_map(ctx: _Context, radius: float, num_threads, progress: bool) -> pp.TraversalIndex:
+# Map mode holds every traversal's points at once up to this many (about
+# 1.5 GB with the index). A larger dataset is scored tile by tile: a tile's
+# map holds only the points that can be within the radius of its scans'
+# points, so memory stays that of a tile however long the drives are, and
+# the scores are the same.
+MAP_POINTS = 60_000_000
+MAP_TILE = 250.0  # metres: the side of a square tile of scan positions
+
+
+def _run_map(ctx: _Context, tasks: list, todo: list, out: Path, radius: float, workers, num_threads, progress: bool,
+             timings: dict):
+    """Score the scans of `todo` against the map (per tile when the dataset
+    is large); returns the batch result of the scans computed."""
+    from tqdm import tqdm
+
+    from ..batch import BatchResult
+
+    # Scans in parallel threads, one core each (the C++ core releases the
+    # GIL): no idle cores while a scan is read or saved.
+    workers = (os.cpu_count() or 1) if workers is None else workers
+    per_scan = 1 if num_threads is None else num_threads
+    tiles = _map_tiles(ctx, [t.args[0] for t in todo], radius)
+    res = BatchResult()
+    timings.update(build_s=0.0, query_s=0.0, tiles=len(tiles))
+    for region, plans in tqdm(tiles, desc="ppscore (map): tiles", unit="tile", disable=not progress or len(tiles) < 2):
+        tb = time.perf_counter()
+        index = _build_map(ctx, radius, num_threads, progress and len(tiles) < 2, region)
+        timings["build_s"] += time.perf_counter() - tb
+
+        def score(plan: ScanPlan, index=index) -> int:
+            q = _to_world(ctx.ds.points(plan.frame_id), ctx.poses[plan.frame_id])
+            counts = index.counts(q, num_threads=per_scan)
+            # The scan's own traversal (and any that never comes near) is
+            # left out of the entropy (SPEC 1).
+            tau = pp.entropy_score(np.ascontiguousarray(counts[:, plan.others]))
+            atomic_save_npy(out / f"{plan.frame_id}.npy", tau.astype(np.float32))
+            return len(tau)
+
+        mine = {p.frame_id for p in plans}
+        tq = time.perf_counter()
+        part = run_batch(score, [t for t in tasks if t.key in mine] if region is not None else tasks,
+                         workers=workers, backend="thread", desc="ppscore (map)", progress=progress and region is None)
+        timings["query_s"] += time.perf_counter() - tq
+        res.results.update(part.results)
+        del index
+    return res
+
+
+def _map_tiles(ctx: _Context, plans: list, radius: float) -> list:
+    """(region, plans) pairs: one with region None (the whole map) when the
+    traversals hold at most MAP_POINTS points, else one per MAP_TILE square
+    of scan positions, its region the world x-y bounds (xmin, ymin, xmax,
+    ymax) of its scans' points widened by twice the radius."""
+    total = sum(ctx.ds.num_points(f) or 0 for f in ctx.travs.frames)
+    if total <= MAP_POINTS:
+        return [(None, plans)]
+    if ctx.bounds is None:
+        ctx.bounds = {f: _world_bounds(ctx.ds.points(f), ctx.poses[f]) for f in ctx.travs.frames}
+    cells = {}
+    for p in plans:
+        cell = tuple(np.floor(ctx.poses[p.frame_id][:2, 3] / MAP_TILE).astype(int).tolist())
+        cells.setdefault(cell, []).append(p)
+    tiles = []
+    for group in cells.values():
+        b = np.array([ctx.bounds[p.frame_id] for p in group])
+        tiles.append((np.concatenate([b[:, :2].min(0) - 2 * radius, b[:, 2:].max(0) + 2 * radius]), group))
+    return tiles
+
+
+def _world_bounds(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """(xmin, ymin, xmax, ymax) of a scan's points in world coordinates (its position for an empty scan)."""
+    xy = _to_world(points, pose)[:, :2] if len(points) else pose[None, :2, 3]
+    return np.concatenate([xy.min(0), xy.max(0)]).astype(np.float64)
+
+
+def _build_map(ctx: _Context, radius: float, num_threads, progress: bool, region=None) -> pp.TraversalIndex:
     """Every traversal's frames in world coordinates, one column each of a
     single rote.TraversalIndex (one shared grid: a query looks its cells up
     once for all traversals, which measured 1.6x faster than one grid per
-    traversal even though the scan's own column is counted and dropped)."""
+    traversal even though the scan's own column is counted and dropped).
+    With `region` (xmin, ymin, xmax, ymax): only the frames and points inside it."""
     from tqdm import tqdm
 
     clouds = []
     eye = np.eye(4)
     for t in tqdm(ctx.travs, desc="ppscore (map): index traversals", unit="trav", disable=not progress):
-        frames = [ctx.ds.points(f) for f in t.frames]
-        poses = np.array([ctx.poses[f] for f in t.frames]).reshape(-1, 4, 4)
+        fids = t.frames if region is None else [f for f in t.frames if _overlaps(ctx.bounds[f], region)]
+        frames = [ctx.ds.points(f) for f in fids]
+        poses = np.array([ctx.poses[f] for f in fids]).reshape(-1, 4, 4)
         cloud = (pp.aggregate_traversal(frames, poses, eye, num_threads=num_threads) if frames
                  else np.zeros((0, 3), np.float32))
+        if region is not None:
+            cloud = cloud[(cloud[:, 0] >= region[0]) & (cloud[:, 1] >= region[1]) & (cloud[:, 0] <= region[2])
+                          & (cloud[:, 1] <= region[3])]
         clouds.append(cloud)
     return pp.TraversalIndex(clouds, radius, num_threads=num_threads)
+
+
+def _overlaps(a, b) -> bool:
+    return a[0] <= b[2] and b[0] <= a[2] and a[1] <= b[3] and b[1] <= a[3]
 
 
 # --------------------------------------------------------------------------- reference mode
@@ -382,6 +444,13 @@ def score_report(ds: KittiDataset, frames, *, output: str = "ppscore", max_point
     info = _instance_groups(ds)
     taus, cats = [], []
     cat_ids = {"background": 0}
+    # The sample is drawn before the scans are read and taken scan by scan,
+    # so that memory does not grow with the dataset (every score file holds
+    # one score per point of its scan: ds.ppscore checks).
+    total = sum(ds.num_points(f) or 0 for f in frames)
+    keep = (np.sort(np.random.default_rng(seed).choice(total, max_points, replace=False)) if total > max_points
+            else None)
+    start = 0
     for f in frames:
         tau = ds.ppscore(f, output)
         cls, inst = ds.point_labels(f)
@@ -403,14 +472,14 @@ def score_report(ds: KittiDataset, frames, *, output: str = "ppscore", max_point
                     key = f"{names[ci]}:persistent" if ii in info["persistent"] and ci == car else names[ci]
                 codes[j] = cat_ids.setdefault(key, len(cat_ids))
             cat[obj] = codes[inv.ravel()]
+        if keep is not None:
+            mine = keep[np.searchsorted(keep, start):np.searchsorted(keep, start + len(tau))] - start
+            tau, cat = tau[mine], cat[mine]
+        start += len(cls)
         taus.append(tau)
         cats.append(cat)
     tau = np.concatenate(taus) if taus else np.zeros(0, np.float32)
     cat = np.concatenate(cats) if cats else np.zeros(0, np.int32)
-    total = len(tau)
-    if len(tau) > max_points:
-        keep = np.sort(np.random.default_rng(seed).choice(len(tau), max_points, replace=False))
-        tau, cat = tau[keep], cat[keep]
     code_name = {v: k for k, v in cat_ids.items()}
     bg = cat == 0
     out = {"points": int(len(tau)), "total_points": int(total), "sampled": bool(total > len(tau)),
