@@ -692,8 +692,9 @@ def refine(detections, dataset, *, fbf=True, pof=True, beta=0.333, percentile=20
     try:
         res = run_batch(_refine_chunk, tasks, workers=workers, backend=backend,
                         backend_options={"address": address} if address else None, initializer=_init_worker,
-                        initargs=(str(ds.root), str(ppscore_dir), q, assignment, fbf, metric, threads),
-                        desc="refine", progress=progress)
+                        initargs=(str(ds.root.resolve()), str(ppscore_dir), q, assignment, fbf, metric, threads),
+                        desc="refine", progress=progress,
+                        inputs=[ds.path("velodyne", frames[0]), ds.data_dir / ppscore_dir] if fbf and frames else [])
     except BatchError as exc:
         cause = exc.cause
         where = f"; {work} keeps the finished chunks, rerun to resume" if work is not None else ""
@@ -825,4 +826,6 @@ def refine(detections, dataset, *, fbf=True, pof=True, beta=0.333, percentile=20
     if work is not None:
         report.timings["chunks_resumed"] = len(res.skipped)
         report.timings["chunks_computed"] = len(res.ran)
+    if res.nodes:  # the Ray nodes the chunks ran on
+        report.timings["ray_nodes"] = len(set(res.nodes.values()))
     return PseudoLabels(out, report, decisions)
