@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import rote
+from _references import ref_transform, ref_voxel  # the numpy reference
 
 ATOL = 2e-5  # float32 rounding of coordinates up to ~100 m
 
@@ -43,42 +44,6 @@ def yaw_pose(yaw, t) -> np.ndarray:
     m[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
     m[:3, 3] = t
     return m
-
-
-def ref_transform(frames, poses, reference_pose, max_range=None, ego_box=None):
-    """Concatenated (M, 3) float64 reference-frame points, and per-point keep decisions."""
-    to_ref = np.linalg.inv(np.asarray(reference_pose, np.float64))
-    parts = []
-    for f, pose in zip(frames, poses):
-        p = np.asarray(f)[:, :3].astype(np.float32).astype(np.float64)
-        keep = np.ones(len(p), bool)
-        if ego_box is not None:
-            hx, hy = np.broadcast_to(np.asarray(ego_box, np.float64), (2,))
-            keep &= ~((np.abs(p[:, 0]) < hx) & (np.abs(p[:, 1]) < hy))
-        hom = np.concatenate([p, np.ones((len(p), 1))], axis=1)
-        w = (to_ref @ np.asarray(pose, np.float64) @ hom.T).T[:, :3]
-        if max_range is not None:
-            keep &= w[:, 0] ** 2 + w[:, 1] ** 2 <= max_range ** 2
-        parts.append(w[keep])
-    return np.concatenate(parts) if parts else np.empty((0, 3))
-
-
-def ref_voxel(cloud, voxel):
-    """First-seen-order centroids of the voxels floor((p - lo) / v), lo = min corner."""
-    p = np.asarray(cloud, np.float32).astype(np.float64)
-    if len(p) == 0:
-        return np.empty((0, 3)), np.empty((0, 3), np.int64), np.empty(0, np.int64)
-    lo = p.min(axis=0)
-    keys = np.floor((p - lo) * (1.0 / voxel)).astype(np.int64)
-    uniq, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
-    inverse = inverse.ravel()
-    rank = np.empty(len(first), np.int64)
-    rank[np.argsort(first, kind="stable")] = np.arange(len(first))  # first-seen order
-    vid = rank[inverse]
-    n = len(first)
-    counts = np.bincount(vid, minlength=n)
-    cent = np.stack([np.bincount(vid, weights=p[:, a], minlength=n) for a in range(3)], axis=1) / counts[:, None]
-    return cent, uniq[np.argsort(first, kind="stable")], vid
 
 
 def make_frames(seed, F=4, m=400, extent=30.0, with_extra=True):

@@ -7,44 +7,12 @@ import numpy as np
 import pytest
 
 shapely = pytest.importorskip("shapely")
-from shapely.geometry import Polygon  # noqa: E402
 
 from rote import boxes as B  # noqa: E402
+from _references import ref_box_iou, ref_matrix, ref_nms, ref_points_in_boxes, ref_rect_iou  # noqa: E402
 
 
-# ---------------------------------------------------------------- references
-
-def rect_polygon(cx, cy, w, h, theta):
-    c, s = math.cos(theta), math.sin(theta)
-    pts = []
-    for lx, ly in ((-w / 2, -h / 2), (w / 2, -h / 2), (w / 2, h / 2), (-w / 2, h / 2)):
-        pts.append((cx + c * lx - s * ly, cy + s * lx + c * ly))
-    return Polygon(pts)
-
-
-def ref_rect_iou(a, b):
-    if a[2] <= 0 or a[3] <= 0 or b[2] <= 0 or b[3] <= 0:
-        return 0.0
-    pa, pb = rect_polygon(*a), rect_polygon(*b)
-    inter = pa.intersection(pb).area
-    return inter / (pa.area + pb.area - inter)
-
-
-def ref_box_iou(a, b, three_d):
-    ra = (a[0], a[1], a[3], a[4], a[6])
-    rb = (b[0], b[1], b[3], b[4], b[6])
-    if not three_d:
-        return ref_rect_iou(ra, rb)
-    if min(a[3], a[4], a[5], b[3], b[4], b[5]) <= 0:
-        return 0.0
-    inter = rect_polygon(*ra).intersection(rect_polygon(*rb)).area
-    h = max(0.0, min(a[2] + a[5] / 2, b[2] + b[5] / 2) - max(a[2] - a[5] / 2, b[2] - b[5] / 2))
-    iv = inter * h
-    return iv / (a[3] * a[4] * a[5] + b[3] * b[4] * b[5] - iv)
-
-
-def ref_matrix(fn, a, b, *args):
-    return np.array([[fn(x, y, *args) for y in b] for x in a]).reshape(len(a), len(b))
+# ------------------------------------------------------------------ helpers
 
 
 def random_rects(rng, n, spread=6.0):
@@ -225,17 +193,6 @@ def test_empty_and_bad_input():
 
 # ------------------------------------------------------------ points in boxes
 
-def ref_points_in_boxes(points, boxes):
-    pts = points.astype(np.float64)
-    inside = np.zeros((len(pts), len(boxes)), dtype=bool)
-    for k, (x, y, z, dx, dy, dz, h) in enumerate(boxes):
-        c, s = math.cos(h), math.sin(h)
-        ddx, ddy = pts[:, 0] - x, pts[:, 1] - y
-        lx = ddx * c + ddy * s
-        ly = -ddx * s + ddy * c
-        inside[:, k] = (np.abs(pts[:, 2] - z) <= dz / 2) & (np.abs(lx) < dx / 2) & (np.abs(ly) < dy / 2)
-    return inside
-
 
 def test_points_in_boxes_random():
     rng = np.random.default_rng(5)
@@ -297,15 +254,6 @@ def test_points_in_boxes_edge_cases():
 
 
 # ------------------------------------------------------------------------ NMS
-
-def ref_nms(boxes, scores, thr, three_d):
-    iou = np.array([[ref_box_iou(a, b, three_d) for b in boxes] for a in boxes])
-    order = sorted(range(len(boxes)), key=lambda i: (-scores[i], i))
-    keep = []
-    for i in order:
-        if all(iou[i, k] <= thr for k in keep):
-            keep.append(i)
-    return keep
 
 
 @pytest.mark.parametrize("mode", ["bev", "3d"])

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from rote.eval import distance
+from _references import ref_ap  # SPEC 6.3 with Python loops
 
 CAR1 = ([1.0, 1.0, 1.0, 4.0, 2.0, 1.5, 0.0], 1.0)
 CAR2 = ([3.0, 3.0, 1.0, 4.0, 2.0, 1.5, 0.0], 0.7)
@@ -34,47 +35,7 @@ def test_nuscenes_devkit_values(gt, dt, expected):
     assert res.map((0, 80)) == pytest.approx(expected, abs=1e-4)
 
 
-# ------------------------------------------------------------ reference
-
-def ref_ap(gt, dt, cls, th, lo, hi):
-    """SPEC 6.3, step by step, with Python loops."""
-    def dist(b):
-        return float(np.hypot(b[0], b[1]))
-
-    gts = {s: [b for n, b in zip(g["name"], g["boxes_lidar"]) if n.lower() == cls and lo <= dist(b) < hi]
-           for s, g in enumerate(gt)}
-    preds = []
-    for s, d in enumerate(dt):
-        for n, b, sc in zip(d["name"], d["boxes_lidar"], d["score"]):
-            if n.lower() == cls and lo <= dist(b) < hi:
-                preds.append((sc, len(preds), s, b))
-    npos = sum(len(v) for v in gts.values())
-    if npos == 0 or not preds:
-        return 0.0
-    preds.sort(key=lambda p: (p[0], p[1]), reverse=True)  # by score, ties: later first
-    taken = set()
-    hits = []
-    for _, _, s, b in preds:
-        best, best_d = None, np.inf
-        for i, g in enumerate(gts[s]):
-            if (s, i) in taken:
-                continue
-            d = float(np.hypot(g[0] - b[0], g[1] - b[1]))
-            if d < best_d:
-                best, best_d = i, d
-        hit = best is not None and best_d < th
-        if hit:
-            taken.add((s, best))
-        hits.append(1.0 if hit else 0.0)
-    if not any(hits):
-        return 0.0
-    tp = np.cumsum(hits)
-    fp = np.cumsum(1 - np.array(hits))
-    prec = tp / (tp + fp)
-    rec = tp / npos
-    grid = np.linspace(0, 1, 101)
-    p = np.interp(grid, rec, prec, right=0)[11:]
-    return float(np.mean(np.maximum(p - 0.1, 0.0)) / 0.9)
+# ------------------------------------------------------------ random scenes
 
 
 def random_scenes(seed, num_scans=40):

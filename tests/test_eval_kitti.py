@@ -10,16 +10,14 @@ import numpy as np
 import pytest
 
 shapely = pytest.importorskip("shapely")
-from shapely.geometry import Polygon  # noqa: E402
 
 from rote import cli  # noqa: E402
 from rote.eval import io, kitti  # noqa: E402
+from _references import Reference, to_anno  # noqa: E402  (the slow reference)
 
 CLASSES = ("Car", "Pedestrian", "Cyclist")
-LEVELS = {"easy": (40, 0, 0.15), "moderate": (25, 1, 0.30), "hard": (25, 2, 0.50)}
 STRICT = {"car": 0.7, "pedestrian": 0.5, "cyclist": 0.5}
 LOOSE_3D = {"car": 0.5, "pedestrian": 0.25, "cyclist": 0.25}
-NEIGHBOUR = {"car": "van", "pedestrian": "person_sitting"}
 
 
 # ------------------------------------------------------------ random scenes
@@ -81,201 +79,6 @@ def random_scenes(seed, num_scans=30, max_gt=12):
         gts.append(to_anno(rows, False))
         dts.append(to_anno(det, True))
     return gts, dts
-
-
-def to_anno(rows, with_score):
-    anno = {
-        "name": np.array([r["name"] for r in rows], dtype="<U16"),
-        "truncated": np.array([r.get("trunc", 0.0) for r in rows], dtype=float),
-        "occluded": np.array([r.get("occ", 0.0) for r in rows], dtype=float),
-        "alpha": np.array([r["alpha"] for r in rows], dtype=float),
-        "bbox": np.array([r["bbox"] for r in rows], dtype=float).reshape(-1, 4),
-        "dimensions": np.array([r["dims"] for r in rows], dtype=float).reshape(-1, 3),
-        "location": np.array([r["loc"] for r in rows], dtype=float).reshape(-1, 3),
-        "rotation_y": np.array([r["ry"] for r in rows], dtype=float),
-    }
-    if with_score:
-        anno["score"] = np.array([r["score"] for r in rows], dtype=float)
-    return anno
-
-
-# ------------------------------------------------- slow reference (the doc)
-
-def footprint(loc, dims, ry):
-    """Camera x-z footprint: corners R_y(ry) (+-l/2, 0, +-w/2) + location."""
-    l, _, w = dims
-    c, s = math.cos(ry), math.sin(ry)
-    pts = []
-    for ox, oz in ((l / 2, w / 2), (l / 2, -w / 2), (-l / 2, -w / 2), (-l / 2, w / 2)):
-        pts.append((loc[0] + c * ox + s * oz, loc[2] - s * ox + c * oz))
-    return Polygon(pts)
-
-
-def ref_overlap(metric, g, gi, d, di):
-    if metric == "bbox":
-        a, b = d["bbox"][di], g["bbox"][gi]
-        iw = min(a[2], b[2]) - max(a[0], b[0])
-        ih = min(a[3], b[3]) - max(a[1], b[1])
-        if iw <= 0 or ih <= 0:
-            return 0.0
-        inter = iw * ih
-        return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
-    gd, dd = g["dimensions"][gi], d["dimensions"][di]
-    if min(gd[0], gd[2], dd[0], dd[2]) <= 0:
-        return 0.0
-    pg = footprint(g["location"][gi], gd, g["rotation_y"][gi])
-    pd = footprint(d["location"][di], dd, d["rotation_y"][di])
-    inter = pg.intersection(pd).area
-    if metric == "bev":
-        return inter / (pg.area + pd.area - inter) if inter > 0 else 0.0
-    yg, yd = g["location"][gi][1], d["location"][di][1]
-    hv = min(yg, yd) - max(yg - gd[1], yd - dd[1])
-    if hv <= 0 or inter <= 0:
-        return 0.0
-    vg, vd = gd[0] * gd[1] * gd[2], dd[0] * dd[1] * dd[2]
-    return inter * hv / (vg + vd - inter * hv)
-
-
-def ref_dontcare_overlap(g, gi, d, di):
-    a, b = d["bbox"][di], g["bbox"][gi]
-    iw = min(a[2], b[2]) - max(a[0], b[0])
-    ih = min(a[3], b[3]) - max(a[1], b[1])
-    if iw <= 0 or ih <= 0:
-        return 0.0
-    return iw * ih / ((a[2] - a[0]) * (a[3] - a[1]))
-
-
-class Reference:
-    def __init__(self, gts, dts):
-        self.gts, self.dts = gts, dts
-        self.ov = {}
-        for m in ("bbox", "bev", "3d"):
-            self.ov[m] = [np.array([[ref_overlap(m, g, i, d, j) for i in range(len(g["name"]))]
-                                    for j in range(len(d["name"]))]).reshape(len(d["name"]), len(g["name"]))
-                          for g, d in zip(gts, dts)]
-        self.dc = [np.array([[ref_dontcare_overlap(g, i, d, j) for i in range(len(g["name"]))]
-                             for j in range(len(d["name"]))]).reshape(len(d["name"]), len(g["name"]))
-                   for g, d in zip(gts, dts)]
-
-    # Status rules: 0 valid, 1 ignored, -1 not considered.
-    @staticmethod
-    def difficulty_status(g, d, cls, level):
-        min_h, max_occ, max_trunc = LEVELS[level]
-        gs, ds = [], []
-        for i, name in enumerate(g["name"]):
-            name = name.lower()
-            b = g["bbox"][i]
-            too_hard = g["occluded"][i] > max_occ or g["truncated"][i] > max_trunc or (b[3] - b[1]) <= min_h
-            if name == cls and not too_hard:
-                gs.append(0)
-            elif name == cls or name == NEIGHBOUR.get(cls):
-                gs.append(1)
-            else:
-                gs.append(-1)
-        for j, name in enumerate(d["name"]):
-            b = d["bbox"][j]
-            if abs(b[3] - b[1]) < min_h:
-                ds.append(1)
-            elif name.lower() == cls:
-                ds.append(0)
-            else:
-                ds.append(-1)
-        return gs, ds
-
-    @staticmethod
-    def range_status(g, d, cls, lo, hi, convention):
-        gs, ds = [], []
-        for i, name in enumerate(g["name"]):
-            name, z = name.lower(), g["location"][i][2]
-            if convention == "remove":
-                inside = lo < z <= hi
-                gs.append(0 if (name == cls and inside) else 1 if (name == NEIGHBOUR.get(cls) and inside) else -1)
-            else:
-                inside = lo < z < hi
-                hard = g["occluded"][i] > 2 or g["truncated"][i] > 0.5
-                if name == cls:
-                    gs.append(0 if inside and not hard else 1)
-                elif name == NEIGHBOUR.get(cls):
-                    gs.append(1)
-                else:
-                    gs.append(-1)
-        for j, name in enumerate(d["name"]):
-            name, z = name.lower(), d["location"][j][2]
-            if convention == "remove":
-                ds.append(0 if (name == cls and lo < z <= hi) else -1)
-            else:
-                ds.append((0 if lo < z < hi else 1) if name == cls else -1)
-        return gs, ds
-
-    def ap(self, metric, cls, statuses, o):
-        ovm = self.ov["bbox" if metric == "aos" else metric]
-        # Thresholds: greedy matching with all scores.
-        scores, n_valid = [], 0
-        for s, (g, d) in enumerate(zip(self.gts, self.dts)):
-            gs, ds = statuses[s]
-            n_valid += sum(1 for x in gs if x == 0)
-            taken = set()
-            for i in range(len(gs)):
-                if gs[i] == -1:
-                    continue
-                best, best_score = None, None
-                for j in range(len(ds)):
-                    if ds[j] == -1 or j in taken or not ovm[s][j, i] > o:
-                        continue
-                    if best is None or d["score"][j] > best_score:
-                        best, best_score = j, d["score"][j]
-                if best is not None:
-                    taken.add(best)
-                    if gs[i] == 0 and ds[best] == 0:
-                        scores.append(best_score)
-        scores.sort(reverse=True)
-        thresholds, target = [], 0.0
-        for i, sc in enumerate(scores):
-            last = i == len(scores) - 1
-            here, nxt = (i + 1) / n_valid, ((i + 2) / n_valid if not last else (i + 1) / n_valid)
-            if not last and (nxt - target) < (target - here):
-                continue
-            thresholds.append(sc)
-            target += 1 / 40.0
-        prec, aos = np.zeros(41), np.zeros(41)
-        for k, t in enumerate(thresholds):
-            tp = fp = fn = 0
-            sim = 0.0
-            for s, (g, d) in enumerate(zip(self.gts, self.dts)):
-                gs, ds = statuses[s]
-                live = [j for j in range(len(ds)) if ds[j] != -1 and d["score"][j] >= t]
-                taken = set()
-                for i in range(len(gs)):
-                    if gs[i] == -1:
-                        continue
-                    cands = [j for j in live if j not in taken and ovm[s][j, i] > o]
-                    valid = [j for j in cands if ds[j] == 0]
-                    if valid:
-                        pick = max(valid, key=lambda j: (ovm[s][j, i], -j))
-                    elif cands:
-                        pick = cands[0]
-                    else:
-                        pick = None
-                    if pick is None:
-                        fn += gs[i] == 0
-                    elif gs[i] == 1 or ds[pick] == 1:
-                        taken.add(pick)
-                    else:
-                        tp += 1
-                        sim += (1 + math.cos(g["alpha"][i] - d["alpha"][pick])) / 2
-                        taken.add(pick)
-                for j in live:
-                    if ds[j] != 0 or j in taken:
-                        continue
-                    if metric in ("bbox", "aos") and any(
-                            g["name"][i].lower() == "dontcare" and self.dc[s][j, i] > o for i in range(len(gs))):
-                        continue
-                    fp += 1
-            prec[k] = tp / (tp + fp) if tp + fp else 0.0
-            aos[k] = sim / (tp + fp) if tp + fp else 0.0
-        curve = aos if metric == "aos" else prec
-        env = np.array([curve[k:].max() for k in range(41)])
-        return {11: 100 / 11 * env[0:41:4].sum(), 40: 100 / 40 * env[1:41].sum()}
 
 
 @pytest.fixture(scope="module")

@@ -12,46 +12,9 @@ import numpy as np
 import pytest
 
 import rote
+from _references import ref_knn, ref_lists, ref_sq_dists, ref_within  # the brute-force reference
 
-# ----------------------------------------------------------------- reference
-
-
-def ref_sq_dists(points, queries) -> np.ndarray:
-    """(Q, N) float64 squared distances, exactly as the documented test computes them."""
-    p = np.asarray(points)[:, :3].astype(np.float32).astype(np.float64)
-    q = np.asarray(queries)[:, :3].astype(np.float32).astype(np.float64)
-    out = np.empty((len(q), len(p)), dtype=np.float64)
-    chunk = max(1, 2_000_000 // max(1, len(p)))
-    for s in range(0, len(q), chunk):
-        qc = q[s:s + chunk]
-        dx = p[None, :, 0] - qc[:, None, 0]
-        dy = p[None, :, 1] - qc[:, None, 1]
-        dz = p[None, :, 2] - qc[:, None, 2]
-        out[s:s + chunk] = dx * dx + dy * dy + dz * dz
-    return out
-
-
-def ref_within(points, queries, radius) -> np.ndarray:
-    """(Q, N) bool: point j strictly within the radius of query i (radius: scalar or per query)."""
-    r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (len(queries),))
-    return ref_sq_dists(points, queries) < (r * r)[:, None]
-
-
-def ref_lists(mask) -> list[np.ndarray]:
-    return [np.flatnonzero(row) for row in mask]
-
-
-def ref_knn(points, queries, k):
-    d2 = ref_sq_dists(points, queries)
-    n = d2.shape[1]
-    idx = np.full((len(queries), k), -1, dtype=np.int64)
-    dist = np.full((len(queries), k), np.inf)
-    ids = np.arange(n)
-    for i in range(len(queries)):
-        order = np.lexsort((ids, d2[i]))[:k]  # nearest first, ties: lower index first
-        idx[i, :len(order)] = order
-        dist[i, :len(order)] = np.sqrt(d2[i, order])
-    return idx, dist
+# ----------------------------------------------------------------- helpers
 
 
 def assert_lists_equal(got, want):

@@ -10,74 +10,9 @@ import torch
 
 from rote import boxes as rote_boxes
 from rote import ops
+from _references import ref_ball_query, ref_fps, ref_inside, ref_roi_pool, ref_three_nn  # naive references
 
-# ----------------------------------------------------------------- references
-
-
-def d2_matrix(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Squared distances (len(a), len(b)) in float64 from float32 coordinates,
-    summed in the core's order: dx*dx + dy*dy + dz*dz."""
-    a = a.to(torch.float32).to(torch.float64)
-    b = b.to(torch.float32).to(torch.float64)
-    d = a[:, None, :] - b[None, :, :]
-    return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
-
-
-def ref_fps(xyz: torch.Tensor, npoint: int) -> torch.Tensor:
-    pts = xyz.to(torch.float32).to(torch.float64)
-    mind = torch.full((len(pts),), math.inf, dtype=torch.float64)
-    chosen = [0]
-    for _ in range(1, npoint):
-        d = pts - pts[chosen[-1]]
-        mind = torch.minimum(mind, d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2])
-        chosen.append(int(torch.argmax(mind)))  # first maximum: lowest index
-    return torch.tensor(chosen, dtype=torch.int64)
-
-
-def ref_ball_query(xyz, new_xyz, radius, nsample):
-    inside = d2_matrix(new_xyz, xyz) < radius * radius
-    idx = torch.zeros((len(new_xyz), nsample), dtype=torch.int64)
-    found = torch.zeros(len(new_xyz), dtype=torch.bool)
-    for q in range(len(new_xyz)):
-        hits = torch.nonzero(inside[q]).flatten()[:nsample]
-        if len(hits):
-            idx[q] = hits[0]
-            idx[q, : len(hits)] = hits
-            found[q] = True
-    return idx, found
-
-
-def ref_three_nn(unknown, known):
-    d2 = d2_matrix(unknown, known)
-    order = torch.sort(d2, dim=1, stable=True).indices[:, :3]  # ties: lower index
-    while order.shape[1] < 3:
-        order = torch.cat([order, order[:, -1:]], dim=1)
-    dist = torch.sqrt(torch.gather(d2, 1, order)).to(torch.float32)
-    return dist, order
-
-
-def ref_inside(points, box, enlarge):
-    """Point-in-box rule of rote.boxes for one box grown by `enlarge` per side."""
-    x, y, z, dx, dy, dz, h = (float(v) for v in box)
-    p = points.astype(np.float32).astype(np.float64)
-    c, s = math.cos(h), math.sin(h)
-    ddx, ddy = p[:, 0] - x, p[:, 1] - y
-    lx = ddx * c + ddy * s
-    ly = -ddx * s + ddy * c
-    hx, hy, hz = 0.5 * (dx + 2.0 * enlarge), 0.5 * (dy + 2.0 * enlarge), 0.5 * (dz + 2.0 * enlarge)
-    return (np.abs(p[:, 2] - z) <= hz) & (np.abs(lx) < hx) & (np.abs(ly) < hy)
-
-
-def ref_roi_pool(points, boxes, num_sampled, enlarge):
-    idx = np.zeros((len(boxes), num_sampled), dtype=np.int64)
-    empty = np.zeros(len(boxes), dtype=bool)
-    for k, box in enumerate(boxes):
-        hits = np.flatnonzero(ref_inside(points, box, enlarge))
-        if len(hits) == 0:
-            empty[k] = True
-        else:
-            idx[k] = hits[np.arange(num_sampled) % len(hits)] if len(hits) < num_sampled else hits[:num_sampled]
-    return idx, empty
+# ----------------------------------------------------------------- helpers
 
 
 def random_boxes(rng, k, spread):

@@ -15,42 +15,9 @@ import numpy as np
 import pytest
 
 import rote
+from _references import ref_counts, ref_entropy  # the brute-force reference
 
-# ----------------------------------------------------------------- reference
-
-
-def ref_counts_one(points, queries, radius) -> np.ndarray:
-    p = np.asarray(points)[:, :3].astype(np.float32).astype(np.float64)
-    q = np.asarray(queries)[:, :3].astype(np.float32).astype(np.float64)
-    out = np.zeros(len(q), dtype=np.int64)
-    if len(p) == 0:
-        return out
-    r2 = radius * radius
-    chunk = max(1, 2_000_000 // len(p))
-    for s in range(0, len(q), chunk):
-        qc = q[s:s + chunk]
-        dx = p[None, :, 0] - qc[:, None, 0]
-        dy = p[None, :, 1] - qc[:, None, 1]
-        dz = p[None, :, 2] - qc[:, None, 2]
-        out[s:s + chunk] = ((dx * dx + dy * dy + dz * dz) < r2).sum(axis=1)
-    return out
-
-
-def ref_counts(queries, traversals, radius) -> np.ndarray:
-    return np.stack([ref_counts_one(t, queries, radius) for t in traversals], axis=1)
-
-
-def ref_entropy(counts) -> np.ndarray:
-    c = np.asarray(counts, dtype=np.float64)
-    T = c.shape[1]
-    total = c.sum(axis=1)
-    out = np.zeros(len(c))
-    for i in range(len(c)):
-        if total[i] == 0:
-            continue
-        pr = c[i][c[i] > 0] / total[i]
-        out[i] = -(pr * np.log(pr)).sum() / math.log(T)
-    return out
+# ----------------------------------------------------------------- helpers
 
 
 def check_index(queries, traversals, radius, **kwargs):

@@ -13,6 +13,7 @@ import torch.nn.functional as F
 
 from rote import sparse
 from rote.sparse import SparseConv3d, SparseInverseConv3d, SparseTensor, SubMConv3d
+from _references import at_sites, dense_weight, reference_voxelize
 
 DT = torch.float64
 TOL = dict(rtol=1e-10, atol=1e-10)
@@ -33,17 +34,6 @@ def random_sites(rng, batch, shape, m):
 def make_input(rng, idx, shape, batch, channels):
     feats = torch.tensor(rng.standard_normal((idx.shape[0], channels)), dtype=DT, requires_grad=True)
     return SparseTensor(feats, torch.from_numpy(idx), shape, batch), feats
-
-
-def dense_weight(layer):
-    """(K, Cin, Cout) -> conv3d's (Cout, Cin, kz, ky, kx), differentiable."""
-    k = layer.kernel_size
-    return layer.weight.reshape(*k, layer.in_channels, layer.out_channels).permute(4, 3, 0, 1, 2)
-
-
-def at_sites(dense, idx):
-    idx = idx.long()
-    return dense[idx[:, 0], :, idx[:, 1], idx[:, 2], idx[:, 3]]
 
 
 def grads(out, leaves, upstream):
@@ -281,33 +271,6 @@ def test_gpu_matches_cpu():
 
 
 # ------------------------------------------------------------- voxelization
-
-
-def reference_voxelize(points, voxel_size, point_range, max_points, max_voxels):
-    """Slow and obvious: one point at a time, dict of first-seen voxels."""
-    lo = np.asarray(point_range[:3], np.float64)
-    hi = np.asarray(point_range[3:], np.float64)
-    size = np.asarray(voxel_size, np.float64)
-    grid = np.round((hi - lo) / size).astype(np.int64)
-    ids, coords, rows = {}, [], []
-    for i, p in enumerate(points):
-        v = np.floor((p[:3].astype(np.float64) - lo) / size).astype(np.int64)
-        if (v < 0).any() or (v >= grid).any():
-            continue
-        key = (int(v[2]), int(v[1]), int(v[0]))
-        if key not in ids:
-            if len(ids) >= max_voxels:
-                continue
-            ids[key] = len(coords)
-            coords.append(key)
-            rows.append([])
-        if len(rows[ids[key]]) < max_points:
-            rows[ids[key]].append(i)
-    c = points.shape[1]
-    feats = np.zeros((len(coords), max_points, c), np.float32)
-    for j, r in enumerate(rows):
-        feats[j, : len(r)] = points[r]
-    return feats, np.array(coords, np.int32).reshape(-1, 3), np.array([len(r) for r in rows], np.int32), rows
 
 
 def check_voxelize(points, voxel_size, point_range, max_points, max_voxels):

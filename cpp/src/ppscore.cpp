@@ -23,16 +23,20 @@ float entropy_score(const std::int32_t* counts, int num_traversals) {
   // H = log S - (1/S) sum n log n, with S the total count.
   const std::array<double, kTable>& table = nlogn_table();
   double total = 0.0, sum_nlogn = 0.0;
+  int occupied = 0;
   for (int t = 0; t < num_traversals; ++t) {
     const std::int32_t n = counts[t];
     total += n;
+    occupied += n > 0;
     if (n >= kTable) {
       sum_nlogn += n * std::log(static_cast<double>(n));
     } else {
       sum_nlogn += table[n];
     }
   }
-  if (total <= 0.0) return 0.0f;
+  // Points in at most one traversal score exactly 0 (the formula above
+  // leaves a rounding residue of ~1e-16 there, log S - S log S / S).
+  if (occupied <= 1) return 0.0f;
   const double h = std::log(total) - sum_nlogn / total;
   const double tau = h / std::log(static_cast<double>(num_traversals));
   return static_cast<float>(std::clamp(tau, 0.0, 1.0));

@@ -170,6 +170,14 @@ TEST(EntropyScore, UniformIsOneAndSingleIsZero) {
   EXPECT_EQ(rote::entropy_score(none, 4), 0.0f);
 }
 
+TEST(EntropyScore, OneOccupiedTraversalIsExactlyZero) {
+  // log S - S log S / S left ~1e-16 for 158 of the counts 1..2000 (23, 39, ...).
+  for (std::int32_t n = 1; n <= 2000; ++n) {
+    const std::int32_t counts[3] = {0, n, 0};
+    ASSERT_EQ(rote::entropy_score(counts, 3), 0.0f) << "n = " << n;
+  }
+}
+
 TEST(Aggregate, TransformsIntoReferenceFrame) {
   // Frame 0 at world origin, frame 1 translated by +10 in x; reference at +10.
   Cloud f0 = {1, 0, 0, 0.5f, 0.5f, 0};  // second point is ego (|x|,|y| < 1)
