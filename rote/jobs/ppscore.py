@@ -24,7 +24,10 @@ Three modes:
   differs from the reference in which frames are counted: all of
   each traversal's frames (also those behind the scan and farther than the
   horizon), not the 0-70 m ahead, so the counts are larger and far or
-  backward-facing places are covered better.
+  backward-facing places are covered better. A dataset whose traversals
+  hold more than ``MAP_POINTS`` points is scored in tiles of scan positions,
+  each against a map of only the points near its scans: the same scores,
+  with the memory of a tile rather than of the whole dataset.
 
 Scans with fewer than 2 usable other traversals get no score (they are
 listed as dropped), as in the reference code. Outputs:
