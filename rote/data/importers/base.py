@@ -275,7 +275,7 @@ def _settings_check(root: Path, manifest: dict) -> None:
 
 def write_layout(out, fmt: str, source, options: dict, records: list, *, traversal_order: list | None = None,
                  extras: dict | None = None, copy: bool = False, skip_bad: bool = False, progress: bool = True,
-                 workers: int | None = 1, ppscores: Callable[[ScanRecord], Path | None] | None = None,
+                 workers: int | None = None, ppscores: Callable[[ScanRecord], Path | None] | None = None,
                  ppscore_name: str = "ppscore_authors", notes: list | None = None,
                  skipped: list = (), backend: str | None = None, backend_options: dict | None = None) -> ImportResult:
     """Write `records` as rote's layout under `out` (see the module docstring).

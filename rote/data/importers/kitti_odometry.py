@@ -153,7 +153,7 @@ def icp_align(source_files, source_poses, target_files, target_poses, *, voxel: 
 def import_kitti_odometry(src, out, *, sequences=None, poses_frame: str = "camera", align: str = "none",
                           match_distance: float = 3.0, min_overlap: float = 0.5, min_fitness: float = 0.6,
                           max_rmse: float = 0.3, copy: bool = False, skip_bad: bool = False, progress: bool = True,
-                          workers: int | None = 1, backend: str | None = None, backend_options: dict | None = None):
+                          workers: int | None = None, backend: str | None = None, backend_options: dict | None = None):
     src = Path(src)
     if not src.is_dir():
         raise ImportDataError(f"source folder not found: {src}")

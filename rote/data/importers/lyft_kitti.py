@@ -194,7 +194,7 @@ def _training_dir(src: Path) -> Path:
 @holds_folder_lock("out")
 def import_lyft_kitti(src, out, *, track_list, idx_info=None, kitti2nu: bool = False, class_map=None,
                       labels: str = "label_2", ppscores=None, copy: bool = False, skip_bad: bool = False,
-                      progress: bool = True, workers: int | None = 1,
+                      progress: bool = True, workers: int | None = None,
                       backend: str | None = None, backend_options: dict | None = None):
     src = Path(src)
     if not src.is_dir():

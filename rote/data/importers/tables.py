@@ -233,7 +233,7 @@ def _resolve_file(root: Path, filename: str) -> Path:
 @holds_folder_lock("out")
 def import_tables(flavour: str, src, out, *, tables=None, sweeps: bool = False, scenes=None, class_map=None,
                   channel: str = "LIDAR_TOP", ppscores=None, copy: bool = False, skip_bad: bool = False,
-                  progress: bool = True, workers: int | None = 1,
+                  progress: bool = True, workers: int | None = None,
                   backend: str | None = None, backend_options: dict | None = None):
     if flavour not in FLAVOURS:
         raise ImportDataError(f"unknown table flavour {flavour!r}; known: {', '.join(FLAVOURS)}")

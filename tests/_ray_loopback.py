@@ -1,0 +1,113 @@
+"""A two-node Ray cluster on this machine, started the way a real one is:
+``ray start --head`` and ``ray start --address HEAD`` as separate
+processes, one CPU each. For the Ray tests and benchmarks/bench_ray_cluster.py.
+
+Each node runs ``ray start --block`` in a process group of its own, so
+that stopping the cluster signals exactly the processes started here (Ray
+binds every process of a node to its ``ray start``); ``ray stop`` is never
+used, as it would stop every Ray instance on the machine. The processes
+inherit this process's environment, so the Ray workers import rote from
+where this process does.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+STARTED = "Ray runtime started"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ports() -> list:
+    names = ["node-manager-port", "object-manager-port", "dashboard-agent-listen-port", "dashboard-agent-grpc-port",
+             "metrics-export-port", "runtime-env-agent-port"]
+    return [f"--{n}={_free_port()}" for n in names]
+
+
+class LoopbackCluster:
+    """``with LoopbackCluster() as c:`` -- a head and `workers` worker nodes
+    of `cpus` CPUs each; ``c.address`` is the head's GCS address
+    (HOST:PORT) to give ``ray.init`` or ``--address``."""
+
+    def __init__(self, workers: int = 1, cpus: int = 1, object_store_mb: int = 80, nice: int = 19,
+                 timeout: float = 180.0, grace: float = 3.0):
+        self.n_workers, self.cpus, self.timeout, self.grace = workers, cpus, timeout, grace
+        self.object_store = object_store_mb * 2 ** 20
+        self.nice = nice
+        # Short: Ray's unix sockets live under it (paths of at most 107 bytes).
+        self.tmp = Path(tempfile.mkdtemp(prefix="rote-ray-", dir="/tmp"))
+        self.procs: list = []
+        self.port = _free_port()
+        self.address = f"127.0.0.1:{self.port}"
+
+    def _start(self, name: str, args: list) -> None:
+        cmd = [sys.executable, "-m", "ray.scripts.scripts", "start", *args, "--num-cpus", str(self.cpus),
+               "--object-store-memory", str(self.object_store), "--node-ip-address", "127.0.0.1",
+               "--disable-usage-stats", "--include-log-monitor", "false", "--block"]
+        if self.nice:
+            cmd = ["nice", "-n", str(self.nice), *cmd]
+        log = open(self.tmp / f"{name}.log", "w")
+        env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0")
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+                                start_new_session=True)
+        log.close()
+        self.procs.append((name, proc))
+        deadline = time.monotonic() + self.timeout
+        path = self.tmp / f"{name}.log"
+        while STARTED not in path.read_text(errors="replace"):
+            if proc.poll() is not None or time.monotonic() > deadline:
+                tail = path.read_text(errors="replace")[-3000:]
+                raise RuntimeError(f"`ray start` of the {name} node "
+                                   f"{'exited' if proc.poll() is not None else 'did not start in time'}:\n{tail}")
+            time.sleep(0.2)
+
+    def start(self) -> LoopbackCluster:
+        try:
+            self._start("head", ["--head", f"--port={self.port}", "--temp-dir", str(self.tmp),
+                                 "--include-dashboard", "false", *_ports()])
+            for i in range(self.n_workers):
+                self._start(f"worker{i}", [f"--address={self.address}", *_ports()])
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def stop(self) -> None:
+        """Stop the nodes started here (workers first), by process group."""
+        for name, proc in reversed(self.procs):
+            if proc.poll() is None:
+                try:
+                    os.killpg(proc.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        for name, proc in reversed(self.procs):
+            try:
+                proc.wait(timeout=self.grace)
+            except subprocess.TimeoutExpired:
+                pass
+            try:  # whatever of the node is left (or all of it, past the grace time)
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            proc.wait(timeout=30)
+        self.procs = []
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def __enter__(self) -> LoopbackCluster:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
