@@ -29,6 +29,8 @@ from test_train import tiny_world
 
 from rote.cli import main
 from rote.io import load_detections
+from rote.training import distributed
+from rote.training.distributed import World, world_from_env
 from rote.training.trainer import seed_everything
 
 HERE = Path(__file__).parent
@@ -53,6 +55,23 @@ def weights(run) -> dict:
 
 def log_of(run) -> list:
     return [json.loads(line) for line in (Path(run) / "log.jsonl").read_text().splitlines()]
+
+
+def test_the_launch_is_read_from_torchrun_variables_and_bad_ones_are_named():
+    assert world_from_env({}) == World() and not World().distributed
+    assert world_from_env({"RANK": "3", "WORLD_SIZE": "4", "LOCAL_RANK": "1"}) == World(3, 4, 1)
+    for env, problem in (({"WORLD_SIZE": "2"}, "RANK is not"), ({"RANK": "2", "WORLD_SIZE": "2", "LOCAL_RANK": "0"},
+                                                               "RANK=2 is outside 0..1"),
+                         ({"RANK": "x", "WORLD_SIZE": "2", "LOCAL_RANK": "0"}, "RANK='x' is not an integer")):
+        with pytest.raises(ValueError, match=problem):
+            world_from_env(env)
+
+
+def test_scans_are_shared_in_whole_batches_that_join_in_order():
+    for n, batch, ranks in ((8, 3, 2), (10, 4, 3), (2, 4, 3), (0, 2, 2)):
+        shares = [distributed.batch_share(n, batch, World(r, ranks, r)) for r in range(ranks)]
+        assert [i for s in shares for i in s] == list(range(n))
+        assert all(s.start % batch == 0 for s in shares if len(s))
 
 
 @pytest.fixture(scope="module")
