@@ -27,10 +27,20 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    from .batch import BatchError
+
     try:
         return int(args.func(args) or 0)
     except (ValueError, FileNotFoundError) as exc:
         print(f"rote {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except BatchError as exc:
+        # A task stopped at a broken input (a file that breaks its format): the
+        # same one-line error as outside a task; anything else keeps its traceback.
+        if not isinstance(exc.cause, (ValueError, FileNotFoundError)):
+            raise
+        print(f"rote {args.command}: error: {exc.cause} (the finished tasks kept their outputs: run again to resume "
+              "once it is fixed)", file=sys.stderr)
         return 2
 
 

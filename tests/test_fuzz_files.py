@@ -240,3 +240,24 @@ def test_checkpoints_with_damaged_or_unfitting_weights(tmp_path):
     path.write_bytes(good)
     model = load_model(path)
     assert all(torch.equal(model.state_dict()[k], v) for k, v in ckpt["model"].items())
+
+
+def test_a_broken_scan_inside_a_job_is_a_one_line_error(tmp_path):
+    """A broken file met inside a batch task (here the PP-score job's window
+    mode) is the command's usual one-line error, exit 2."""
+    import dataclasses
+    import subprocess
+    import sys
+
+    from rote.sim import get_preset, simulate
+
+    p = get_preset("lyft-like")
+    preset = get_preset(p, route_length=25.0, traversals=3, lidar=dataclasses.replace(p.lidar, azimuth_steps=100))
+    root = tmp_path / "world"
+    simulate(root, preset, seed=3, workers=1, progress=False)
+    scan = sorted((root / "velodyne").glob("*.bin"))[1]
+    scan.write_bytes(scan.read_bytes() + b"\0")
+    run = subprocess.run([sys.executable, "-m", "rote", "ppscore", str(root), "--mode", "window", "--workers", "1",
+                          "--no-progress"], capture_output=True, text=True)
+    assert run.returncode == 2, run.stderr
+    assert run.stderr.startswith("rote ppscore: error: ") and str(scan) in run.stderr and "Traceback" not in run.stderr
