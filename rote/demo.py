@@ -73,9 +73,10 @@ SOURCE_VAL_SEED = 1000
 # Self-training runs of PV-RCNN: no point-classification stage, so no FB-S
 # (SPEC 5); its rote-da run is PO-F + FB-F.
 PVRCNN_RUNS = ("rote-da", "vanilla", "st3d")
-# The size diagnostic reads this many scans of the held-out source world,
-# spread over it (its 3 passes per scan would cost more than a minute for all).
-SIZE_SOURCE_VAL_SCANS = 100
+# The size diagnostic reads this many scans of each set it measures (the
+# held-out source world; target val for three models), spread over the set:
+# its passes per scan would cost over two minutes for all of them.
+SIZE_SCANS = 80
 ABLATION_RUNS = ("pof", "fbf_fbs", "pof_fbs", "pof_fbf")
 
 # Demo sizes. `small`: a 2-core CPU in about 20 minutes; `full`: the
@@ -107,7 +108,9 @@ PRESETS = {
         # its own filtered detections (README, "The demo"). Both detectors.
         "self_training_lr": 1e-4,
         "max_target_scans": None,
-        "runs": list(ADAPT_RUNS),
+        # The ablation rows (Table 3) add ~5 minutes on 2 cores, past the
+        # preset's 20: `rote demo --ablation` runs them.
+        "runs": list(MAIN_RUNS),
         # PV-RCNN rows: off here (its 12 source epochs take ~17 minutes on 2
         # cores); `rote demo --pvrcnn` adds rote-da and vanilla.
         "pvrcnn_runs": [],
@@ -302,7 +305,7 @@ def stages_of(s: dict) -> list[Stage]:
         out.append(Stage(f"adapt-{run}", ("source", "source_model", "ppscore", "no_adaptation"),
                          {**spec, **adapt_common}, partial(_run_adapt, spec)))
     out.append(Stage("size", ("source_model", "source_val", "target", "in_domain", "adapt-rote-da"),
-                     {"max_source_val_scans": SIZE_SOURCE_VAL_SCANS}, _run_size))
+                     {"scans_per_set": SIZE_SCANS}, _run_size))
     if s["pvrcnn_runs"]:
         pv, pv_cfg = "pvrcnn_", pvrcnn_config(s)
         out.append(Stage(pv + "source_model", ("source",),
@@ -592,14 +595,17 @@ def _run_size(ctx: Context, folder: Path) -> dict:
     from .data import KittiDataset
     from .diagnose import diagnose_size
 
-    home = ctx.data("source_val")
-    ids = KittiDataset(home, "trainval").frame_ids
-    spread = [ids[int(i)] for i in np.linspace(0, len(ids) - 1, min(SIZE_SOURCE_VAL_SCANS, len(ids)))]
+    def spread(root, split):
+        ids = KittiDataset(root, split).frame_ids
+        return [ids[int(i)] for i in np.unique(np.linspace(0, len(ids) - 1, min(SIZE_SCANS, len(ids))).round())]
+
+    home, target = ctx.data("source_val"), ctx.data("target")
+    home_ids, target_ids = spread(home, "trainval"), spread(target, "val")
     last = ctx.folders["adapt-rote-da"] / "run" / f"round_{ctx.settings['rounds']:02d}" / "train" / "model.pt"
-    jobs = {"source_val": (_source_ckpt(ctx), home, "trainval", spread),
-            "no_adaptation": (_source_ckpt(ctx), ctx.data("target"), "val", None),
-            "in_domain": (ctx.folders["in_domain"] / "train" / "model.pt", ctx.data("target"), "val", None),
-            "adapt-rote-da": (last, ctx.data("target"), "val", None)}
+    jobs = {"source_val": (_source_ckpt(ctx), home, "trainval", home_ids),
+            "no_adaptation": (_source_ckpt(ctx), target, "val", target_ids),
+            "in_domain": (ctx.folders["in_domain"] / "train" / "model.pt", target, "val", target_ids),
+            "adapt-rote-da": (last, target, "val", target_ids)}
     out = {name: diagnose_size(ckpt, root, split=split, frame_ids=frames, progress=ctx.progress)
            for name, (ckpt, root, split, frames) in jobs.items()}
     atomic_write_text(folder / "size.json", json.dumps(out, indent=1))

@@ -23,7 +23,8 @@ def tiny_settings(**kw):
     base = dict(source={"preset": "kitti-like", **WORLD, "split": "trainval"},
                 target={"preset": "lyft-like", **WORLD, "traversals": 3},
                 source_val={"preset": "kitti-like", **WORLD}, config=cfg, source_epochs=1,
-                in_domain_epochs=1, sn_epochs=1, rounds=1, max_target_scans=4, max_source_scans=6)
+                in_domain_epochs=1, sn_epochs=1, rounds=1, max_target_scans=4, max_source_scans=6,
+                runs=list(ADAPT_RUNS))  # the ablation too (off in small by default), so that Table 3 is checked
     base.update(kw)
     return demo_settings("small", **base)
 
@@ -176,6 +177,27 @@ def test_in_domain_starts_from_the_source_model_or_from_scratch():
     assert demo_settings("full")["in_domain_init"] == "scratch"
     with pytest.raises(ValueError, match="in_domain_init"):
         tiny_settings(in_domain_init="imagenet")
+
+
+def test_ablation_rows_are_opt_in_for_small(capsys):
+    import argparse
+
+    from rote.commands.demo import register, settings_of
+    from rote.demo import MAIN_RUNS
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+
+    def runs(*argv):
+        return settings_of(parser.parse_args(["demo", *argv]))["runs"]
+
+    assert runs() == list(MAIN_RUNS) and runs("--preset", "full") == list(ADAPT_RUNS)
+    assert runs("--ablation") == list(ADAPT_RUNS)
+    assert runs("--preset", "full", "--no-ablation") == runs("--preset", "full", "--skip-ablation") == list(MAIN_RUNS)
+    # The ablation runs evaluate their last round only; the main runs every round.
+    stages = {st.name: st for st in stages_of(tiny_settings(rounds=2))}
+    assert stages["adapt-pof"].settings["eval_rounds"] == "last"
+    assert "eval_rounds" not in stages["adapt-rote-da"].settings
 
 
 def test_interrupted_stage_resumes_from_its_finished_parts(demo):

@@ -13,8 +13,8 @@ def register(subparsers) -> None:
         description="Simulates a labelled source world (kitti-like) and an unlabelled target world with repeated "
                     "traversals (lyft-like), computes PP-scores, trains PointRCNN on the source, evaluates it on the "
                     "target (No Adaptation) next to a target-trained model (In Domain) and Statistical "
-                    "Normalization, self-trains with Rote-DA, vanilla self-training, ST3D and the ablation "
-                    "variants, and writes DIR/report.md with figures. Every stage is cached under DIR/cache/ by a "
+                    "Normalization, self-trains with Rote-DA, vanilla self-training and ST3D (with --ablation also "
+                    "the ablation variants), and writes DIR/report.md with figures. Every stage is cached under DIR/cache/ by a "
                     "hash of its settings: a rerun reuses finished stages and resumes an interrupted one; a changed "
                     "setting recomputes only the stages that depend on it.")
     p.add_argument("--preset", choices=list(PRESETS), default="small",
@@ -23,7 +23,10 @@ def register(subparsers) -> None:
     p.add_argument("--out", default="rote-out", help="output folder (default rote-out)")
     p.add_argument("--rounds", type=int, default=None, help="self-training rounds (default: the preset's)")
     p.add_argument("--seed", type=int, default=None, help="seed of the worlds and of training (default 0)")
-    p.add_argument("--skip-ablation", action="store_true", help="only Rote-DA, vanilla and ST3D self-training")
+    p.add_argument("--ablation", action=argparse.BooleanOptionalAction, default=None,
+                   help="also the ablation rows (Table 3: PO-F, FB-F + FB-S, PO-F + FB-S, PO-F + FB-F self-training; "
+                        "default: on in full, off in small, where they add ~5 minutes on 2 cores)")
+    p.add_argument("--skip-ablation", dest="ablation", action="store_false", help=argparse.SUPPRESS)  # old name
     p.add_argument("--pvrcnn", action=argparse.BooleanOptionalAction, default=None,
                    help="also PV-RCNN: trained on the source, No Adaptation, Rote-DA (PO-F + FB-F) and vanilla "
                         "self-training rows (default: on in full, off in small, where it adds ~25 minutes on 2 cores)")
@@ -43,19 +46,26 @@ def _names(text):
     return [n.strip() for n in text.split(",") if n.strip()] if text else []
 
 
-def run(args) -> int:
-    from ..demo import MAIN_RUNS, demo_settings, run_demo
+def settings_of(args) -> dict:
+    """The demo settings of parsed command-line arguments: the preset's, with the flags' overrides."""
+    from ..demo import ADAPT_RUNS, MAIN_RUNS, demo_settings
 
     overrides = {}
     if args.rounds is not None:
         overrides["rounds"] = args.rounds
     if args.seed is not None:
         overrides["seed"] = args.seed
-    if args.skip_ablation:
-        overrides["runs"] = list(MAIN_RUNS)
+    if args.ablation is not None:
+        overrides["runs"] = list(ADAPT_RUNS) if args.ablation else list(MAIN_RUNS)
     if args.pvrcnn is not None:
         overrides["pvrcnn_runs"] = ["rote-da", "vanilla"] if args.pvrcnn else []
-    settings = demo_settings(args.preset, **overrides)
+    return demo_settings(args.preset, **overrides)
+
+
+def run(args) -> int:
+    from ..demo import run_demo
+
+    settings = settings_of(args)
     res = run_demo(args.out, settings, only=_names(args.stages) or None, redo=_names(args.redo), device=args.device,
                    progress=not args.no_progress)
     ran = sum(r["status"] == "ran" for r in res["stages"].values())
