@@ -7,7 +7,7 @@ OpenPCDet's PointRCNN point head (``PointHeadBox``) keeps, for the batch,
 * ``point_cls_preds`` (N, C) logits,
 
 and its ``get_cls_layer_loss`` turns them into the sigmoid focal loss. FB-S
-(SPEC section 4) only changes that loss: :func:`fbs_cls_loss` below is the
+(docs/method.md §4) only changes that loss: :func:`fbs_cls_loss` below is the
 drop-in replacement, given the PP-score of each point. rote's point head
 (:class:`rote.models.point_head.PointHead`) exposes the same two tensors, so
 this script runs the replacement on a real scene:

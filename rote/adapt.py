@@ -1,4 +1,4 @@
-"""Self-training on an unlabelled target domain (SPEC section 5): each round
+"""Self-training on an unlabelled target domain (docs/method.md §5): each round
 predicts on the target training scans, turns the detections into
 pseudo-labels, fine-tunes on them and evaluates on the target validation
 scans.
@@ -8,7 +8,7 @@ Methods:
 * ``rote-da``: pseudo-labels refined by PO-F and FB-F (:func:`rote.refine.refine`),
   fine-tuning with FB-S on the point head (``fbf``, ``pof``, ``fbs`` switch
   each part off, for the paper's ablation). PV-RCNN has no point
-  classification stage for FB-S: there rote-da is PO-F + FB-F (SPEC 5);
+  classification stage for FB-S: there rote-da is PO-F + FB-F (docs/method.md §5);
 * ``vanilla``: every detection scoring at least ``score_threshold``, no filtering;
 * ``st3d``: ST3D's pseudo-label machinery (score thresholds and the memory
   bank with consistency ensembling, :mod:`rote.baselines`).
@@ -115,12 +115,12 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
 
     `lr`: the fine-tuning's one-cycle maximum learning rate (default: the
     source checkpoint's ``train.lr``, 1.5e-3 in the built-in configs as in
-    SPEC 5). A target set of a hundred scans gives one epoch only ~50 steps:
+    docs/method.md §5). A target set of a hundred scans gives one epoch only ~50 steps:
     at 1.5e-3 such a round moves the model further from the source model
-    than its pseudo-labels justify (README, "The demo").
+    than its pseudo-labels justify (docs/demo.md, "Presets").
 
     `source_counts` / `source_scenes`: the source domain's ground-truth
-    objects per class and number of scans for PO-F's caps (SPEC 3.2; see
+    objects per class and number of scans for PO-F's caps (docs/method.md §3.2; see
     :func:`rote.refine.source_statistics`); default: KITTI's train split.
 
     `eval_rounds`: ``"all"`` evaluates every round on the target's val

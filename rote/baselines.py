@@ -1,4 +1,4 @@
-"""The baselines the paper compares Rote-DA with (SPEC section 5).
+"""The baselines the paper compares Rote-DA with (docs/method.md §5).
 
 * Statistical Normalization (SN, Wang et al. 2020): the source's car boxes,
   and the points inside them, are scaled to the target domain's mean car

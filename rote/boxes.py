@@ -1,9 +1,9 @@
 """Box geometry: point-in-box tests, rotated and 3D IoU, non-maximum suppression.
 
 LiDAR boxes are ``(x, y, z, dx, dy, dz, heading)`` rows: z is the box centre,
-``dx`` runs along the heading, heading counter-clockwise from +x (SPEC,
-"Conventions"). Rectangles for :func:`rotated_iou_2d` are ``(cx, cy, w, h,
-theta)`` with corners ``c + R(theta) (+-w/2, +-h/2)``, R the counter-clockwise
+``dx`` runs along the heading, heading counter-clockwise from +x
+(docs/method.md §0). Rectangles for :func:`rotated_iou_2d` are ``(cx, cy,
+w, h, theta)`` with corners ``c + R(theta) (+-w/2, +-h/2)``, R the counter-clockwise
 rotation in a y-up frame.
 
 IoU is computed in double precision in the C++ core: each pair is recentred on
@@ -68,7 +68,7 @@ def points_in_boxes(points, boxes, *, num_threads: int | None = None) -> np.ndar
     ``points``: (N, 3+) array (extra columns ignored, converted to float32).
     ``boxes``: (B, 7) LiDAR boxes. A point is inside a box iff
     ``|z - cz| <= dz/2`` and, in the box's own axes, ``|lx| < dx/2`` and
-    ``|ly| < dy/2`` (SPEC 3.1). Returns int32 (N,).
+    ``|ly| < dy/2`` (docs/method.md §3.1). Returns int32 (N,).
     """
     pts = as_points(points)
     b = as_lidar_boxes(boxes)

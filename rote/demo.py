@@ -71,7 +71,7 @@ MAIN_RUNS = ("rote-da", "vanilla", "st3d")
 # this, so that its town and traffic share nothing with the source's.
 SOURCE_VAL_SEED = 1000
 # Self-training runs of PV-RCNN: no point-classification stage, so no FB-S
-# (SPEC 5); its rote-da run is PO-F + FB-F.
+# (docs/method.md §5); its rote-da run is PO-F + FB-F.
 PVRCNN_RUNS = ("rote-da", "vanilla", "st3d")
 # The size diagnostic reads this many scans of each set it measures (the
 # held-out source world; target val for three models), spread over the set:
@@ -104,8 +104,8 @@ PRESETS = {
         "rounds": 2,
         "epochs_per_round": 1,
         # 112 target scans give one round ~56 steps; at the configs' 1.5e-3
-        # (SPEC 5; PV-RCNN's 3e-3) a round degrades the source model even on
-        # its own filtered detections (README, "The demo"). Both detectors.
+        # (docs/method.md §5; PV-RCNN's 3e-3) a round degrades the source model even on
+        # its own filtered detections (docs/demo.md, "Presets"). Both detectors.
         "self_training_lr": 1e-4,
         "max_target_scans": None,
         # The ablation rows (Table 3) add ~5 minutes on 2 cores, past the
@@ -315,7 +315,7 @@ def stages_of(s: dict) -> list[Stage]:
         out.append(Stage(pv + "no_adaptation", (pv + "source_model", "target"), {"max_scans": s["max_target_scans"]},
                          partial(_run_no_adaptation, prefix=pv)))
         for run in s["pvrcnn_runs"]:
-            spec = {**ADAPT_RUNS[run], "fbs": False}  # PV-RCNN has no FB-S (SPEC 5)
+            spec = {**ADAPT_RUNS[run], "fbs": False}  # PV-RCNN has no FB-S (docs/method.md §5)
             out.append(Stage(f"{pv}adapt-{run}", ("source", pv + "source_model", "ppscore", pv + "no_adaptation"),
                              {**spec, **adapt_common}, partial(_run_adapt, spec, prefix=pv)))
     return out

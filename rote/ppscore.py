@@ -1,4 +1,4 @@
-"""PP-scores (persistency prior, SPEC section 2) and multi-traversal aggregation."""
+"""PP-scores (persistency prior, docs/method.md §2) and multi-traversal aggregation."""
 
 from __future__ import annotations
 

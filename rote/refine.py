@@ -1,4 +1,4 @@
-"""Pseudo-label refinement (SPEC section 3): Foreground/Background Filtering
+"""Pseudo-label refinement (docs/method.md §3): Foreground/Background Filtering
 (FB-F) with PP-scores and Posterior Filtering (PO-F) with class caps.
 
 >>> from rote.io import load_detections
@@ -157,8 +157,8 @@ def fb_filter(points, ppscore, boxes, *, percentile=20, threshold=0.5, assignmen
     """FB-F for one scan: bool (B,), True for the boxes to keep.
 
     A box is dropped if it contains no point or if the `percentile`-th
-    percentile of its points' PP-scores is larger than `threshold` (SPEC
-    3.1; point-in-box test of :func:`rote.boxes.points_in_boxes`). `points`
+    percentile of its points' PP-scores is larger than `threshold` (docs/method.md
+    §3.1; point-in-box test of :func:`rote.boxes.points_in_boxes`). `points`
     (N, 3+), `ppscore` (N,) in the same point order (NaN raises ValueError),
     `boxes` (B, 7) LiDAR boxes. For ``assignment="first"`` pass the boxes
     sorted by descending score (see :func:`fb_percentiles`).
@@ -198,7 +198,7 @@ def source_statistics(dataset, split: str | None = "train", classes=("Car", "Ped
 
 
 def class_caps(source_counts=None, source_scenes=None, target_scenes=None, beta=0.333) -> dict:
-    """Per-class caps of PO-F (SPEC 3.2): ``k_c = int(beta * N_c^S /
+    """Per-class caps of PO-F (docs/method.md §3.2): ``k_c = int(beta * N_c^S /
     N_scenes^S * N_scenes^T)`` (rounded down, as in the authors' code).
 
     `source_counts` (class -> number of ground-truth objects in the source
@@ -281,7 +281,7 @@ def po_masks(detections, caps, *, rule: str = "top-k", eligible=None) -> list:
 
 
 def po_filter(detections, caps, *, rule: str = "top-k") -> list:
-    """PO-F (SPEC 3.2): keep the top ``caps[c]`` boxes of each class c by
+    """PO-F (docs/method.md §3.2): keep the top ``caps[c]`` boxes of each class c by
     score over the whole set of scans (not per scan). Returns new per-scan
     dicts (same scans, same order; every per-box field filtered).
 

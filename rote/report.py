@@ -3,7 +3,7 @@ the built-in worlds, ``OUT/report.json`` with every number, and the figures
 in ``OUT/figures/``. Reads only the stage folders of :mod:`rote.demo`.
 
 AP values are KITTI-metric AP in percent, 40 recall points, depth ranges by
-the Rote-DA convention (SPEC 6.2); "strict" is IoU 0.7 / 0.5 / 0.5 (Car /
+the Rote-DA convention (docs/method.md §6.2); "strict" is IoU 0.7 / 0.5 / 0.5 (Car /
 Pedestrian / Cyclist), "loose" 0.5 / 0.25 / 0.25.
 """
 
@@ -387,7 +387,7 @@ def write_report(out, settings: dict, folders: dict, records: dict, *, echo=True
     if "pvrcnn_no_adaptation" in evals:
         md += ["PV-RCNN rows: the same source and target with PV-RCNN (`"
                + str(settings.get("pvrcnn_config")) + "` config); its Rote-DA is PO-F + FB-F, as PV-RCNN has no "
-               "point classification stage for FB-S (SPEC 5).", ""]
+               "point classification stage for FB-S (docs/method.md §5).", ""]
 
     # How large the domain gap of each class is: the source model on a world
     # of its own domain (no gap) against No Adaptation on the target.

@@ -1,4 +1,4 @@
-"""Foreground/Background Supervision (FB-S, SPEC section 4): PP-scores change
+"""Foreground/Background Supervision (FB-S, docs/method.md §4): PP-scores change
 the per-point classification targets of a point-classifying first stage
 (PointRCNN), trained with the sigmoid focal loss.
 

@@ -66,7 +66,7 @@ def ref_knn(points, queries, k):
 
 
 # ----------------------------------------------------------------------
-# PP-scores (SPEC section 2): per-traversal counts within r (strict), entropy
+# PP-scores (docs/method.md §2): per-traversal counts within r (strict), entropy
 # over log T.
 # (from tests/test_ppscore.py)
 
@@ -106,7 +106,7 @@ def ref_entropy(counts) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------
-# Multi-traversal aggregation (SPEC section 1).
+# Multi-traversal aggregation (docs/method.md §1).
 # (from tests/test_aggregate.py)
 
 
@@ -279,7 +279,7 @@ def ref_roi_pool(points, boxes, num_sampled, enlarge):
 
 
 # ----------------------------------------------------------------------
-# KITTI AP: a slow, direct reimplementation of shared/docs/KITTI_EVAL.md
+# KITTI AP: a slow, direct reimplementation of docs/method.md §6.1
 # (shapely overlaps, Python loops).
 # (from tests/test_eval_kitti.py)
 
@@ -484,12 +484,12 @@ class Reference:
 
 
 # ----------------------------------------------------------------------
-# Distance-matched AP (SPEC 6.3), step by step with Python loops.
+# Distance-matched AP (docs/method.md §6.3), step by step with Python loops.
 # (from tests/test_eval_distance.py)
 
 
 def ref_ap(gt, dt, cls, th, lo, hi):
-    """SPEC 6.3, step by step, with Python loops."""
+    """docs/method.md §6.3, step by step, with Python loops."""
     def dist(b):
         return float(np.hypot(b[0], b[1]))
 

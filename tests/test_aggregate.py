@@ -1,4 +1,4 @@
-"""rote.aggregate_traversal against a numpy reference (SPEC section 1).
+"""rote.aggregate_traversal against a numpy reference (docs/method.md §1).
 
 Reference: each frame's float32 points p (sensor frame) go to the reference
 frame as inv(reference_pose) @ pose @ [p; 1]; ego returns (|x| < hx and

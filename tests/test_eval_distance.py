@@ -1,5 +1,5 @@
 """rote.eval.distance: nuScenes-devkit's published values and a slow Python
-reference of SPEC 6.3 on random scenes."""
+reference of docs/method.md §6.3 on random scenes."""
 
 import json
 
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from rote.eval import distance
-from _references import ref_ap  # SPEC 6.3 with Python loops
+from _references import ref_ap  # docs/method.md §6.3 with Python loops
 
 CAR1 = ([1.0, 1.0, 1.0, 4.0, 2.0, 1.5, 0.0], 1.0)
 CAR2 = ([3.0, 3.0, 1.0, 4.0, 2.0, 1.5, 0.0], 0.7)

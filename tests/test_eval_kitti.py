@@ -1,5 +1,5 @@
 """rote.eval.kitti against a slow, direct reimplementation of the rules in
-shared/docs/KITTI_EVAL.md (shapely overlaps, Python loops) on random scenes,
+docs/method.md §6.1 (shapely overlaps, Python loops) on random scenes,
 plus closed-form cases, readers and the `rote eval` command."""
 
 import json

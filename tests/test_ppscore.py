@@ -1,5 +1,5 @@
 """rote.TraversalIndex, rote.compute_ppscore and rote.entropy_score against a
-brute-force numpy reference (SPEC section 2).
+brute-force numpy reference (docs/method.md §2).
 
 Reference: per traversal t, N_t(q) = #{p in S_t : d2(p, q) < r*r} with d2 in
 float64 from the float32-rounded coordinates (dx = float64(p_x) - float64(q_x),

@@ -17,7 +17,7 @@ R = 0.3
 
 
 def slow_tau(query, clouds, radius=R):
-    """SPEC 2 the obvious way: cKDTree counts (strictly inside r), entropy / log T."""
+    """docs/method.md §2 the obvious way: cKDTree counts (strictly inside r), entropy / log T."""
     counts = np.column_stack([
         cKDTree(c.astype(np.float64)).query_ball_point(query.astype(np.float64), radius * (1 - 1e-9),
                                                        return_length=True) if len(c) else np.zeros(len(query))

@@ -9,7 +9,7 @@ def register(subparsers) -> None:
 
     p = subparsers.add_parser(
         "adapt", help="adapt a detector to a target domain by self-training (Rote-DA, vanilla, ST3D)",
-        description="Self-training (SPEC section 5): each round predicts on the target train scans, makes "
+        description="Self-training (docs/method.md §5): each round predicts on the target train scans, makes "
                     "pseudo-labels (rote-da: PO-F + FB-F, then FB-S in fine-tuning; vanilla: a score threshold; "
                     "st3d: ST3D's memory bank), fine-tunes, and evaluates on the target val scans by depth range. "
                     "Resumable per round. The detector (PointRCNN or PV-RCNN) is the source checkpoint's; "

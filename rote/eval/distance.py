@@ -1,4 +1,4 @@
-"""Distance-matched AP, nuScenes / Ithaca365 style (SPEC 6.3).
+"""Distance-matched AP, nuScenes / Ithaca365 style (docs/method.md §6.3).
 
 Per class, detections over the whole set are taken by descending score; each
 takes the nearest unmatched ground truth of its class in the same scan (BEV

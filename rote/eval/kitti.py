@@ -1,4 +1,4 @@
-"""KITTI-metric AP (shared/docs/KITTI_EVAL.md) and its depth-range breakdown (SPEC 6.2).
+"""KITTI-metric AP (docs/method.md §6.1) and its depth-range breakdown (docs/method.md §6.2).
 
 >>> from rote.eval import kitti
 >>> res = kitti.evaluate(gt_annos, dt_annos)                # easy / moderate / hard

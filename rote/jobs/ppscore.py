@@ -1,5 +1,5 @@
 """The PP-score job: a PP-score for every point of every scan of a dataset,
-computed against the *other* traversals of the same place (SPEC sections 1-2).
+computed against the *other* traversals of the same place (docs/method.md §1-2).
 
 Three modes:
 
@@ -293,7 +293,7 @@ def _run_map(ctx: _Context, tasks: list, todo: list, out: Path, radius: float, w
             q = _to_world(ctx.ds.points(plan.frame_id), ctx.poses[plan.frame_id])
             counts = index.counts(q, num_threads=per_scan)
             # The scan's own traversal (and any that never comes near) is
-            # left out of the entropy (SPEC 1).
+            # left out of the entropy (docs/method.md §1).
             tau = pp.entropy_score(np.ascontiguousarray(counts[:, plan.others]))
             atomic_save_npy(out / f"{plan.frame_id}.npy", tau.astype(np.float32))
             return len(tau)

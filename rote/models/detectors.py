@@ -26,7 +26,7 @@ class Detector:
     load_config: Callable[..., dict]
     checkpoint_format: str
     loss_keys: tuple  # what the trainer logs and plots; "loss" is their sum
-    has_fbs: bool  # a point-classification stage whose targets FB-S can soften (SPEC 4)
+    has_fbs: bool  # a point-classification stage whose targets FB-S can soften (docs/method.md §4)
     config_marker: str  # a key of the config's model section that only this detector has
 
     def label(self) -> str:

@@ -6,7 +6,7 @@ Targets come from boxes: a point inside a box takes its class; a point inside
 the box enlarged by ``gt_extra_width`` but outside the box itself is left out
 of the classification loss (the boundary is ambiguous). When the batch carries
 PP-scores and FB-S is on, the classification targets pass through
-:func:`rote.supervision.fbs_targets` (SPEC section 4); box targets do not
+:func:`rote.supervision.fbs_targets` (docs/method.md §4); box targets do not
 change.
 """
 

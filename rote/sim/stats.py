@@ -47,7 +47,7 @@ def _instances(root: Path, frame_id: str, labels) -> np.ndarray:
 def count_objects(root, frame_ids, classes, depth_range=(0.0, 80.0)) -> dict:
     """Per class, ``{"boxes": n, "objects": m}`` over the labels of
     `frame_ids` whose camera-frame depth z lies in ``(lo, hi]`` (the demo's
-    depth-range convention, SPEC 6.2). An object is a (traversal, instance
+    depth-range convention, docs/method.md §6.2). An object is a (traversal, instance
     id) pair; a box without object points counts as an object of its own."""
     root = Path(root)
     meta_path = root / "traversals.json"

@@ -245,7 +245,7 @@ def simulate(out, preset="lyft-like", *, seed: int = 0, traversals: int | None =
              route_length: float | None = None, workers: int | None = None, progress: bool = True,
              **overrides) -> SimulationResult:
     """Simulate `traversals` drives of a preset's town and write them to `out`
-    in the KITTI layout (see the README's "Built-in data"). An existing
+    in the KITTI layout (see docs/data.md, "Layouts"). An existing
     output of the same settings is completed (finished scans are kept); one
     of other settings is refused."""
     if traversals is not None:

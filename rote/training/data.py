@@ -347,7 +347,7 @@ def scale_objects(points, boxes, factor_range, rng):
 
     It teaches a detector sizes beyond the source's (ST3D's random object
     scaling); off in the shipped configs, where it made the boxes noisier
-    on the source (README, "The demo")."""
+    on the source (docs/experiments/2026-12-14-small-demo-runs.md)."""
     lo, hi = float(factor_range[0]), float(factor_range[1])
     if not len(boxes) or (lo == 1.0 and hi == 1.0):
         return points, boxes

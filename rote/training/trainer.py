@@ -115,7 +115,7 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
     det = resolve_detector(detector, config=config, ckpt=init_ckpt)
     if use_ppscore and not det.has_fbs:
         raise ValueError(f"FB-S (use_ppscore) needs PointRCNN's point classification stage; {det.label()} has "
-                         "none to apply it to (SPEC 5 adapts PV-RCNN with PO-F and FB-F only)")
+                         "none to apply it to (docs/method.md §5 adapts PV-RCNN with PO-F and FB-F only)")
     cfg = det.load_config(config)
     if epochs is not None:
         if int(epochs) < 1:

@@ -1,4 +1,4 @@
-// Multi-traversal aggregation (SPEC section 1): the frames of one traversal,
+// Multi-traversal aggregation (docs/method.md §1): the frames of one traversal,
 // each with its 4x4 sensor-to-world pose, brought into a reference frame and
 // concatenated into one dense cloud.
 #pragma once

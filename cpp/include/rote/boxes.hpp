@@ -1,7 +1,7 @@
 // Box geometry: rotated-rectangle intersection and IoU, 3D box IoU,
 // point-in-box tests and non-maximum suppression.
 //
-// Conventions (SPEC "Conventions"):
+// Conventions (docs/method.md §0):
 //  * Rect (cx, cy, w, h, theta): corners c + R(theta) (+-w/2, +-h/2), R the
 //    counter-clockwise rotation in a y-up frame.
 //  * LiDAR box (x, y, z, dx, dy, dz, heading): z is the box centre, dx runs
@@ -56,7 +56,7 @@ void box_iou_matrix(const double* a, std::int64_t na, const double* b, std::int6
 
 // For each point, the index of the first box (in box order) containing it,
 // -1 for none. A point p is inside box b iff |p.z - b.z| <= dz/2 and, in the
-// box's own axes, |lx| < dx/2 and |ly| < dy/2 (SPEC 3.1).
+// box's own axes, |lx| < dx/2 and |ly| < dy/2 (docs/method.md §3.1).
 std::vector<std::int32_t> points_in_boxes(const PointView& points, const double* boxes, std::int64_t num_boxes,
                                           int num_threads);
 

@@ -1,8 +1,8 @@
 // Matching and statistics loops of the detection evaluators:
-//  * KITTI-metric AP (shared/docs/KITTI_EVAL.md): batched per-scan overlap
+//  * KITTI-metric AP (docs/method.md §6.1): batched per-scan overlap
 //    matrices, score-threshold selection and the per-threshold TP/FP/FN
 //    counts;
-//  * nuScenes-style distance matching (SPEC 6.3).
+//  * nuScenes-style distance matching (docs/method.md §6.3).
 //
 // A batch is S scans whose ground truths and detections are concatenated:
 // scan s owns ground-truth rows [gt[s], gt[s+1]) and detection rows
@@ -69,7 +69,7 @@ struct Curve {
 Curve compute_curve(const CurveInput& input, int num_threads);
 
 // KITTI's thinning of the true-positive scores to at most num_sample_pts
-// thresholds (KITTI_EVAL.md rule 4). `scores` need not be sorted.
+// thresholds (docs/method.md §6.1, step 4). `scores` need not be sorted.
 std::vector<double> select_thresholds(std::vector<double> scores, std::int64_t num_valid_gt, int num_sample_pts);
 
 // Distance matching: within each scan, detections in order of descending

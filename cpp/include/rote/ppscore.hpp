@@ -1,4 +1,4 @@
-// Persistency prior (PP-score, SPEC section 2) of query points against T
+// Persistency prior (PP-score, docs/method.md §2) of query points against T
 // repeated traversals of the same place.
 //
 // The T traversals share one CellIndex (points stored cell by cell, traversal
