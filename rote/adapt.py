@@ -114,10 +114,11 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
     otherwise; True with PV-RCNN is a ValueError.
 
     `lr`: the fine-tuning's one-cycle maximum learning rate (default: the
-    source checkpoint's ``train.lr``, 1.5e-3 in the built-in configs as in
-    docs/method.md §5). A target set of a hundred scans gives one epoch only ~50 steps:
-    at 1.5e-3 such a round moves the model further from the source model
-    than its pseudo-labels justify (docs/demo.md, "Presets").
+    source checkpoint's ``train.lr``: 1.5e-3 in the PointRCNN configs, as in
+    docs/method.md §5; 0.01 / 3e-3 in PV-RCNN's paper / small). A target set
+    of a hundred scans gives one epoch only ~50 steps: at those rates such a
+    round moves the model further from the source model than its
+    pseudo-labels justify (docs/demo.md, "Presets").
 
     `source_counts` / `source_scenes`: the source domain's ground-truth
     objects per class and number of scans for PO-F's caps (docs/method.md §3.2; see

@@ -85,9 +85,9 @@ PRESETS = {
     "small": {
         "seed": 0,
         "source": {"preset": "kitti-like", "traversals": 3, "route_length": 500.0, "split": "trainval"},
-        # 165 m of each drive for train (112 scans) as before, and 215 m for
-        # val (~146 scans, 2.9x the 75 m of before): the intervals of a
-        # difference shrink with the number of val objects.
+        # 165 m of each drive for train (112 scans) and 215 m for val
+        # (146 scans): the intervals of a difference shrink with the number
+        # of val objects (docs/experiments/2026-12-18-roi-size.md).
         "target": {"preset": "lyft-like", "traversals": 3, "route_length": 440.0, "val_fraction": 0.557},
         # The held-out source-domain world has the target's traffic, so that
         # the gap of a class is measured at the target's prevalence (AP
@@ -103,16 +103,17 @@ PRESETS = {
         "sn_epochs": 1,
         "rounds": 2,
         "epochs_per_round": 1,
-        # 112 target scans give one round ~56 steps; at the configs' 1.5e-3
-        # (docs/method.md §5; PV-RCNN's 3e-3) a round degrades the source model even on
-        # its own filtered detections (docs/demo.md, "Presets"). Both detectors.
+        # One round over 112 target scans is a few dozen steps; at the
+        # configs' learning rates (docs/method.md §5) such a round degrades
+        # the source model even on its own filtered detections (docs/demo.md,
+        # "Presets"). Both detectors.
         "self_training_lr": 1e-4,
         "max_target_scans": None,
-        # The ablation rows (Table 3) add ~5 minutes on 2 cores, past the
-        # preset's 20: `rote demo --ablation` runs them.
+        # The ablation rows (Table 3) would take the preset past its 20
+        # minutes on 2 cores: `rote demo --ablation` runs them.
         "runs": list(MAIN_RUNS),
-        # PV-RCNN rows: off here (its 12 source epochs take ~17 minutes on 2
-        # cores); `rote demo --pvrcnn` adds rote-da and vanilla.
+        # PV-RCNN rows: off here (its source training alone is most of the
+        # preset's time on 2 cores); `rote demo --pvrcnn` adds rote-da and vanilla.
         "pvrcnn_runs": [],
         "pvrcnn_config": "small",
         "pvrcnn_epochs": None,
