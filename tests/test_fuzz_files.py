@@ -207,7 +207,8 @@ def test_configs_with_nan_or_fractional_counts(tmp_path):
                             ("radii: [0.5, 1.0]", "radii: [0.5, .inf]", "finite"),
                             ("nsamples: [16, 16]", "nsamples: [16, 1.5]", "whole"),
                             ("mlps: [[16, 32], [16, 32]]", "mlps: [16, 32]", "list like"),
-                            ("lr: 0.0015", "lr: 2024-13-01", "not valid YAML")):
+                            ("lr: 0.0015", "lr: 2024-13-01", "not valid YAML"),
+                            ("Cyclist: 15}", "Cyclist: .inf}", "per_class.Cyclist must be a finite")):
         assert old in text, old
         path.write_text(text.replace(old, new, 1))
         _refused(path, lambda: load_config(path), match)

@@ -57,6 +57,8 @@ def _check(value, ref, where: str) -> None:
     if where.rsplit(".", 1)[-1] in FREE_MAPPINGS:
         if not isinstance(value, dict) or any(_kind(v) != "number" for v in value.values()):
             raise ValueError(f"config: {where} must map class names to numbers")
+        for name, count in value.items():
+            _check_number(count, 0, f"{where}.{name}")  # counts of boxes or points
         return
     if isinstance(ref, dict):
         if not isinstance(value, dict):
