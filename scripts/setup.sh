@@ -2,7 +2,8 @@
 # Installs rote and what it needs on a fresh Debian/Ubuntu machine:
 #   system packages (compiler, Open3D's libusb, GoogleTest with --test),
 #   PyTorch's CPU build, then rote itself (`pip install .`, which builds the
-#   C++ core). Safe to re-run: it installs only what is missing.
+#   C++ core); with --test also the test and ray extras. Safe to re-run: it
+#   installs only what is missing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -31,6 +32,8 @@ if ! $PY -c "import torch" >/dev/null 2>&1; then
 fi
 
 extras=""
-[ "$WITH_TESTS" = 1 ] && extras="[test]"
+# --test: the ray extra too, so that the Ray backend's tests (a two-node
+# cluster on this machine) run instead of being skipped.
+[ "$WITH_TESTS" = 1 ] && extras="[test,ray]"
 echo "setup: building and installing rote$extras"
 $PY -m pip install -q ".$extras"

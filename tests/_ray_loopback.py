@@ -53,33 +53,48 @@ class LoopbackCluster:
         self.port = _free_port()
         self.address = f"127.0.0.1:{self.port}"
 
-    def _start(self, name: str, args: list) -> None:
+    def _launch(self, name: str, args: list) -> None:
         cmd = [sys.executable, "-m", "ray.scripts.scripts", "start", *args, "--num-cpus", str(self.cpus),
                "--object-store-memory", str(self.object_store), "--node-ip-address", "127.0.0.1",
                "--disable-usage-stats", "--include-log-monitor", "false", "--block"]
         if self.nice:
             cmd = ["nice", "-n", str(self.nice), *cmd]
-        log = open(self.tmp / f"{name}.log", "w")
         env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0")
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
-                                start_new_session=True)
-        log.close()
+        with open(self.tmp / f"{name}.log", "w") as log:
+            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+                                    start_new_session=True)
         self.procs.append((name, proc))
-        deadline = time.monotonic() + self.timeout
-        path = self.tmp / f"{name}.log"
-        while STARTED not in path.read_text(errors="replace"):
+
+    def _wait(self, name: str, proc, ready, deadline: float) -> None:
+        while not ready():
             if proc.poll() is not None or time.monotonic() > deadline:
-                tail = path.read_text(errors="replace")[-3000:]
+                tail = (self.tmp / f"{name}.log").read_text(errors="replace")[-3000:]
                 raise RuntimeError(f"`ray start` of the {name} node "
                                    f"{'exited' if proc.poll() is not None else 'did not start in time'}:\n{tail}")
             time.sleep(0.2)
 
-    def start(self) -> LoopbackCluster:
+    def _started(self, name: str) -> bool:
+        return STARTED in (self.tmp / f"{name}.log").read_text(errors="replace")
+
+    def _gcs_listening(self) -> bool:
         try:
-            self._start("head", ["--head", f"--port={self.port}", "--temp-dir", str(self.tmp),
-                                 "--include-dashboard", "false", *_ports()])
+            socket.create_connection(("127.0.0.1", self.port), timeout=1).close()
+            return True
+        except OSError:
+            return False
+
+    def start(self) -> LoopbackCluster:
+        """Start the head, and the workers as soon as the head's GCS listens
+        (they finish starting alongside the head)."""
+        deadline = time.monotonic() + self.timeout
+        try:
+            self._launch("head", ["--head", f"--port={self.port}", "--temp-dir", str(self.tmp),
+                                  "--include-dashboard", "false", *_ports()])
+            self._wait("head", self.procs[0][1], self._gcs_listening, deadline)
             for i in range(self.n_workers):
-                self._start(f"worker{i}", [f"--address={self.address}", *_ports()])
+                self._launch(f"worker{i}", [f"--address={self.address}", *_ports()])
+            for name, proc in self.procs:
+                self._wait(name, proc, lambda n=name: self._started(n), deadline)
         except BaseException:
             self.stop()
             raise

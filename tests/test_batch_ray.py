@@ -5,8 +5,6 @@ import give the same bytes as the local backends with their tasks on both
 nodes, errors are clean, and a killed job, run again, redoes only the
 unfinished tasks. One cluster serves the whole module (Ray starts slowly)."""
 
-import dataclasses
-import json
 import logging
 import os
 import pickle
@@ -22,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rote.batch import BackendUnavailable, Task, _check_outputs_seen, run_batch
+from rote.batch import BackendUnavailable, Task, _check_outputs_seen, atomic_save_npy, run_batch
 
 
 def test_missing_ray_gives_a_clear_message(monkeypatch):
@@ -90,19 +88,21 @@ def cluster():
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
+def world():
+    """The importer tests' simulated world (made once per session) with its
+    map-mode PP-scores (ppscore_map/) and noisy detections."""
+    from _import_layouts import world as simulated
+    from _import_layouts import world_ppscores
     from rote.data import KittiDataset
-    from rote.jobs.ppscore import run_ppscore_job
-    from rote.sim import get_preset, simulate
     from rote.sim.noisy_detector import NoisyDetector
 
-    root = tmp_path_factory.mktemp("lyft-ray") / "lyft"
-    p = get_preset("lyft-like")
-    simulate(root, p, traversals=3, route_length=80, workers=1, progress=False, seed=3,
-             lidar=dataclasses.replace(p.lidar, azimuth_steps=720))
-    run_ppscore_job(root, progress=False, report=False)
+    root = simulated()
+    world_ppscores(root)
     ds = KittiDataset(root)
     return ds, NoisyDetector(seed=5).detect_all(ds)
+
+
+PP = {"ppscore_dir": "ppscore_map"}
 
 
 def _files(root: Path) -> dict:
@@ -120,20 +120,23 @@ def test_ppscore_command_on_two_nodes_matches_this_process(cluster, world, tmp_p
     from rote.jobs.ppscore import run_ppscore_job
 
     ds, _ = world
+    some = ds.frame_ids[::3][:12]  # a dozen scans spread over the traversals keep it short
     roots = {}
     for name in ("pool", "ray"):
         roots[name] = tmp_path / name
         shutil.copytree(ds.root, roots[name], ignore=shutil.ignore_patterns("ppscore*"))
-    run_ppscore_job(roots["pool"], mode="window", workers=1, backend="serial", progress=False, report=False)
+        (roots[name] / "ImageSets" / "some.txt").write_text("".join(f"{f}\n" for f in some))
+    run_ppscore_job(roots["pool"], mode="window", split="some", workers=1, backend="serial", progress=False,
+                    report=False)
     # The command line, as on a cluster: a driver of its own joins through --address.
     r = subprocess.run([sys.executable, "-m", "rote", "ppscore", str(roots["ray"]), "--mode", "window",
-                        "--backend", "ray", "--address", cluster, "--no-progress"],
+                        "--split", "some", "--backend", "ray", "--address", cluster, "--no-progress"],
                        cwd=tmp_path, env=dict(os.environ, RAY_USAGE_STATS_ENABLED="0"), capture_output=True,
                        text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     pool = {k: v for k, v in _files(roots["pool"] / "ppscore").items() if k != "report.json"}
     on_ray = {k: v for k, v in _files(roots["ray"] / "ppscore").items() if k != "report.json"}
-    assert len(pool) > 20 and pool.keys() == on_ray.keys()
+    assert sum(k.endswith(".npy") for k in pool) == len(some) and pool.keys() == on_ray.keys()
     assert [k for k in pool if pool[k] != on_ray[k]] == []  # byte for byte
     n = sum(k.endswith(".npy") for k in pool)
     assert f"on Ray: {n} scan(s) computed on 2 node(s)" in r.stdout, r.stdout
@@ -143,27 +146,28 @@ def test_refine_on_two_nodes_matches_the_process_pool(cluster, world, tmp_path):
     from rote.refine import refine
 
     ds, dets = world
-    local = refine(dets, ds, workers=2, backend="process", chunk_size=6, progress=False)
-    on_ray = refine(dets, ds, backend="ray", chunk_size=6, progress=False, work_dir=tmp_path / "work")
+    local = refine(dets, ds, workers=2, backend="process", chunk_size=6, progress=False, **PP)
+    on_ray = refine(dets, ds, backend="ray", chunk_size=6, progress=False, work_dir=tmp_path / "work", **PP)
     assert len(local) > 10 and sum(len(d["name"]) for d in local) > 0
     assert pickle.dumps(list(on_ray)) == pickle.dumps(list(local))
     assert on_ray.report.counts == local.report.counts and on_ray.report.quality == local.report.quality
     assert on_ray.report.timings["chunks_computed"] == -(-len(dets) // 6)
     assert on_ray.report.timings["ray_nodes"] == 2 and "ray_nodes" not in local.report.timings
     # Run again on the same work folder: everything is resumed, nothing recomputed.
-    again = refine(dets, ds, workers=2, backend="ray", chunk_size=6, progress=False, work_dir=tmp_path / "work")
+    again = refine(dets, ds, workers=2, backend="ray", chunk_size=6, progress=False, work_dir=tmp_path / "work",
+                   **PP)
     assert again.report.timings["chunks_resumed"] == -(-len(dets) // 6)
     assert again.report.timings["chunks_computed"] == 0
     assert pickle.dumps(list(again)) == pickle.dumps(list(local))
 
 
-def test_import_on_two_nodes_matches_threads(cluster, tmp_path):
-    from _import_layouts import world as import_world
+def test_import_on_two_nodes_matches_threads(cluster, world, tmp_path):
     from _import_layouts import write_tables
     from rote.data.importers import import_dataset
 
+    ds, _ = world
     src = tmp_path / "src"
-    write_tables(import_world(), src, "nuscenes")  # points to convert: the heavy part runs on the workers
+    write_tables(ds.root, src, "nuscenes")  # points to convert: the heavy part runs on the workers
     local = import_dataset("nuscenes", src, tmp_path / "threads", workers=2, progress=False)
     on_ray = import_dataset("nuscenes", src, tmp_path / "ray", backend="ray", progress=False)
     assert local.written == on_ray.written > 20 and not local.nodes
@@ -191,12 +195,12 @@ def test_errors_from_ray_workers_are_clean(cluster, world, tmp_path):
     ds, dets = world
     root = tmp_path / "copy"
     shutil.copytree(ds.root, root)
-    victim = sorted((root / "ppscore").glob("*.npy"))[5]
+    victim = sorted((root / "ppscore_map").glob("*.npy"))[5]
     tau = np.load(victim)
     tau[0] = np.nan
     np.save(victim, tau)
     with pytest.raises(ValueError, match="non-finite PP-score"):
-        refine(dets, KittiDataset(root), workers=2, backend="ray", chunk_size=6, progress=False)
+        refine(dets, KittiDataset(root), workers=2, backend="ray", chunk_size=6, progress=False, **PP)
 
 
 SCRIPT = textwrap.dedent("""
@@ -214,8 +218,7 @@ SCRIPT = textwrap.dedent("""
         tasks = [Task(f"t{i}", (i, f"{out}/{i:03d}.npy"), [f"{out}/{i:03d}.npy"]) for i in range(24)]
         res = run_batch(work, tasks, workers=2, backend="ray", backend_options={"address": address},
                         progress=False)
-        print(json.dumps({"ran": sorted(res.ran), "skipped": sorted(t.key for t in res.skipped),
-                          "nodes": len(set(res.nodes.values()))}))
+        print(json.dumps({"ran": sorted(res.ran), "skipped": sorted(t.key for t in res.skipped)}))
 """)
 
 
@@ -237,14 +240,15 @@ def test_killed_ray_job_redoes_only_unfinished_tasks(cluster, tmp_path):
     time.sleep(1.0)  # let actors of the dead driver finish or die
     done_before = sorted(p.name for p in out.glob("*.npy"))
     assert 4 <= len(done_before) < 24
-    r = subprocess.run([sys.executable, str(script), str(out), cluster], env=env, capture_output=True, text=True,
-                       timeout=300)
-    assert r.returncode == 0, r.stderr
-    res = json.loads(r.stdout.strip().splitlines()[-1])
+    # Run again (from this process, a driver on the cluster already): the same
+    # tasks and outputs, written by a function of rote's own.
+    tasks = [Task(f"t{i}", (out / f"{i:03d}.npy", np.full(1000, i, np.int64)), [out / f"{i:03d}.npy"])
+             for i in range(24)]
+    res = run_batch(atomic_save_npy, tasks, workers=2, backend="ray", progress=False)
     finished = {f"t{int(n[:3])}" for n in done_before}
-    assert set(res["skipped"]) >= finished  # nothing finished is redone
-    assert len(res["ran"]) + len(res["skipped"]) == 24 and len(res["ran"]) <= 24 - len(done_before)
-    assert res["nodes"] == 2 or len(res["ran"]) < 4  # two actors, two tasks in flight each
+    assert {t.key for t in res.skipped} >= finished  # nothing finished is redone
+    assert len(res.ran) + len(res.skipped) == 24 and len(res.ran) <= 24 - len(done_before)
+    assert len(set(res.nodes.values())) == 2 or len(res.ran) < 4  # two actors, two tasks in flight each
     for i in range(24):
         np.testing.assert_array_equal(np.load(out / f"{i:03d}.npy"), np.full(1000, i))
 
