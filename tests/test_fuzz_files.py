@@ -208,7 +208,8 @@ def test_configs_with_nan_or_fractional_counts(tmp_path):
                             ("nsamples: [16, 16]", "nsamples: [16, 1.5]", "whole"),
                             ("mlps: [[16, 32], [16, 32]]", "mlps: [16, 32]", "list like"),
                             ("lr: 0.0015", "lr: 2024-13-01", "not valid YAML"),
-                            ("Cyclist: 15}", "Cyclist: .inf}", "per_class.Cyclist must be a finite")):
+                            ("Cyclist: 15}", "Cyclist: .inf}", "per_class.Cyclist must be a finite"),
+                            ("num_points: 4096", "num_points: 1000000000000", r"below 2\*\*31")):
         assert old in text, old
         path.write_text(text.replace(old, new, 1))
         _refused(path, lambda: load_config(path), match)
@@ -233,7 +234,8 @@ def test_checkpoints_with_damaged_or_unfitting_weights(tmp_path):
                         (lambda c: c["model"].pop("point_head.cls_layers.out.bias"), "no weight"),
                         (lambda c: c["model"].update({"point_head.cls_layers.out.bias": torch.zeros(7)}), "needs"),
                         (lambda c: c.pop("config"), "'config' dict"),
-                        (lambda c: c["config"]["data"].update(num_points=0.5), "whole number")):
+                        (lambda c: c["config"]["data"].update(num_points=0.5), "whole number"),
+                        (lambda c: c["config"]["model"]["point_head"].update(cls_fc=[10 ** 30]), r"below 2\*\*31")):
         c = torch.load(io.BytesIO(good), weights_only=True)
         edit(c)
         torch.save(c, path)

@@ -120,6 +120,8 @@ def _check_number(value, ref, where: str) -> None:
         raise ValueError(f"config: {where} must be a finite number, got {value!r}")
     if isinstance(ref, int) and not isinstance(value, int):
         raise ValueError(f"config: {where} must be a whole number, got {value!r}")
+    if isinstance(value, int) and abs(value) >= 2 ** 31:  # sizes and counts go to torch and the C++ core
+        raise ValueError(f"config: {where} must be below 2**31, got {value!r}")
 
 
 def _check_values(cfg: dict) -> None:

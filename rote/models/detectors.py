@@ -117,6 +117,8 @@ def load_model(ckpt, map_location="cpu", trust=False):
         model = det.model_class(ckpt["config"])
     except ValueError as exc:
         raise ValueError(f"{source}: {exc}") from None
+    except (TypeError, RuntimeError, MemoryError) as exc:  # a config whose sizes torch cannot build
+        raise ValueError(f"{source}: its config does not build a model ({type(exc).__name__}: {exc})") from None
     _check_weights(ckpt["model"], model.state_dict(), source)
     model.load_state_dict(ckpt["model"])
     return model
