@@ -17,6 +17,7 @@ import json
 import os
 import subprocess
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +48,18 @@ def torchrun(*args, cwd=HERE):
 def ok(proc):
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return proc
+
+
+@contextmanager
+def one_thread():
+    """This process on one thread, as each torchrun process (OMP_NUM_THREADS=1):
+    the same kernels' rounding, and no oversubscription of the cores."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 def weights(run) -> dict:
@@ -83,13 +96,9 @@ def world(tmp_path_factory):
 def toy_runs(world, tmp_path_factory):
     base = tmp_path_factory.mktemp("toy")
     runs = {"one_b4": base / "one_b4", "one_b2": base / "one_b2", "two_b2": base / "two_b2"}
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # as each torchrun process (OMP_NUM_THREADS=1): the same kernels, and no oversubscription
-    try:
+    with one_thread():
         train_toy(world, runs["one_b4"], 4)
         train_toy(world, runs["one_b2"], 2)
-    finally:
-        torch.set_num_threads(threads)
     ok(torchrun("_distributed_worker.py", world, runs["two_b2"], 2))
     return runs
 
@@ -150,8 +159,9 @@ def test_pointrcnn_trains_and_predicts_split_across_two_ranks(world, tmp_path, c
     ok(torchrun("-m", "rote", "predict", "--ckpt", run / "model.pt", "--dataset", world, "--out", two,
                 "--batch-size", 3, "--no-progress", "--device", "cpu"))
     one = tmp_path / "one.pkl"
-    assert main(["predict", "--ckpt", str(run / "model.pt"), "--dataset", str(world), "--out", str(one),
-                 "--batch-size", "3", "--no-progress", "--device", "cpu"]) == 0
+    with one_thread():
+        assert main(["predict", "--ckpt", str(run / "model.pt"), "--dataset", str(world), "--out", str(one),
+                     "--batch-size", "3", "--no-progress", "--device", "cpu"]) == 0
     a, b = load_detections(one), load_detections(two)
     assert [d["frame_id"] for d in a] == [d["frame_id"] for d in b] and len(a) == 8
     assert sum(len(d["name"]) for d in a) > 0
@@ -173,7 +183,8 @@ def test_adapt_under_torchrun_predicts_as_one_process_and_has_one_writer(world, 
     args = ["adapt", "--source-ckpt", source, "--target", world, "--method", "vanilla", "--score-threshold", 0,
             "--rounds", 1, "--max-scans", 4, "--no-progress", "--device", "cpu"]
     ok(torchrun("-m", "rote", *args, "--out", tmp_path / "two"))
-    assert main([str(a) for a in args] + ["--out", str(tmp_path / "one")]) == 0
+    with one_thread():
+        assert main([str(a) for a in args] + ["--out", str(tmp_path / "one")]) == 0
     for name in ("round_00/val_result.pkl", "round_01/detections.pkl", "round_01/pseudo.pkl"):
         a, b = load_detections(tmp_path / "one" / name), load_detections(tmp_path / "two" / name)
         assert [d["frame_id"] for d in a] == [d["frame_id"] for d in b], name
