@@ -391,3 +391,16 @@ def test_lock_leaves_no_folder_behind_when_the_job_refuses_its_input(tmp_path):
     out = tmp_path / "new"
     assert main(["simulate", "--out", str(out), "--seed", "-1", "--no-progress"]) == 2
     assert not out.exists()
+
+
+def test_a_resumed_training_log_keeps_the_finished_epochs_only(tmp_path):
+    from rote.training.trainer import keep_log_of_finished_epochs, read_log
+
+    log = tmp_path / "log.jsonl"
+    records = [{"event": "start", "epoch": 0}, {"event": "iter", "epoch": 1, "step": 0},
+               {"event": "epoch", "epoch": 1}, {"event": "iter", "epoch": 2, "step": 1}]
+    log.write_text("".join(json.dumps(r) + "\n" for r in records) + '{"event": "iter", "ep')  # cut by a kill
+    keep_log_of_finished_epochs(log, 1)  # the checkpoint holds epoch 1
+    assert read_log(log) == records[:3]
+    keep_log_of_finished_epochs(log, 0)  # killed before the first checkpoint
+    assert read_log(log) == records[:1]
