@@ -43,8 +43,10 @@ class LoopbackCluster:
     (HOST:PORT) to give ``ray.init`` or ``--address``."""
 
     def __init__(self, workers: int = 1, cpus: int = 1, object_store_mb: int = 80, nice: int = 19,
-                 timeout: float = 180.0, grace: float = 3.0):
+                 timeout: float = 180.0, grace: float = 3.0, client: bool = False):
         self.n_workers, self.cpus, self.timeout, self.grace = workers, cpus, timeout, grace
+        # client: the head also serves Ray Client (needs grpcio) at ray://127.0.0.1:client_port.
+        self.client_port = _free_port() if client else None
         self.object_store = object_store_mb * 2 ** 20
         self.nice = nice
         # Short: Ray's unix sockets live under it (paths of at most 107 bytes).
@@ -83,13 +85,31 @@ class LoopbackCluster:
         except OSError:
             return False
 
-    def start(self) -> LoopbackCluster:
+    def start(self, attempts: int = 2) -> LoopbackCluster:
         """Start the head, and the workers as soon as the head's GCS listens
-        (they finish starting alongside the head)."""
+        (they finish starting alongside the head). A node gives up when its
+        raylet has not registered within Ray's fixed 30 s, which happens on
+        an overloaded machine: then everything is stopped and started again,
+        up to `attempts` times."""
+        for attempt in range(attempts):
+            try:
+                return self._start_once()
+            except RuntimeError:
+                if attempt == attempts - 1:
+                    raise
+                self.tmp = Path(tempfile.mkdtemp(prefix="rote-ray-", dir="/tmp"))
+                self.port = _free_port()
+                self.address = f"127.0.0.1:{self.port}"
+                if self.client_port:
+                    self.client_port = _free_port()
+        raise AssertionError("not reached")
+
+    def _start_once(self) -> LoopbackCluster:
         deadline = time.monotonic() + self.timeout
         try:
             self._launch("head", ["--head", f"--port={self.port}", "--temp-dir", str(self.tmp),
-                                  "--include-dashboard", "false", *_ports()])
+                                  "--include-dashboard", "false", *_ports(),
+                                  *([f"--ray-client-server-port={self.client_port}"] if self.client_port else [])])
             self._wait("head", self.procs[0][1], self._gcs_listening, deadline)
             for i in range(self.n_workers):
                 self._launch(f"worker{i}", [f"--address={self.address}", *_ports()])

@@ -68,13 +68,23 @@ def test_unreachable_cluster_is_a_clean_error():
 ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'rote[ray]'); the Ray backend is untested")
 
 
+# Ray Client (ray:// addresses): tested with ROTE_SLOW=1 where grpcio is installed.
+try:
+    import grpc  # noqa: F401
+    CLIENT = os.environ.get("ROTE_SLOW") == "1"
+except ImportError:
+    CLIENT = False
+CLUSTER = {}
+
+
 @pytest.fixture(scope="module")
 def cluster():
     """The two-node cluster; this process is a driver on it."""
     from _ray_loopback import LoopbackCluster
 
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    with LoopbackCluster(workers=1, cpus=1) as c:
+    with LoopbackCluster(workers=1, cpus=1, client=CLIENT) as c:
+        CLUSTER["client_port"] = c.client_port
         ray.init(address=c.address, log_to_driver=False, logging_level=logging.WARNING)
         try:
             deadline = time.monotonic() + 120
@@ -140,6 +150,27 @@ def test_ppscore_command_on_two_nodes_matches_this_process(cluster, world, tmp_p
     assert [k for k in pool if pool[k] != on_ray[k]] == []  # byte for byte
     n = sum(k.endswith(".npy") for k in pool)
     assert f"on Ray: {n} scan(s) computed on 2 node(s)" in r.stdout, r.stdout
+
+
+@pytest.mark.skipif(not CLIENT, reason="Ray Client: set ROTE_SLOW=1 (and install grpcio, in the ray extra)")
+def test_ppscore_through_ray_client(cluster, world, tmp_path):
+    ds, _ = world
+    some = ds.frame_ids[1::3][:6]
+    root = tmp_path / "client"
+    shutil.copytree(ds.root, root, ignore=shutil.ignore_patterns("ppscore*"))
+    (root / "ImageSets" / "some.txt").write_text("".join(f"{f}\n" for f in some))
+    address = f"ray://127.0.0.1:{CLUSTER['client_port']}"
+    r = subprocess.run([sys.executable, "-m", "rote", "ppscore", str(root), "--mode", "window", "--split", "some",
+                        "--backend", "ray", "--address", address, "--no-progress"],
+                       cwd=tmp_path, env=dict(os.environ, RAY_USAGE_STATS_ENABLED="0"), capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "on Ray: 6 scan(s) computed on 2 node(s)" in r.stdout, r.stdout
+    from rote.jobs.ppscore import run_ppscore_job
+
+    here = run_ppscore_job(root, mode="window", split="some", output="here", workers=1, progress=False, report=False)
+    for f in some:
+        assert (root / "ppscore" / f"{f}.npy").read_bytes() == (here.output / f"{f}.npy").read_bytes()
 
 
 def test_refine_on_two_nodes_matches_the_process_pool(cluster, world, tmp_path):
