@@ -48,6 +48,19 @@ def test_outputs_a_worker_wrote_must_reach_the_driver(tmp_path):
     assert not late
 
 
+def test_commands_take_the_ray_flags(tmp_path, capsys):
+    from rote.cli import build_parser, main
+
+    parser = build_parser()
+    for argv in (["ppscore", "DATA", "--mode", "window"],
+                 ["refine", "--detections", "DETS", "--dataset", "DATA", "--out", "x.pkl"],
+                 ["import", "nuscenes", "SRC", "--out", "DST"]):
+        args = parser.parse_args([*argv, "--backend", "ray", "--address", "ray://head:10001", "--workers", "8"])
+        assert (args.backend, args.address, args.workers) == ("ray", "ray://head:10001", 8)
+    assert main(["import", "nuscenes", str(tmp_path), "--out", str(tmp_path / "o"), "--address", "auto"]) == 2
+    assert "--address is the Ray cluster to join: give it with --backend ray" in capsys.readouterr().err
+
+
 def test_unreachable_cluster_is_a_clean_error():
     pytest.importorskip("ray")
     import socket
