@@ -257,6 +257,7 @@ def trials(job: Job, ref: dict, *, kills: int, rng: np.random.Generator, figures
     logs.mkdir(parents=True, exist_ok=True)
     landed = 0
     fresh = True
+    scale = figures.reference_s  # how long a whole run works; corrected by the first fresh run that ends
     for _ in range(4 * kills + 8):
         if fresh and job.out.exists():
             shutil.rmtree(job.out)
@@ -269,9 +270,11 @@ def trials(job: Job, ref: dict, *, kills: int, rng: np.random.Generator, figures
         proc = start(job, log)
         if not fresh:
             figures.resumes += 1
-        fresh = False
+        was_fresh, fresh = fresh, False
+        locked_at = time.monotonic()
         if wait_for_lock(job, proc):
-            kill_at = time.monotonic() + rng.uniform(*window) * figures.reference_s
+            locked_at = time.monotonic()
+            kill_at = locked_at + rng.uniform(*window) * scale
             if concurrent and figures.refused == 0:
                 figures.refused += check_refused(job, proc)
             try:
@@ -285,6 +288,8 @@ def trials(job: Job, ref: dict, *, kills: int, rng: np.random.Generator, figures
         if proc.wait() != 0:
             raise AssertionError(f"{job.name}: exit status {proc.returncode}\n"
                                  f"{log.read_text(errors='replace')[-4000:]}")
+        if was_fresh:  # the machine is faster than when the reference ran
+            scale = min(scale, time.monotonic() - locked_at)
         figures.missed += 1
         _compare(job, ref, figures)
         fresh = True  # a finished chain: the next kill starts from an empty folder
