@@ -270,6 +270,24 @@ def _ray_failure(key, exc, finished):
     return BatchError(key, cause, details, finished)
 
 
+def _check_reachable(address: str, timeout: float = 10.0) -> None:
+    """A HOST:PORT (or ray://HOST:PORT) address that refuses connections is
+    a clean error at once (Ray itself keeps retrying for minutes)."""
+    import socket
+
+    hostport = address[len("ray://"):] if address.startswith("ray://") else address
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit():
+        if address != "auto":
+            raise BackendUnavailable(f"--address {address}: expected auto, HOST:PORT or ray://HOST:PORT")
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as exc:
+        raise BackendUnavailable(f"cannot reach the Ray cluster at --address {address}: {exc} (is it running? "
+                                 "`ray status` on the head node tells)") from None
+
+
 def _ray_connect(ray, address, workers):
     import logging
 
@@ -283,6 +301,7 @@ def _ray_connect(ray, address, workers):
         except ImportError:
             raise BackendUnavailable(f"--address {address}: ray:// addresses go through Ray Client, which needs "
                                      "pip install 'ray[client]' (included in pip install 'rote[ray]')") from None
+    _check_reachable(str(address))
     try:
         ray.init(address=address, **opts)
     except (ConnectionError, TimeoutError) as exc:
