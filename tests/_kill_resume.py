@@ -42,7 +42,7 @@ from typing import Callable
 
 import numpy as np
 
-from rote.lockfile import LOCK_NAME, is_temp_file, read_lock
+from rote.lockfile import LOCK_NAME, is_temp_file
 
 
 @dataclass
@@ -232,20 +232,18 @@ def reference(job: Job, run: Callable[[], None], figures: Figures) -> dict:
     return ref
 
 
-def check_refused(job: Job, holder: subprocess.Popen) -> bool:
-    """A second run of the same command while `holder` works: refused with
-    the folder and the holder's pid named. True if it was refused; False if
-    the holder had let the folder go first (its job done, its process still
-    printing), when the second run must simply succeed."""
-    second = subprocess.run([sys.executable, *job.argv], cwd=job.cwd, capture_output=True, text=True, timeout=600)
-    if second.returncode == 0:
-        holding = read_lock(job.lock)
-        assert holding is None or holding["pid"] != holder.pid, \
-            f"{job.name}: a second run succeeded while the first held the folder\n{second.stderr}"
-        return False
+def check_refused(job: Job, holder: subprocess.Popen) -> None:
+    """A second run of the same command while `holder` holds the folder
+    (stopped meanwhile, so that it cannot finish first): refused with the
+    folder and the holder's pid named."""
+    os.killpg(holder.pid, signal.SIGSTOP)
+    try:
+        second = subprocess.run([sys.executable, *job.argv], cwd=job.cwd, capture_output=True, text=True,
+                                timeout=600)
+    finally:
+        os.killpg(holder.pid, signal.SIGCONT)
     assert second.returncode == 2, f"{job.name}: second run exit status {second.returncode}\n{second.stderr}"
     assert "in use by another rote run" in second.stderr and f"pid {holder.pid}" in second.stderr, second.stderr
-    return True
 
 
 def trials(job: Job, ref: dict, *, kills: int, rng: np.random.Generator, figures: Figures, logs: Path,
@@ -273,10 +271,11 @@ def trials(job: Job, ref: dict, *, kills: int, rng: np.random.Generator, figures
         was_fresh, fresh = fresh, False
         locked_at = time.monotonic()
         if wait_for_lock(job, proc):
+            if concurrent and figures.refused == 0:
+                check_refused(job, proc)
+                figures.refused += 1
             locked_at = time.monotonic()
             kill_at = locked_at + rng.uniform(*window) * scale
-            if concurrent and figures.refused == 0:
-                figures.refused += check_refused(job, proc)
             try:
                 proc.wait(timeout=max(0.0, kill_at - time.monotonic()))
             except subprocess.TimeoutExpired:
