@@ -11,9 +11,9 @@ command again, and so on; after the last kill it runs to the end and the
 folder is compared with the reference.
 
 What a kill may leave: files that are not in the reference (partial
-results a job keeps for its resume, a checkpoint), files identical to the
-reference's, and temp files of rote's atomic writes (hidden ``.*.tmp``,
-never a finished file's name). A file under a finished name that differs
+results a job keeps for its resume, such as refine's chunks), files
+identical to the reference's, and temp files of rote's atomic writes
+(hidden ``.*.tmp``, never a finished file's name). A file under a finished name that differs
 from the reference's is a partial file that a resume would take for a
 finished one: a failure. After the final run the two folders must hold the
 same files (temp files and lock files included: none may be left), each
@@ -21,6 +21,10 @@ byte-identical, except the job's :class:`Volatile` files: each names the
 reason it may differ and either a mask (the part that may differ is cut
 out, the rest compared byte for byte) or none (not compared, only present
 in both).
+
+With ``concurrent``, the first run of a job is stopped (SIGSTOP) once it
+holds its lock, the same command is started beside it and must be refused
+with the folder and the holder's pid named; the holder then goes on.
 """
 
 from __future__ import annotations
