@@ -205,13 +205,19 @@ def _check_characters(arr: np.ndarray) -> None:
 
 
 def _load(f, source: str):
+    unpickler = _SafeUnpickler(f)
     try:
-        return _SafeUnpickler(f).load()
+        return unpickler.load()
     except _Refused as exc:
         raise UnsafePickleError(f"{source}: refused {exc} (rote reads only plain containers, numbers, strings "
                                 "and numpy arrays from a pickle; anything else could run code)") from None
     except Exception as exc:
         raise ValueError(f"{source}: not a readable pickle ({type(exc).__name__}: {exc})") from None
+    finally:
+        # The memo holds the unpickler's own methods (the numpy globals it
+        # admitted), a reference cycle that would keep everything the pickle
+        # built on the way alive until a full garbage collection.
+        unpickler.memo.clear()
 
 
 def load_pickle(path):

@@ -49,3 +49,24 @@ def test_the_report_samples_as_if_all_scores_were_joined(world):
     assert rep["background_mean_tau"] == pytest.approx(float(tau[keep][background].mean()), rel=1e-12)
     full = job.score_report(ds, frames, output="whole")
     assert not full["sampled"] and full["points"] == len(tau)
+
+
+def test_a_loaded_pickle_leaves_no_cycle_behind():
+    """The restricted unpickler's memo held its own methods: a cycle that kept
+    everything the pickle built on the way (about 40% more than the data, for
+    a detections file) alive until a full garbage collection."""
+    import gc
+    import pickle
+
+    from rote.safe_pickle import loads
+
+    data = pickle.dumps([{"frame_id": f"{i:06d}", "name": np.array(["Car"] * 5), "score": np.ones(5, np.float32),
+                          "boxes_lidar": np.ones((5, 7), np.float32)} for i in range(30)])
+    gc.disable()
+    try:
+        gc.collect()
+        loaded = loads(data)
+        assert gc.collect() == 0  # nothing unreachable waits for the collector
+    finally:
+        gc.enable()
+    assert len(loaded) == 30
