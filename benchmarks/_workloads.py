@@ -5,8 +5,13 @@ from __future__ import annotations
 import numpy as np
 
 
-def street_traversals(num_traversals: int = 5, points_per_traversal: int = 1_500_000, extent: float = 160.0,
-                      scan_points: int = 120_000, seed: int = 0):
+def street_traversals(
+    num_traversals: int = 5,
+    points_per_traversal: int = 1_500_000,
+    extent: float = 160.0,
+    scan_points: int = 120_000,
+    seed: int = 0,
+):
     """T aggregated traversals of a 160 m x 160 m street grid, and one scan.
 
     Static surfaces (ground, building walls along a street grid, poles and

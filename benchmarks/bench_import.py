@@ -65,8 +65,11 @@ def write_lyft_kitti(world, dst) -> Path:
         for fid in trav.frames:
             e = ds.pose(fid) @ np.linalg.inv(l32.astype(float) @ k)
             r = e[:3, :3]
-            roll, pitch, yaw = np.arctan2(r[2, 1], r[2, 2]), -np.arcsin(np.clip(r[2, 0], -1, 1)), np.arctan2(r[1, 0],
-                                                                                                           r[0, 0])
+            roll, pitch, yaw = (
+                np.arctan2(r[2, 1], r[2, 2]),
+                -np.arcsin(np.clip(r[2, 0], -1, 1)),
+                np.arctan2(r[1, 0], r[0, 0]),
+            )
             (train / "oxts" / f"{fid}.txt").write_text(" ".join(str(float(v)) for v in [*e[:3, 3], roll, pitch, yaw]))
             np.save(train / "l2e" / f"{fid}.npy", l32)
             v = train / "velodyne" / f"{fid}.bin"
@@ -86,7 +89,7 @@ def _stage(name, kwargs, queue):
     import resource
 
     from rote.data.importers import import_dataset
-    from rote.jobs import run_ppscore_job
+    from rote.method.ppscore_job import run_ppscore_job
 
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # the interpreter and rote, before any work
     ru0 = resource.getrusage(resource.RUSAGE_SELF)
@@ -96,8 +99,15 @@ def _stage(name, kwargs, queue):
         res = import_dataset("lyft-kitti", kwargs["src"], kwargs["out"], track_list=kwargs["tracks"], progress=False)
         info = {"scans": res.frames}
     else:
-        res = run_ppscore_job(kwargs["out"], mode=name, output=f"bench_{name}", frames=kwargs.get("frames"),
-                              workers=kwargs.get("workers"), progress=False, report=False)
+        res = run_ppscore_job(
+            kwargs["out"],
+            mode=name,
+            output=f"bench_{name}",
+            frames=kwargs.get("frames"),
+            workers=kwargs.get("workers"),
+            progress=False,
+            report=False,
+        )
         info = {"scans": len(res.scored), "dropped": len(res.dropped), "timings": res.timings}
     info["seconds"] = time.perf_counter() - t0
     ru = resource.getrusage(resource.RUSAGE_SELF)
@@ -140,16 +150,21 @@ def main() -> int:
     world = Path(args.data) if args.data else Path(tmp) / "world"
     try:
         load = os.getloadavg()[0]
-        print(f"machine: {os.cpu_count()} CPU cores, load average {load:.1f} at the start"
-              + ("  (figures taken under load)" if load > 0.5 else ""))
+        print(
+            f"machine: {os.cpu_count()} CPU cores, load average {load:.1f} at the start"
+            + ("  (figures taken under load)" if load > 0.5 else "")
+        )
         t0 = time.perf_counter()
-        preset = get_preset("lyft-like", traversals=args.traversals, route_length=args.route_length,
-                            scan_interval=args.scan_interval)
+        preset = get_preset(
+            "lyft-like", traversals=args.traversals, route_length=args.route_length, scan_interval=args.scan_interval
+        )
         sim = simulate(world, preset, seed=0, workers=args.workers, progress=True)
         ds = KittiDataset(world)
         pts = np.mean([ds.path("velodyne", f).stat().st_size / 16 for f in ds.frame_ids])
-        print(f"simulate: {sim.frames} scans, {len(ds.traversals)} drives, {pts:,.0f} points per scan, "
-              f"{time.perf_counter() - t0:.0f} s (not part of the figures)")
+        print(
+            f"simulate: {sim.frames} scans, {len(ds.traversals)} drives, {pts:,.0f} points per scan, "
+            f"{time.perf_counter() - t0:.0f} s (not part of the figures)"
+        )
         src = Path(tmp) / "lyft-kitti"
         tracks = write_lyft_kitti(world, src)
         out = Path(tmp) / "imported"
@@ -160,12 +175,18 @@ def main() -> int:
         def show(name, info, scale):
             per = info["seconds"] / max(1, info["scans"])
             idle = info["cpu_seconds"] / cores  # the wall time of the same work on idle cores
-            print(f"{name:<24}{info['scans']:>7}{info['seconds']:>9.1f}s{per * 1e3:>9.0f}ms{info['peak_rss_mb']:>9.0f}MB"
-                  f"{info['cpu_seconds']:>9.1f}s   {info['seconds'] * scale / 60:7.1f} min {idle * scale / 60:9.1f} min"
-                  f"   (load {os.getloadavg()[0]:.1f})", flush=True)
+            print(
+                f"{name:<24}{info['scans']:>7}{info['seconds']:>9.1f}s{per * 1e3:>9.0f}ms{info['peak_rss_mb']:>9.0f}MB"
+                f"{info['cpu_seconds']:>9.1f}s   {info['seconds'] * scale / 60:7.1f} min {idle * scale / 60:9.1f} min"
+                f"   (load {os.getloadavg()[0]:.1f})",
+                flush=True,
+            )
 
-        print(f"\n{'':<65}projected to Lyft train\n{'stage':<24}{'scans':>7}{'wall':>10}{'per scan':>11}{'peak RSS':>11}"
-              f"{'CPU':>10}   {'(wall)':>11} {'(CPU / ' + str(cores) + ' cores)':>13}", flush=True)
+        print(
+            f"\n{'':<65}projected to Lyft train\n{'stage':<24}{'scans':>7}{'wall':>10}{'per scan':>11}{'peak RSS':>11}"
+            f"{'CPU':>10}   {'(wall)':>11} {'(CPU / ' + str(cores) + ' cores)':>13}",
+            flush=True,
+        )
         imp = run_stage("import", src=str(src), out=str(out), tracks=str(tracks))
         show("import lyft-kitti", imp, LYFT_TRAIN_TRACK_SCANS / n)
         mp_ = run_stage("map", out=str(out), workers=args.workers)
@@ -178,18 +199,24 @@ def main() -> int:
             show("ppscore --mode authors", au, LYFT_TRAIN_SCANS / max(1, au["scans"]))
         map_min = mp_["seconds"] * LYFT_TRAIN_SCANS / n / 60
         map_idle = mp_["cpu_seconds"] / cores * LYFT_TRAIN_SCANS / n / 60
-        print(f"\nmap mode, projected to {LYFT_TRAIN_SCANS:,} scans: {map_min:.1f} min of wall time here, "
-              f"{map_idle:.1f} min on {cores} idle cores (its CPU time / {cores}; "
-              f"{'under' if map_idle < 30 else 'OVER'} the 30-minute target)")
+        print(
+            f"\nmap mode, projected to {LYFT_TRAIN_SCANS:,} scans: {map_min:.1f} min of wall time here, "
+            f"{map_idle:.1f} min on {cores} idle cores (its CPU time / {cores}; "
+            f"{'under' if map_idle < 30 else 'OVER'} the 30-minute target)"
+        )
         grow = mp_["peak_rss_mb"] - mp_["base_rss_mb"]
-        print(f"  its index holds every scan of the set: {grow:.0f} MB above the {mp_['base_rss_mb']:.0f} MB of the "
-              f"process at {n:,} scans -> ~{(grow * LYFT_TRAIN_TRACK_SCANS / n + mp_['base_rss_mb']) / 1024:.1f} GB "
-              f"peak for the {LYFT_TRAIN_TRACK_SCANS:,} scans of Lyft's train track list")
+        print(
+            f"  its index holds every scan of the set: {grow:.0f} MB above the {mp_['base_rss_mb']:.0f} MB of the "
+            f"process at {n:,} scans -> ~{(grow * LYFT_TRAIN_TRACK_SCANS / n + mp_['base_rss_mb']) / 1024:.1f} GB "
+            f"peak for the {LYFT_TRAIN_TRACK_SCANS:,} scans of Lyft's train track list"
+        )
         if au is not None:
-            print(f"authors' rule, projected to {LYFT_TRAIN_SCANS:,} scans: "
-                  f"{au['seconds'] * LYFT_TRAIN_SCANS / max(1, au['scans']) / 60:.1f} min of wall time here, "
-                  f"{au['cpu_seconds'] / cores * LYFT_TRAIN_SCANS / max(1, au['scans']) / 60:.1f} min on idle cores "
-                  f"({au['scans']} of {len(pick)} sampled scans scored, the rest dropped by the rule)")
+            print(
+                f"authors' rule, projected to {LYFT_TRAIN_SCANS:,} scans: "
+                f"{au['seconds'] * LYFT_TRAIN_SCANS / max(1, au['scans']) / 60:.1f} min of wall time here, "
+                f"{au['cpu_seconds'] / cores * LYFT_TRAIN_SCANS / max(1, au['scans']) / 60:.1f} min on idle cores "
+                f"({au['scans']} of {len(pick)} sampled scans scored, the rest dropped by the rule)"
+            )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return 0

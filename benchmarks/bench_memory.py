@@ -83,8 +83,9 @@ def measure(cmd: list, log: Path) -> dict:
         sampler.join()
         proc.returncode = os.waitstatus_to_exitcode(status)
     if proc.returncode:
-        raise RuntimeError(f"{' '.join(map(str, cmd))} failed ({proc.returncode}); see {log}:\n"
-                           + log.read_text()[-2000:])
+        raise RuntimeError(
+            f"{' '.join(map(str, cmd))} failed ({proc.returncode}); see {log}:\n" + log.read_text()[-2000:]
+        )
     return {"wall_s": time.perf_counter() - t0, "peak_rss_mb": usage.ru_maxrss / 1024, "tree_pss_mb": peak["tree_mb"]}
 
 
@@ -103,13 +104,26 @@ def build(cache: Path, route_length: int) -> Path:
 
     root = cache / f"lyft-like-5x{route_length}m"
     if not (root / "ImageSets" / "all.txt").is_file():
-        _run(ROTE + ["simulate", "--preset", "lyft-like", "--traversals", "5", "--route-length", str(route_length),
-                     "--out", root, "--no-progress"])
+        _run(
+            ROTE
+            + [
+                "simulate",
+                "--preset",
+                "lyft-like",
+                "--traversals",
+                "5",
+                "--route-length",
+                str(route_length),
+                "--out",
+                root,
+                "--no-progress",
+            ]
+        )
         ds = KittiDataset(root)
         (root / "ImageSets" / "all.txt").write_text("".join(f + "\n" for f in ds.frame_ids))
     dets = root / "detections.pkl"
     if not dets.is_file():
-        from rote.io import save_detections
+        from rote.data.detections import save_detections
         from rote.sim.noisy_detector import NoisyDetector
 
         ds = KittiDataset(root)
@@ -125,14 +139,18 @@ def slim_config() -> dict:
 
     cfg = load_config("small")
     m = cfg["model"]
-    m["backbone"]["sa"] = [{"npoint": 256, "radii": [1.0], "nsamples": [16], "mlps": [[16, 32]]},
-                           {"npoint": 64, "radii": [2.0], "nsamples": [16], "mlps": [[32, 64]]}]
+    m["backbone"]["sa"] = [
+        {"npoint": 256, "radii": [1.0], "nsamples": [16], "mlps": [[16, 32]]},
+        {"npoint": 64, "radii": [2.0], "nsamples": [16], "mlps": [[32, 64]]},
+    ]
     m["backbone"]["fp"] = [[32], [32]]
     m["point_head"].update(cls_fc=[32], reg_fc=[32])
     rh = m["roi_head"]
     rh.update(num_points=32, xyz_up=[16], cls_fc=[32], reg_fc=[32])
-    rh["sa"] = [{"npoint": 8, "radius": 0.6, "nsample": 8, "mlp": [16, 32]},
-                {"npoint": None, "radius": 100.0, "nsample": 8, "mlp": [32, 64]}]
+    rh["sa"] = [
+        {"npoint": 8, "radius": 0.6, "nsample": 8, "mlp": [16, 32]},
+        {"npoint": None, "radius": 100.0, "nsample": 8, "mlp": [32, 64]},
+    ]
     return cfg
 
 
@@ -155,10 +173,33 @@ def commands(root: Path, ckpt: Path, work: Path, workers: int) -> dict:
     w = ["--workers", str(workers)]
     return {
         "ppscore": ROTE + ["ppscore", root, "--output", "ppscore_bench", "--no-progress"] + w,
-        "refine": ROTE + ["refine", "--detections", root / "detections.pkl", "--dataset", root, "--out",
-                          work / "pseudo_labels.pkl", "--no-progress"] + w,
-        "predict": ROTE + ["predict", "--ckpt", ckpt, "--dataset", root, "--split", "all", "--out",
-                           work / "predictions.pkl", "--device", "cpu", "--no-progress"],
+        "refine": ROTE
+        + [
+            "refine",
+            "--detections",
+            root / "detections.pkl",
+            "--dataset",
+            root,
+            "--out",
+            work / "pseudo_labels.pkl",
+            "--no-progress",
+        ]
+        + w,
+        "predict": ROTE
+        + [
+            "predict",
+            "--ckpt",
+            ckpt,
+            "--dataset",
+            root,
+            "--split",
+            "all",
+            "--out",
+            work / "predictions.pkl",
+            "--device",
+            "cpu",
+            "--no-progress",
+        ],
     }
 
 
@@ -193,16 +234,23 @@ def main() -> int:
                 (root / "ppscore_bench").rename(root / "ppscore")  # the same command's output: kept for refine
             shutil.rmtree(root / "ppscore_bench", ignore_errors=True)
             figures.setdefault(job, {})[scans] = res
-            print(f"{job:8s} {scans:6,} scans: peak RSS {res['peak_rss_mb']:8.0f} MB (largest process), "
-                  f"{res['tree_pss_mb']:8.0f} MB (PSS of all its processes), {res['wall_s']:7.1f} s", flush=True)
-    print(f"\n{platform.node()}: {os.cpu_count()} CPUs, Python {platform.python_version()}, "
-          f"load average {os.getloadavg()[0]:.1f}; --workers {args.workers}")
+            print(
+                f"{job:8s} {scans:6,} scans: peak RSS {res['peak_rss_mb']:8.0f} MB (largest process), "
+                f"{res['tree_pss_mb']:8.0f} MB (PSS of all its processes), {res['wall_s']:7.1f} s",
+                flush=True,
+            )
+    print(
+        f"\n{platform.node()}: {os.cpu_count()} CPUs, Python {platform.python_version()}, "
+        f"load average {os.getloadavg()[0]:.1f}; --workers {args.workers}"
+    )
     for job, by_size in figures.items():
         sizes = sorted(by_size)
         if len(sizes) > 1:
             lo, hi = by_size[sizes[0]], by_size[sizes[-1]]
-            print(f"{job:8s} {sizes[-1] / sizes[0]:.1f}x the scans: {hi['peak_rss_mb'] / lo['peak_rss_mb']:.2f}x the "
-                  f"peak RSS, {hi['tree_pss_mb'] / lo['tree_pss_mb']:.2f}x the summed PSS (target < 10x)")
+            print(
+                f"{job:8s} {sizes[-1] / sizes[0]:.1f}x the scans: {hi['peak_rss_mb'] / lo['peak_rss_mb']:.2f}x the "
+                f"peak RSS, {hi['tree_pss_mb'] / lo['tree_pss_mb']:.2f}x the summed PSS (target < 10x)"
+            )
     if args.json:
         Path(args.json).write_text(json.dumps(figures, indent=1) + "\n")
     return 0

@@ -1,4 +1,4 @@
-"""rote.ops at PointRCNN's sizes against the pure-torch code a user would write.
+"""rote.geometry.ops at PointRCNN's sizes against the pure-torch code a user would write.
 
 Workload (fixed seed): B scan-like clouds of N = 16,384 points (ground, walls,
 car-sized blobs, front view 0-70 m; dense near the sensor) and PointRCNN's
@@ -10,7 +10,7 @@ car-sized blobs, front view 0-70 m; dense near the sensor) and PointRCNN's
 * three_nn for each feature-propagation level (16384 <- 4096, ...);
 * RoI pool indices: K = 512 RoIs x 512 samples, enlarge 1 m;
 * BEV NMS of 9,000 proposals clustered on 60 objects at IoU 0.8 (ops.nms
-  against rote.boxes.nms: the cost of the tensor wrapper).
+  against rote.geometry.boxes.nms: the cost of the tensor wrapper).
 
 Baselines (torch, CPU, float32): a loop FPS over the batch with a running
 minimum; ball query as masked indices from squared distances (torch.cdist)
@@ -36,8 +36,8 @@ import time
 import numpy as np
 import torch
 
-from rote import boxes as rote_boxes
-from rote import ops
+from rote.geometry import boxes as rote_boxes
+from rote.geometry import ops
 
 # OpenPCDet's PointRCNN (pointrcnn.yaml): SA npoints, radii, nsamples; FP levels.
 SA_LEVELS = [
@@ -59,8 +59,9 @@ def make_scans(batch: int, n: int, seed: int = 0) -> torch.Tensor:
         a = rng.uniform(-math.pi / 4, math.pi / 4, m_ground)
         ground = np.column_stack([r * np.cos(a), r * np.sin(a), rng.normal(-1.6, 0.03, m_ground)])
         wx = rng.uniform(0, 70, m_wall)
-        wall = np.column_stack([wx, rng.choice([-9.0, 9.0], m_wall) + rng.normal(0, 0.05, m_wall),
-                                rng.uniform(-1.6, 3.0, m_wall)])
+        wall = np.column_stack(
+            [wx, rng.choice([-9.0, 9.0], m_wall) + rng.normal(0, 0.05, m_wall), rng.uniform(-1.6, 3.0, m_wall)]
+        )
         centres = np.column_stack([rng.uniform(5, 60, 25), rng.uniform(-7, 7, 25), np.full(25, -0.8)])
         k = rng.integers(0, 25, m_cars)
         cars = centres[k] + rng.uniform(-1, 1, (m_cars, 3)) * [2.0, 0.9, 0.75]
@@ -75,7 +76,9 @@ def make_rois(scans: torch.Tensor, k: int, seed: int = 1) -> torch.Tensor:
     rois = []
     for cloud in scans:
         centres = cloud[torch.randint(0, len(cloud), (k,), generator=gen)].double()
-        size = torch.tensor([3.9, 1.6, 1.56], dtype=torch.float64) * (0.8 + 0.4 * torch.rand(k, 3, generator=gen, dtype=torch.float64))
+        size = torch.tensor([3.9, 1.6, 1.56], dtype=torch.float64) * (
+            0.8 + 0.4 * torch.rand(k, 3, generator=gen, dtype=torch.float64)
+        )
         heading = (torch.rand(k, 1, generator=gen, dtype=torch.float64) * 2 - 1) * math.pi
         rois.append(torch.cat([centres, size, heading], dim=1))
     return torch.stack(rois)
@@ -89,7 +92,9 @@ def make_proposals(num: int, objects: int, seed: int = 2) -> torch.Tensor:
     centres[:, 1] -= 15.0
     k = torch.randint(0, objects, (num,), generator=gen)
     jitter = torch.randn(num, 3, generator=gen, dtype=torch.float64) * 0.3
-    size = torch.tensor([3.9, 1.6, 1.56], dtype=torch.float64) * (0.9 + 0.2 * torch.rand(num, 3, generator=gen, dtype=torch.float64))
+    size = torch.tensor([3.9, 1.6, 1.56], dtype=torch.float64) * (
+        0.9 + 0.2 * torch.rand(num, 3, generator=gen, dtype=torch.float64)
+    )
     heading = torch.randn(num, 1, generator=gen, dtype=torch.float64) * 0.2
     return torch.cat([centres[k] + jitter, size, heading], dim=1)
 
@@ -145,7 +150,9 @@ def torch_roi_pool(points: torch.Tensor, rois: torch.Tensor, num_sampled: int, e
         lx = dx * c + dy * s
         ly = -dx * s + dy * c
         half = r[:, 3:6] / 2 + enlarge
-        inside = (lx.abs() < half[:, 0:1]) & (ly.abs() < half[:, 1:2]) & ((p[None, :, 2] - r[:, 2:3]).abs() <= half[:, 2:3])
+        inside = (
+            (lx.abs() < half[:, 0:1]) & (ly.abs() < half[:, 1:2]) & ((p[None, :, 2] - r[:, 2:3]).abs() <= half[:, 2:3])
+        )
         cand = torch.where(inside, torch.arange(n), n)
         first = torch.topk(cand, min(num_sampled, n), dim=-1, largest=False, sorted=True).values
         count = inside.sum(-1, keepdim=True).clamp(min=1)
@@ -214,7 +221,8 @@ def main():
         xyz, centres = levels[level], levels[level + 1]
         for radius, nsample in zip(radii, nsamples):
             t, (idx, found) = best_of(
-                lambda: ops.ball_query(xyz, centres, radius, nsample, num_threads=args.threads), args.repeat)
+                lambda: ops.ball_query(xyz, centres, radius, nsample, num_threads=args.threads), args.repeat
+            )
             t_ref, ref = best_of(lambda: torch_ball_query(xyz, centres, radius, nsample), args.repeat)
             total_rote += t
             total_torch += t_ref
@@ -232,31 +240,47 @@ def main():
     print("\nRoI pool indices (512 RoIs x 512 samples, enlarge 1 m)")
     rois = make_rois(scans, 512)
     t, (idx, empty) = best_of(
-        lambda: ops.roi_pool_indices(scans, rois, 512, enlarge=1.0, num_threads=args.threads), args.repeat)
+        lambda: ops.roi_pool_indices(scans, rois, 512, enlarge=1.0, num_threads=args.threads), args.repeat
+    )
     t_ref, ref = best_of(lambda: torch_roi_pool(scans, rois, 512, 1.0), args.repeat)
     total_rote += t
     total_torch += t_ref
     report("  first 512, cyclic", t, t_ref, agree(idx, ref))
     t_seed, _ = best_of(
-        lambda: ops.roi_pool_indices(scans, rois, 512, enlarge=1.0, seed=0, num_threads=args.threads), args.repeat)
+        lambda: ops.roi_pool_indices(scans, rois, 512, enlarge=1.0, seed=0, num_threads=args.threads), args.repeat
+    )
     report("  random subsets (seed)", t_seed, None, None)
     cyclic = (idx[..., 1:] <= idx[..., :-1]).any(-1) & ~empty
-    print(f"  {int(cyclic.sum())} of {cyclic.numel()} RoIs hold fewer than 512 points (repeated), {int(empty.sum())} empty")
+    print(
+        f"  {int(cyclic.sum())} of {cyclic.numel()} RoIs hold fewer than 512 points (repeated), "
+        f"{int(empty.sum())} empty"
+    )
 
     print("\nBEV NMS, 9000 proposals (clustered on 60 objects), IoU 0.8")
     props = make_proposals(9000, 60)
     scores = torch.rand(9000, generator=torch.Generator().manual_seed(3))
     t, kept = best_of(lambda: ops.nms(props, scores, 0.8, num_threads=args.threads), args.repeat)
-    t_ref, ref = best_of(lambda: rote_boxes.nms(props.numpy(), scores.double().numpy(), 0.8, num_threads=args.threads),
-                         args.repeat)
-    report(f"  ops.nms ({len(kept)} kept)", t, t_ref, float(np.array_equal(kept.numpy(), ref)), "rote.boxes.nms")
+    t_ref, ref = best_of(
+        lambda: rote_boxes.nms(props.numpy(), scores.double().numpy(), 0.8, num_threads=args.threads), args.repeat
+    )
+    report(
+        f"  ops.nms ({len(kept)} kept)", t, t_ref, float(np.array_equal(kept.numpy(), ref)), "rote.geometry.boxes.nms"
+    )
     # PointRCNN keeps the first nms_post: stopping there against sorting out every box.
     t_k, kept_k = best_of(lambda: ops.nms(props, scores, 0.8, max_keep=512, num_threads=args.threads), args.repeat)
-    report("  ops.nms, max_keep=512", t_k, t, float(np.array_equal(kept_k.numpy(), kept[:512].numpy())),
-           "all, then the first 512")
+    report(
+        "  ops.nms, max_keep=512",
+        t_k,
+        t,
+        float(np.array_equal(kept_k.numpy(), kept[:512].numpy())),
+        "all, then the first 512",
+    )
 
-    print(f"\nFPS + ball query + three_nn + RoI pool, one forward pass of B = {args.batch}: rote {total_rote * 1e3:.1f} ms,"
-          f" torch {total_torch * 1e3:.1f} ms" + (" (torch FPS 16384 -> 4096 skipped)" if args.skip_torch_fps else ""))
+    print(
+        f"\nFPS + ball query + three_nn + RoI pool, one forward pass of B = {args.batch}: "
+        f"rote {total_rote * 1e3:.1f} ms,"
+        f" torch {total_torch * 1e3:.1f} ms" + (" (torch FPS 16384 -> 4096 skipped)" if args.skip_torch_fps else "")
+    )
 
 
 if __name__ == "__main__":

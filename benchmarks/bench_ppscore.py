@@ -127,29 +127,40 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="runs per method; the fastest is reported")
     args = ap.parse_args()
 
-    print(f"workload: {args.traversals} traversals x {args.points:,} points, scan {args.scan:,} points, "
-          f"r = {args.radius} m, {os.cpu_count()} cores")
+    print(
+        f"workload: {args.traversals} traversals x {args.points:,} points, scan {args.scan:,} points, "
+        f"r = {args.radius} m, {os.cpu_count()} cores"
+    )
     (travs, scan), dt = timed(lambda: street_traversals(args.traversals, args.points, scan_points=args.scan))
     n_ref = sum(len(t) for t in travs)
     input_bytes = sum(t.nbytes for t in travs)
     print(f"  generated in {dt:.1f} s; peak RSS after generation {peak_rss_mb():.0f} MB")
 
-    rc, tau, rb, rq, rs, rt, rcpu, mem = fastest(args.repeat, lambda: run_rote(travs, scan, args.radius, args.threads),
-                                                 lambda run: run[5])
+    rc, tau, rb, rq, rs, rt, rcpu, mem = fastest(
+        args.repeat, lambda: run_rote(travs, scan, args.radius, args.threads), lambda run: run[5]
+    )
     rows = [("rote (grid, OpenMP)", rb, rq, rt, rcpu)]
     print(f"  rote: counts in {rq:.3f} s, counts + PP-score in {rs:.3f} s; compute_ppscore end to end {rt:.3f} s")
-    print(f"  rote index memory: {mem / 1e6:.1f} MB = {mem / n_ref:.2f} bytes per reference point "
-          f"(input: {input_bytes / n_ref:.0f} bytes per point, not counted)")
+    print(
+        f"  rote index memory: {mem / 1e6:.1f} MB = {mem / n_ref:.2f} bytes per reference point "
+        f"(input: {input_bytes / n_ref:.0f} bytes per point, not counted)"
+    )
 
     results = {}
     for workers in (1, -1):
-        (c, b, q), _, cpu = fastest(args.repeat, lambda: cpu_timed(lambda: run_scipy(travs, scan, args.radius, workers)),
-                                    lambda run: run[0][1] + run[0][2])
+        (c, b, q), _, cpu = fastest(
+            args.repeat,
+            lambda: cpu_timed(lambda: run_scipy(travs, scan, args.radius, workers)),
+            lambda run: run[0][1] + run[0][2],
+        )
         results[f"scipy cKDTree workers={workers}"] = c
         rows.append((f"scipy cKDTree workers={workers}", b, q, b + q, cpu))
     if not args.skip_open3d:
-        (c, b, q), _, cpu = fastest(args.repeat, lambda: cpu_timed(lambda: run_open3d(travs, scan, args.radius)),
-                                    lambda run: run[0][1] + run[0][2])
+        (c, b, q), _, cpu = fastest(
+            args.repeat,
+            lambda: cpu_timed(lambda: run_open3d(travs, scan, args.radius)),
+            lambda run: run[0][1] + run[0][2],
+        )
         results["open3d NearestNeighborSearch"] = c
         rows.append(("open3d NearestNeighborSearch", b, q, b + q, cpu))
 
@@ -158,22 +169,33 @@ def main() -> None:
             print(f"  counts identical to rote: {name}: yes")
             continue
         qi, ti = np.nonzero(c != rc)
-        print(f"  counts identical to rote: {name}: NO, {len(qi)} of {c.size} differ; {explain(travs, scan, args.radius, qi, ti)}")
+        print(
+            f"  counts identical to rote: {name}: NO, {len(qi)} of {c.size} differ; "
+            f"{explain(travs, scan, args.radius, qi, ti)}"
+        )
 
     print()
-    print(f"{'method':32s} {'build s':>9s} {'query s':>9s} {'total s':>9s} {'total / rote':>13s} "
-          f"{'CPU s':>8s} {'CPU / rote':>11s}")
+    print(
+        f"{'method':32s} {'build s':>9s} {'query s':>9s} {'total s':>9s} {'total / rote':>13s} "
+        f"{'CPU s':>8s} {'CPU / rote':>11s}"
+    )
     for name, b, q, t, cpu in rows:
         print(f"{name:32s} {b:9.3f} {q:9.3f} {t:9.3f} {t / rt:12.1f}x {cpu:8.3f} {cpu / rcpu:10.1f}x")
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"(load average {load:.1f} on {os.cpu_count()} cores during the run: on a busy machine the wall-time "
-          "ratios of the multi-threaded methods shrink; CPU seconds are the work done)")
-    print(f"\n(rote total = compute_ppscore end to end: index build + counts + score; fastest of {args.repeat} runs "
-          "for every method.) "
-          f"Peak RSS of this process: {peak_rss_mb():.0f} MB")
+    print(
+        f"(load average {load:.1f} on {os.cpu_count()} cores during the run: on a busy machine the wall-time "
+        "ratios of the multi-threaded methods shrink; CPU seconds are the work done)"
+    )
+    print(
+        f"\n(rote total = compute_ppscore end to end: index build + counts + score; fastest of {args.repeat} runs "
+        "for every method.) "
+        f"Peak RSS of this process: {peak_rss_mb():.0f} MB"
+    )
     scipy_total = rows[1][3]
-    print(f"A Lyft-sized target set (12,000 scans), each scored against a fresh index of this size: "
-          f"rote {12000 * rt / 60:.0f} min, cKDTree (workers=1) {12000 * scipy_total / 3600:.1f} h.")
+    print(
+        f"A Lyft-sized target set (12,000 scans), each scored against a fresh index of this size: "
+        f"rote {12000 * rt / 60:.0f} min, cKDTree (workers=1) {12000 * scipy_total / 3600:.1f} h."
+    )
 
 
 if __name__ == "__main__":

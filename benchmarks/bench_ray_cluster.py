@@ -59,8 +59,17 @@ def main() -> int:
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [env.get("PYTHONPATH")])])
     try:
         if not (world / "traversals.json").is_file():
-            secs, _ = _rote("simulate", "--preset", "lyft-like", "--route-length", str(args.route_length),
-                            "--out", str(world), "--no-progress", env=env)
+            secs, _ = _rote(
+                "simulate",
+                "--preset",
+                "lyft-like",
+                "--route-length",
+                str(args.route_length),
+                "--out",
+                str(world),
+                "--no-progress",
+                env=env,
+            )
             print(f"simulated lyft-like, route {args.route_length:g} m in {secs:.1f} s -> {world}")
         ds = KittiDataset(world)
         frames = [f for f in ds.traversals.frames if f in ds]
@@ -69,8 +78,10 @@ def main() -> int:
             frames = [frames[int(i * step)] for i in range(args.scans)]
         (world / "ImageSets").mkdir(exist_ok=True)
         (world / "ImageSets" / "bench_ray.txt").write_text("".join(f"{f}\n" for f in frames))
-        print(f"{len(ds.traversals)} traversals, {len(ds.traversals.frames)} scans; scoring {len(frames)} "
-              f"(rote ppscore --mode window)")
+        print(
+            f"{len(ds.traversals)} traversals, {len(ds.traversals.frames)} scans; scoring {len(frames)} "
+            f"(rote ppscore --mode window)"
+        )
 
         outs = {}
         common = ["ppscore", str(world), "--mode", "window", "--split", "bench_ray", "--no-progress"]
@@ -88,8 +99,10 @@ def main() -> int:
             secs, out = _rote(*common, "--output", name, "--backend", "ray", "--address", cluster.address, env=env)
             outs["ray"] = name
             where = next((line.strip() for line in out.splitlines() if "on Ray:" in line), "")
-            print(f"  Ray, head + 1 worker node, 1 CPU each: {secs:7.1f} s  {len(frames) / secs:6.2f} scans/s  "
-                  f"({where}; starting the two nodes took {up:.1f} s)")
+            print(
+                f"  Ray, head + 1 worker node, 1 CPU each: {secs:7.1f} s  {len(frames) / secs:6.2f} scans/s  "
+                f"({where}; starting the two nodes took {up:.1f} s)"
+            )
         files = {k: {p.name: p.read_bytes() for p in sorted((world / v).glob("*.npy"))} for k, v in outs.items()}
         same = files["process"] == files["ray"]
         print(f"  {len(files['process'])} score files, identical: {same}")

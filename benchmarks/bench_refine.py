@@ -25,7 +25,7 @@ import numpy as np
 
 def build(root: Path, scans: int, per_scan: int) -> list:
     from rote.data import KittiDataset
-    from rote.jobs.ppscore import run_ppscore_job
+    from rote.method.ppscore_job import run_ppscore_job
     from rote.sim import simulate
     from rote.sim.noisy_detector import NoisyDetector
 
@@ -48,16 +48,30 @@ def build(root: Path, scans: int, per_scan: int) -> list:
         d = base[src]
         n_extra = max(0, per_scan - len(d["name"]))
         take = np.arange(len(d["name"]))[:per_scan]
-        boxes = np.concatenate([d["boxes_lidar"][take], np.column_stack([
-            rng.uniform(0, 70, n_extra), rng.uniform(-30, 30, n_extra), rng.uniform(-1.5, -0.5, n_extra),
-            np.full(n_extra, 4.5), np.full(n_extra, 1.9), np.full(n_extra, 1.7),
-            rng.uniform(-np.pi, np.pi, n_extra)]).astype(np.float32)])
+        boxes = np.concatenate(
+            [
+                d["boxes_lidar"][take],
+                np.column_stack(
+                    [
+                        rng.uniform(0, 70, n_extra),
+                        rng.uniform(-30, 30, n_extra),
+                        rng.uniform(-1.5, -0.5, n_extra),
+                        np.full(n_extra, 4.5),
+                        np.full(n_extra, 1.9),
+                        np.full(n_extra, 1.7),
+                        rng.uniform(-np.pi, np.pi, n_extra),
+                    ]
+                ).astype(np.float32),
+            ]
+        )
         names = np.concatenate([d["name"][take], rng.choice(["Car", "Pedestrian", "Cyclist"], n_extra)])
         scores = np.concatenate([d["score"][take], rng.random(n_extra).astype(np.float32)])
         dets.append({"frame_id": fid, "name": names, "score": scores, "boxes_lidar": boxes})
     points = np.mean([len(pds.points(f)) for f in scored[:20]])
-    print(f"built {scans:,} scans ({len(scored)} distinct simulated lyft-like scans, ~{points:,.0f} points each), "
-          f"{sum(len(d['name']) for d in dets):,} detections")
+    print(
+        f"built {scans:,} scans ({len(scored)} distinct simulated lyft-like scans, ~{points:,.0f} points each), "
+        f"{sum(len(d['name']) for d in dets):,} detections"
+    )
     return dets
 
 
@@ -68,7 +82,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--keep", default=None, help="build the data here and keep it")
     args = ap.parse_args()
-    from rote.refine import refine
+    from rote.method.refine import refine
 
     tmp = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_refine_"))
     try:
@@ -90,10 +104,12 @@ def main() -> None:
         elapsed, cpu_s = time.perf_counter() - t, cpu() - c
         rep = res.report
         print(rep.table())
-        print(f"refine: {rep.scans:,} scans x {args.per_scan} detections in {elapsed:.1f} s "
-              f"(per-scan stage {rep.timings['scans_s']:.1f} s on {args.workers or os.cpu_count()} workers; "
-              f"target < 30 s); CPU time {cpu_s:.1f} s (workers included), load average now "
-              f"{os.getloadavg()[0]:.1f}")
+        print(
+            f"refine: {rep.scans:,} scans x {args.per_scan} detections in {elapsed:.1f} s "
+            f"(per-scan stage {rep.timings['scans_s']:.1f} s on {args.workers or os.cpu_count()} workers; "
+            f"target < 30 s); CPU time {cpu_s:.1f} s (workers included), load average now "
+            f"{os.getloadavg()[0]:.1f}"
+        )
     finally:
         if not args.keep:
             shutil.rmtree(tmp, ignore_errors=True)

@@ -1,4 +1,4 @@
-"""Voxelization and sparse convolution (rote.sparse) against dense torch conv3d.
+"""Voxelization and sparse convolution (rote.geometry.sparse) against dense torch conv3d.
 
 Workload (fixed seed): one scan-like cloud (ground with density falling with
 range, walls, car-sized blobs; front view 0-70 m, |y| < 40 m) voxelized with
@@ -35,7 +35,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from rote import sparse
+from rote.geometry import sparse
 
 VOXEL = (0.05, 0.05, 0.1)
 RANGE = (0.0, -40.0, -3.0, 70.4, 40.0, 1.0)
@@ -157,6 +157,7 @@ def main() -> None:
         ("SparseConv3d s2 vs conv3d s2", down, lambda: F.conv3d(dense_in, w_down, stride=2, padding=1)),
     )
     for name, conv, dense_fn in cases:
+
         def sp_fwd(conv=conv):
             with torch.no_grad():
                 conv(sparse.SparseTensor(x.features, x.indices, crop, 1))  # fresh cache: rules included

@@ -37,8 +37,12 @@ def main() -> None:
     ap.add_argument("--dataset", default=None, help="KITTI-layout dataset (default: simulate a kitti-like one)")
     ap.add_argument("--iters", type=int, default=10, help="timed training steps (after 2 warm-up steps)")
     ap.add_argument("--device", default=None)
-    ap.add_argument("--nproc", type=int, default=1,
-                    help="also time N data-parallel processes against one (default 1: one process only)")
+    ap.add_argument(
+        "--nproc",
+        type=int,
+        default=1,
+        help="also time N data-parallel processes against one (default 1: one process only)",
+    )
     args = ap.parse_args()
     if args.nproc < 1:
         ap.error("--nproc must be positive")
@@ -110,9 +114,13 @@ def main() -> None:
             one_pass_s, preds_one = inference()
         finally:
             roi_head.EVAL_CHUNK_ON_CPU = chunk
-        same = all(a["boxes"].shape == b["boxes"].shape and torch.allclose(a["boxes"], b["boxes"], atol=1e-5) and torch.allclose(a["scores"], b["scores"],
-                                                                                       atol=1e-6)
-                   for pa, pb in zip(preds, preds_one) for a, b in zip(pa, pb))
+        same = all(
+            a["boxes"].shape == b["boxes"].shape
+            and torch.allclose(a["boxes"], b["boxes"], atol=1e-5)
+            and torch.allclose(a["scores"], b["scores"], atol=1e-6)
+            for pa, pb in zip(preds, preds_one)
+            for a, b in zip(pa, pb)
+        )
         one_pass = (chunk, one_pass_s, same)
     where = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
     points = pipe["data"]["num_points"]
@@ -122,18 +130,24 @@ def main() -> None:
     print(f"  inference: {1 / infer_s:6.2f} scans/s  ({infer_s:.3f} s/scan, model only)")
     if one_pass is not None:
         chunk, one_pass_s, same = one_pass
-        print(f"  inference with the RoI head in one pass instead of chunks of {chunk}: {1 / one_pass_s:6.2f} scans/s"
-              f" -> chunks {one_pass_s / infer_s:.2f}x faster, {'the same' if same else 'DIFFERENT'} detections")
+        print(
+            f"  inference with the RoI head in one pass instead of chunks of {chunk}: {1 / one_pass_s:6.2f} scans/s"
+            f" -> chunks {one_pass_s / infer_s:.2f}x faster, {'the same' if same else 'DIFFERENT'} detections"
+        )
     if parallel is not None:
         n = args.nproc
         what = f"NCCL, {n} GPUs" if device.type == "cuda" else f"gloo, {parallel['threads']} thread(s) each"
         print(f"  training, {n} data-parallel processes x batch {bs} (global batch {n * bs}; {what}):")
-        print(f"             {parallel['scans_per_s']:6.2f} scans/s  ({parallel['scans_per_s'] / n:.2f} per process; "
-              f"{parallel['scans_per_s'] * train_s:.2f}x one process's {1 / train_s:.2f})")
+        print(
+            f"             {parallel['scans_per_s']:6.2f} scans/s  ({parallel['scans_per_s'] / n:.2f} per process; "
+            f"{parallel['scans_per_s'] * train_s:.2f}x one process's {1 / train_s:.2f})"
+        )
         if "one_s" in parallel:
             per = 1 / parallel["one_s"]
-            print(f"             one process on {parallel['threads']} thread(s): {per:.2f} scans/s -> the {n} processes "
-                  f"do {parallel['scans_per_s'] / (n * per):.0%} of {n}x that")
+            print(
+                f"             one process on {parallel['threads']} thread(s): {per:.2f} scans/s -> the {n} processes "
+                f"do {parallel['scans_per_s'] / (n * per):.0%} of {n}x that"
+            )
         print(f"  the processes' weights after the steps: {'the same' if parallel['agree'] else 'DIFFERENT'}")
     if tmp is not None:
         tmp.cleanup()
@@ -187,8 +201,12 @@ def data_parallel_throughput(args, root, db_path, device) -> dict:
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(_free_port()))
     with tempfile.TemporaryDirectory() as tmp:
         result = Path(tmp) / "result.txt"
-        mp.start_processes(_parallel_worker, args=(args, str(root), str(db_path), device.type, threads, str(result)),
-                           nprocs=args.nproc, start_method="spawn")
+        mp.start_processes(
+            _parallel_worker,
+            args=(args, str(root), str(db_path), device.type, threads, str(result)),
+            nprocs=args.nproc,
+            start_method="spawn",
+        )
         seconds, agree = result.read_text().split()
     bs = _batch_size(args)
     return {"scans_per_s": args.nproc * args.iters * bs / float(seconds), "agree": agree == "1", "threads": threads}
@@ -216,10 +234,12 @@ def _parallel_worker(rank, args, root, db_path, device_type, threads, result):
     try:
         torch.manual_seed(0)
         model = get_detector(args.detector).model_class(args.config).to(device)
-        data = DetectionDataset(KittiDataset(root, "train"), model.config, train=True,
-                                gt_database=GTDatabase.load(db_path))
-        ddp = torch.nn.parallel.DistributedDataParallel(model, device_ids=[rank] if device.type == "cuda" else None,
-                                                        find_unused_parameters=True)
+        data = DetectionDataset(
+            KittiDataset(root, "train"), model.config, train=True, gt_database=GTDatabase.load(db_path)
+        )
+        ddp = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[rank] if device.type == "cuda" else None, find_unused_parameters=True
+        )
         seconds = timed_steps(ddp, data, _batch_size(args), device, args.iters, rank, args.nproc)
         slowest = torch.tensor([seconds], dtype=torch.float64, device=device)
         dist.all_reduce(slowest, op=dist.ReduceOp.MAX)

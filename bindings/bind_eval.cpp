@@ -17,8 +17,8 @@ eval::Layout layout_of(const Int64Array& gt_counts, const Int64Array& dt_counts)
 }
 
 void check_rows(const py::array& a, std::int64_t rows, py::ssize_t cols, const char* what) {
-  const bool ok = cols == 0 ? (a.ndim() == 1 && a.shape(0) == rows)
-                            : (a.ndim() == 2 && a.shape(0) == rows && a.shape(1) == cols);
+  const bool ok =
+      cols == 0 ? (a.ndim() == 1 && a.shape(0) == rows) : (a.ndim() == 2 && a.shape(0) == rows && a.shape(1) == cols);
   if (!ok) {
     throw InvalidArgument(std::string(what) + " must have " + std::to_string(rows) + " rows" +
                           (cols ? " of " + std::to_string(cols) + " values" : std::string()));
@@ -126,8 +126,8 @@ void bind_eval(py::module_& m) {
       },
       py::arg("overlaps"), py::arg("gt_counts"), py::arg("dt_counts"), py::arg("gt_status"), py::arg("dt_status"),
       py::arg("dt_score"), py::arg("min_overlap"), py::arg("gt_alpha") = py::none(), py::arg("dt_alpha") = py::none(),
-      py::arg("dontcare_overlaps") = py::none(), py::arg("gt_is_dontcare") = py::none(),
-      py::arg("num_sample_pts") = 41, py::arg("num_threads") = 0);
+      py::arg("dontcare_overlaps") = py::none(), py::arg("gt_is_dontcare") = py::none(), py::arg("num_sample_pts") = 41,
+      py::arg("num_threads") = 0);
 
   m.def(
       "eval_select_thresholds",
@@ -140,8 +140,8 @@ void bind_eval(py::module_& m) {
 
   m.def(
       "eval_distance_match",
-      [](const DoubleArray& gt_xy, const DoubleArray& dt_xy, const Int64Array& gt_counts,
-         const Int64Array& dt_counts, const DoubleArray& dt_score, double threshold, int num_threads) {
+      [](const DoubleArray& gt_xy, const DoubleArray& dt_xy, const Int64Array& gt_counts, const Int64Array& dt_counts,
+         const DoubleArray& dt_score, double threshold, int num_threads) {
         const eval::Layout l = layout_of(gt_counts, dt_counts);
         check_rows(gt_xy, l.gt.back(), 2, "gt_xy");
         check_rows(dt_xy, l.dt.back(), 2, "dt_xy");

@@ -44,7 +44,8 @@ void bind_ppscore(py::module_& m) {
           "counts",
           [](const TraversalIndex& index, const FloatArray& queries, int num_threads) {
             const PointView q = point_view(queries, "points");
-            py::array_t<std::int32_t> out({static_cast<py::ssize_t>(q.n), static_cast<py::ssize_t>(index.num_traversals())});
+            py::array_t<std::int32_t> out(
+                {static_cast<py::ssize_t>(q.n), static_cast<py::ssize_t>(index.num_traversals())});
             std::int32_t* dst = out.mutable_data();
             py::gil_scoped_release release;
             index.counts(q, dst, num_threads);

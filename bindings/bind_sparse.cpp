@@ -34,12 +34,13 @@ void bind_sparse(py::module_& m) {
           py::gil_scoped_release release;
           v = voxelize(view, VoxelGridSpec{voxel_size, point_range}, max_points, max_voxels, num_threads);
         }
-        auto features = to_numpy(std::move(v.features)).reshape({dim(v.num_voxels), dim(v.max_points), dim(v.channels)});
+        auto features =
+            to_numpy(std::move(v.features)).reshape({dim(v.num_voxels), dim(v.max_points), dim(v.channels)});
         auto coords = to_numpy(std::move(v.coords)).reshape({dim(v.num_voxels), dim(3)});
         return py::make_tuple(features, coords, to_numpy(std::move(v.num_points)));
       },
-      py::arg("points"), py::arg("voxel_size"), py::arg("point_range"), py::arg("max_points"),
-      py::arg("max_voxels"), py::arg("num_threads") = 0);
+      py::arg("points"), py::arg("voxel_size"), py::arg("point_range"), py::arg("max_points"), py::arg("max_voxels"),
+      py::arg("num_threads") = 0);
 
   m.def(
       "voxel_grid_shape",

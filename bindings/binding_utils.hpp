@@ -34,8 +34,7 @@ inline void register_exceptions(py::module_& m) {
 // A view of a C-contiguous float32 (n, k>=3) array.
 inline PointView point_view(const FloatArray& a, const char* what) {
   if (a.ndim() != 2 || a.shape(1) < 3) {
-    throw rote::InvalidArgument(std::string(what) + " must have shape (N, 3+), got ndim " +
-                                std::to_string(a.ndim()));
+    throw rote::InvalidArgument(std::string(what) + " must have shape (N, 3+), got ndim " + std::to_string(a.ndim()));
   }
   return PointView{a.data(), static_cast<std::int64_t>(a.shape(0)), static_cast<std::int64_t>(a.shape(1))};
 }

@@ -31,24 +31,40 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rote.supervision import fbs_targets, sigmoid_focal_loss
+from rote.method.fbs import fbs_targets
+from rote.models.losses import sigmoid_focal_loss
 
 
-def fbs_cls_loss(point_cls_labels: torch.Tensor, point_cls_preds: torch.Tensor, ppscore: torch.Tensor,
-                 *, tau_l=0.2, tau_u=0.8, preset="paper", alpha=0.25, gamma=2.0) -> torch.Tensor:
+def fbs_cls_loss(
+    point_cls_labels: torch.Tensor,
+    point_cls_preds: torch.Tensor,
+    ppscore: torch.Tensor,
+    *,
+    tau_l=0.2,
+    tau_u=0.8,
+    preset="paper",
+    alpha=0.25,
+    gamma=2.0,
+) -> torch.Tensor:
     """What goes into OpenPCDet's ``PointHeadTemplate.get_cls_layer_loss``
     in place of its one-hot targets and weights: (N,) labels, (N, C) logits,
     (N,) PP-scores of the same points -> the normalised focal loss."""
     num_classes = point_cls_preds.shape[-1]
-    targets, weights = fbs_targets(point_cls_labels.detach().cpu().numpy(), ppscore.detach().cpu().numpy(),
-                                   num_classes, tau_l=tau_l, tau_u=tau_u, preset=preset)
+    targets, weights = fbs_targets(
+        point_cls_labels.detach().cpu().numpy(),
+        ppscore.detach().cpu().numpy(),
+        num_classes,
+        tau_l=tau_l,
+        tau_u=tau_u,
+        preset=preset,
+    )
     targets = torch.from_numpy(targets).to(point_cls_preds.device)
     weights = torch.from_numpy(weights).to(point_cls_preds.device)
     return sigmoid_focal_loss(point_cls_preds, targets, weights, alpha, gamma)
 
 
 def tiny_world(root: Path) -> Path:
-    from rote.jobs.ppscore import run_ppscore_job
+    from rote.method.ppscore_job import run_ppscore_job
     from rote.sim import get_preset, simulate
 
     p = get_preset("lyft-like")
@@ -100,10 +116,12 @@ def main() -> None:
             t, w = fbs_targets(point_cls_labels.numpy(), ppscore.numpy(), cls_preds.shape[-1])
             plain = np.eye(cls_preds.shape[-1] + 1)[np.maximum(point_cls_labels.numpy(), 0)][:, 1:]
             changed = (np.abs(t - plain).sum(1) > 0) & (point_cls_labels.numpy() >= 0)
-            print(f"{len(ppscore)} points: {int((point_cls_labels > 0).sum())} foreground by the boxes, "
-                  f"FB-S changed the targets of {int(changed.sum())} "
-                  f"({int((t.sum(1) == 0)[point_cls_labels.numpy() > 0].sum())} foreground -> background, "
-                  f"{int((t.min(1) == 1)[point_cls_labels.numpy() == 0].sum())} background -> all classes)")
+            print(
+                f"{len(ppscore)} points: {int((point_cls_labels > 0).sum())} foreground by the boxes, "
+                f"FB-S changed the targets of {int(changed.sum())} "
+                f"({int((t.sum(1) == 0)[point_cls_labels.numpy() > 0].sum())} foreground -> background, "
+                f"{int((t.min(1) == 1)[point_cls_labels.numpy() == 0].sum())} background -> all classes)"
+            )
         print(f"step {step + 1:3d}: FB-S point classification loss {float(loss.detach()):.4f}")
     if tmp is not None:
         tmp.cleanup()

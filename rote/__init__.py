@@ -3,8 +3,8 @@
 The C++ core (``rote._core``) does the geometry; this package wraps it.
 """
 
-from .neighbors import KDTree, RadiusGrid
-from .ppscore import TraversalIndex, aggregate_traversal, compute_ppscore, entropy_score
+from rote.geometry.neighbors import KDTree, RadiusGrid
+from rote.geometry.ppscore import TraversalIndex, aggregate_traversal, compute_ppscore, entropy_score
 
 __version__ = "0.1.0"
 

@@ -5,13 +5,13 @@ scans.
 
 Methods:
 
-* ``rote-da``: pseudo-labels refined by PO-F and FB-F (:func:`rote.refine.refine`),
+* ``rote-da``: pseudo-labels refined by PO-F and FB-F (:func:`rote.method.refine.refine`),
   fine-tuning with FB-S on the point head (``fbf``, ``pof``, ``fbs`` switch
   each part off, for the paper's ablation). PV-RCNN has no point
   classification stage for FB-S: there rote-da is PO-F + FB-F (docs/method.md §5);
 * ``vanilla``: every detection scoring at least ``score_threshold``, no filtering;
 * ``st3d``: ST3D's pseudo-label machinery (score thresholds and the memory
-  bank with consistency ensembling, :mod:`rote.baselines`).
+  bank with consistency ensembling, :mod:`rote.method.baselines`).
 
 The detector (PointRCNN or PV-RCNN) is the source checkpoint's. Fine-tuning
 starts from the source checkpoint every round (the authors'
@@ -48,20 +48,20 @@ from pathlib import Path
 
 import numpy as np
 
-from ._validate import as_positive_number
-from .batch import atomic_write_bytes, atomic_write_text
-from .lockfile import holds_folder_lock
+from rote.utils.atomic import atomic_write_bytes, atomic_write_text
+from rote.utils.checks import as_positive_number
+from rote.utils.lockfile import holds_folder_lock
 
 METHODS = ("rote-da", "vanilla", "st3d")
 
 
 def _eval_round(model_path, target, split, out_dir: Path, *, device, progress, batch_size=4, trust=False) -> dict:
-    from .data import KittiDataset
-    from .eval import io as eval_io
-    from .eval.kitti import evaluate_by_range
-    from .io import load_detections
-    from .models import load_model
-    from .training import distributed, predict_to_file
+    from rote.data import KittiDataset
+    from rote.data.detections import load_detections
+    from rote.eval import annotations as eval_io
+    from rote.eval.kitti import evaluate_by_range
+    from rote.models import load_model
+    from rote.training import distributed, predict_to_file
 
     res_path = out_dir / "val_result.pkl"
     ds = KittiDataset(target, split)
@@ -73,14 +73,22 @@ def _eval_round(model_path, target, split, out_dir: Path, *, device, progress, b
     if not distributed.current_world().is_main:
         return {}  # rank 0 evaluates
     gt = eval_io.read_label_dir(ds.data_dir / "label_2", [str(d["frame_id"]) for d in dets])
-    classes = sorted({str(n) for a in gt for n in a["name"]} & {"Car", "Pedestrian", "Cyclist"},
-                     key=["Car", "Pedestrian", "Cyclist"].index) or ["Car"]
+    classes = sorted(
+        {str(n) for a in gt for n in a["name"]} & {"Car", "Pedestrian", "Cyclist"},
+        key=["Car", "Pedestrian", "Cyclist"].index,
+    ) or ["Car"]
     result = evaluate_by_range(gt, dets, classes)
     table = result.table(recall_points=(40,))
     atomic_write_text(out_dir / "eval.json", json.dumps(result.to_dict(), indent=1))
     atomic_write_text(out_dir / "eval.txt", table + "\n")
-    summary = {c: {r: result.ap(m, c, r, recall_points=40, overlap="strict")
-                   for r in ("0-30", "30-50", "50-80", "0-80") for m in ("bev",)} for c in classes}
+    summary = {
+        c: {
+            r: result.ap(m, c, r, recall_points=40, overlap="strict")
+            for r in ("0-30", "30-50", "50-80", "0-80")
+            for m in ("bev",)
+        }
+        for c in classes
+    }
     return {"table": table, "ap_bev_r40_strict": summary}
 
 
@@ -100,11 +108,35 @@ def _settings(**kw) -> dict:
 
 
 @holds_folder_lock("out")  # one run per folder
-def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, pof=True, fbs=None,
-          continue_weights=False, epochs_per_round=1, train_split="train", val_split="val", beta=0.333,
-          percentile=20, threshold=0.5, score_threshold=0.6, max_scans=None, device=None, progress=True,
-          batch_size=4, source_counts=None, source_scenes=None, detector=None, lr=None,
-          trust_checkpoint=False, eval_rounds="all") -> list[dict]:
+def adapt(
+    source_ckpt,
+    target,
+    out,
+    *,
+    rounds=10,
+    method="rote-da",
+    fbf=True,
+    pof=True,
+    fbs=None,
+    continue_weights=False,
+    epochs_per_round=1,
+    train_split="train",
+    val_split="val",
+    beta=0.333,
+    percentile=20,
+    threshold=0.5,
+    score_threshold=0.6,
+    max_scans=None,
+    device=None,
+    progress=True,
+    batch_size=4,
+    source_counts=None,
+    source_scenes=None,
+    detector=None,
+    lr=None,
+    trust_checkpoint=False,
+    eval_rounds="all",
+) -> list[dict]:
     """Run (or resume) the self-training loop; returns one record per round
     (round 0 is the source model). See the module docstring for the files.
 
@@ -122,7 +154,7 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
 
     `source_counts` / `source_scenes`: the source domain's ground-truth
     objects per class and number of scans for PO-F's caps (docs/method.md §3.2; see
-    :func:`rote.refine.source_statistics`); default: KITTI's train split.
+    :func:`rote.method.refine.source_statistics`); default: KITTI's train split.
 
     `eval_rounds`: ``"all"`` evaluates every round on the target's val
     split; ``"last"`` only the last one (and round 0), which saves a
@@ -132,11 +164,11 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
     `trust_checkpoint`: load the source checkpoint (and the rounds' models)
     even if ``torch.load(weights_only=True)`` refuses it, which may run code
     it holds (``rote adapt --trust-checkpoint``)."""
-    from .data import KittiDataset
-    from .io import load_detections, save_detections
-    from .models import load_model
-    from .models.detectors import load_checkpoint, resolve_detector
-    from .training import distributed, predict_to_file, train
+    from rote.data import KittiDataset
+    from rote.data.detections import load_detections, save_detections
+    from rote.models import load_model
+    from rote.models.detectors import load_checkpoint, resolve_detector
+    from rote.training import distributed, predict_to_file, train
 
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
@@ -150,21 +182,38 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
     # Read now: a clear error before any work, and the detector it holds.
     det = resolve_detector(detector, ckpt=load_checkpoint(source_ckpt, trust=trust_checkpoint))
     if fbs and not det.has_fbs:
-        raise ValueError(f"FB-S needs PointRCNN's point classification stage; {det.label()} has none "
-                         "(rote-da adapts it with PO-F and FB-F only: leave FB-S out)")
+        raise ValueError(
+            f"FB-S needs PointRCNN's point classification stage; {det.label()} has none "
+            "(rote-da adapts it with PO-F and FB-F only: leave FB-S out)"
+        )
     out = Path(out)
     use_fbs = method == "rote-da" and (det.has_fbs if fbs is None else bool(fbs))
     tgt = KittiDataset(target, train_split)
     KittiDataset(target, val_split).check(("velodyne", "calib", "label_2"))
     train_ids = tgt.frame_ids[:max_scans] if max_scans else list(tgt.frame_ids)
     if method == "rote-da" and (fbf or use_fbs) and not tgt.has("ppscore"):
-        raise FileNotFoundError(f"{tgt.data_dir / 'ppscore'} not found: rote-da needs the target's PP-scores "
-                                f"(run `rote ppscore {target}` first, or turn FB-F and FB-S off)")
-    settings = _settings(source_ckpt=source_ckpt.resolve(), target=Path(target).resolve(), detector=det.name,
-                         method=method, fbf=bool(fbf), pof=bool(pof), fbs=use_fbs,
-                         continue_weights=bool(continue_weights), epochs_per_round=int(epochs_per_round),
-                         train_split=train_split, val_split=val_split, beta=beta, percentile=percentile,
-                         threshold=threshold, score_threshold=score_threshold, max_scans=max_scans)
+        raise FileNotFoundError(
+            f"{tgt.data_dir / 'ppscore'} not found: rote-da needs the target's PP-scores "
+            f"(run `rote ppscore {target}` first, or turn FB-F and FB-S off)"
+        )
+    settings = _settings(
+        source_ckpt=source_ckpt.resolve(),
+        target=Path(target).resolve(),
+        detector=det.name,
+        method=method,
+        fbf=bool(fbf),
+        pof=bool(pof),
+        fbs=use_fbs,
+        continue_weights=bool(continue_weights),
+        epochs_per_round=int(epochs_per_round),
+        train_split=train_split,
+        val_split=val_split,
+        beta=beta,
+        percentile=percentile,
+        threshold=threshold,
+        score_threshold=score_threshold,
+        max_scans=max_scans,
+    )
     if lr is not None:
         settings["lr"] = lr
     if eval_rounds != "all":  # absent when "all": runs from before the option resume
@@ -178,8 +227,9 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
         old.setdefault("detector", "pointrcnn")  # runs from before PV-RCNN could be adapted
         if old != settings:
             diff = sorted(k for k in settings if old.get(k) != settings[k])
-            raise ValueError(f"{out} holds an adaptation run with other settings ({', '.join(diff)}); "
-                             "use another --out")
+            raise ValueError(
+                f"{out} holds an adaptation run with other settings ({', '.join(diff)}); use another --out"
+            )
     else:
         atomic_write_text(spath, json.dumps(settings, indent=1))
 
@@ -190,8 +240,16 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
     r0.mkdir(exist_ok=True)
     done = r0 / "round.json"
     if not done.is_file():
-        ev = _eval_round(source_ckpt, target, val_split, r0, device=device, progress=progress, batch_size=batch_size,
-                         trust=trust_checkpoint)
+        ev = _eval_round(
+            source_ckpt,
+            target,
+            val_split,
+            r0,
+            device=device,
+            progress=progress,
+            batch_size=batch_size,
+            trust=trust_checkpoint,
+        )
         if world.is_main:
             rec = {"round": 0, "model": str(source_ckpt), **ev, "time": time.time()}
             atomic_write_text(done, json.dumps(rec, indent=1))
@@ -215,8 +273,9 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
             dets = load_detections(det_path)
         else:
             model = load_model(prev, map_location=device or "cpu", trust=trust_checkpoint)
-            dets = predict_to_file(model, tgt, det_path, frame_ids=train_ids, batch_size=batch_size, device=device,
-                                   progress=progress)
+            dets = predict_to_file(
+                model, tgt, det_path, frame_ids=train_ids, batch_size=batch_size, device=device, progress=progress
+            )
         pseudo_path = rdir / "pseudo.pkl"
         pseudo = None
         if pseudo_path.is_file():
@@ -224,15 +283,25 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
         elif world.is_main:
             report = ""
             if method == "rote-da":
-                from .refine import refine
+                from rote.method.refine import refine
 
-                pseudo = refine(dets, tgt, fbf=fbf, pof=pof, beta=beta, percentile=percentile, threshold=threshold,
-                                source_counts=source_counts, source_scenes=source_scenes, progress=progress)
+                pseudo = refine(
+                    dets,
+                    tgt,
+                    fbf=fbf,
+                    pof=pof,
+                    beta=beta,
+                    percentile=percentile,
+                    threshold=threshold,
+                    source_counts=source_counts,
+                    source_scenes=source_scenes,
+                    progress=progress,
+                )
                 report = str(pseudo.report)
                 save_decisions(pseudo.decisions, rdir / "filters.npz")
                 pseudo = list(pseudo)
             elif method == "vanilla":
-                from .baselines import vanilla_pseudo_labels
+                from rote.method.baselines import vanilla_pseudo_labels
 
                 pseudo = vanilla_pseudo_labels(dets, score_threshold)
             else:
@@ -247,17 +316,38 @@ def adapt(source_ckpt, target, out, *, rounds=10, method="rote-da", fbf=True, po
         if not ids:
             raise ValueError(f"round {r}: no target scan has pseudo-labels")
         init = prev if continue_weights else source_ckpt
-        model_path = train(None, target, rdir / "train", split=train_split, labels=labels, init=init,
-                           use_ppscore=use_fbs, epochs=epochs_per_round, device=device, progress=progress,
-                           frame_ids=ids, detector=det.name, lr=lr, trust_checkpoint=trust_checkpoint)
+        model_path = train(
+            None,
+            target,
+            rdir / "train",
+            split=train_split,
+            labels=labels,
+            init=init,
+            use_ppscore=use_fbs,
+            epochs=epochs_per_round,
+            device=device,
+            progress=progress,
+            frame_ids=ids,
+            detector=det.name,
+            lr=lr,
+            trust_checkpoint=trust_checkpoint,
+        )
         ev = {}
         if eval_rounds == "all" or r == rounds:
-            ev = _eval_round(model_path, target, val_split, rdir, device=device, progress=progress,
-                             batch_size=batch_size)
+            ev = _eval_round(
+                model_path, target, val_split, rdir, device=device, progress=progress, batch_size=batch_size
+            )
         n_pseudo = int(sum(len(d["name"]) for d in pseudo))
         if world.is_main:
-            rec = {"round": r, "model": str(model_path), "detections": int(sum(len(d["name"]) for d in dets)),
-                   "pseudo_labels": n_pseudo, "seconds": time.perf_counter() - t0, **ev, "time": time.time()}
+            rec = {
+                "round": r,
+                "model": str(model_path),
+                "detections": int(sum(len(d["name"]) for d in dets)),
+                "pseudo_labels": n_pseudo,
+                "seconds": time.perf_counter() - t0,
+                **ev,
+                "time": time.time(),
+            }
             atomic_write_text(done, json.dumps(rec, indent=1))
             _log(out, rec)
         distributed.barrier()
@@ -276,8 +366,8 @@ def _st3d_round(out: Path, r: int) -> list:
     """ST3D's pseudo-labels of round r: the memory bank after the detections
     of rounds 1..r (replayed from their detections.pkl, so a resumed run
     rebuilds the same bank without storing it)."""
-    from .baselines import ST3DMemoryBank
-    from .io import load_detections
+    from rote.data.detections import load_detections
+    from rote.method.baselines import ST3DMemoryBank
 
     bank = ST3DMemoryBank()
     pseudo = []
@@ -287,15 +377,21 @@ def _st3d_round(out: Path, r: int) -> list:
 
 
 def save_decisions(decisions, path: Path) -> None:
-    """:attr:`rote.refine.PseudoLabels.decisions` as one .npz (no pickle):
+    """:attr:`rote.method.refine.PseudoLabels.decisions` as one .npz (no pickle):
     frame ids, detections per scan and the concatenated masks."""
     import io
 
-    cat = {k: np.concatenate([d[k] for d in decisions]) if decisions else np.zeros(0, bool)
-           for k in ("fbf", "pof", "final")}
+    cat = {
+        k: np.concatenate([d[k] for d in decisions]) if decisions else np.zeros(0, bool)
+        for k in ("fbf", "pof", "final")
+    }
     buf = io.BytesIO()
-    np.savez(buf, frame_id=np.array([str(d["frame_id"]) for d in decisions]),
-             count=np.array([len(d["final"]) for d in decisions], np.int64), **cat)
+    np.savez(
+        buf,
+        frame_id=np.array([str(d["frame_id"]) for d in decisions]),
+        count=np.array([len(d["final"]) for d in decisions], np.int64),
+        **cat,
+    )
     atomic_write_bytes(path, buf.getvalue())
 
 
@@ -304,8 +400,7 @@ def load_decisions(path: Path) -> dict:
     with np.load(path, allow_pickle=False) as z:
         ends = np.cumsum(z["count"])
         starts = ends - z["count"]
-        return {str(f): {k: z[k][a:b] for k in ("fbf", "pof", "final")}
-                for f, a, b in zip(z["frame_id"], starts, ends)}
+        return {str(f): {k: z[k][a:b] for k in ("fbf", "pof", "final")} for f, a, b in zip(z["frame_id"], starts, ends)}
 
 
 def evaluated(records: list[dict]) -> list[dict]:
@@ -325,7 +420,7 @@ def plot_rounds(records, png, title="") -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .batch import atomic_open
+    from rote.utils.atomic import atomic_open
 
     fig, ax = plt.subplots(figsize=(6, 4))
     records = evaluated(records)

@@ -1,11 +1,14 @@
 #!/usr/bin/env bash
-# The test suite: set-up (as scripts/setup.sh --test), the C++ unit tests
-# through ctest, then pytest against the installed package.
+# The test suite: set-up (as scripts/setup.sh --test), the style and layer
+# checks (scripts/lint.sh), the C++ unit tests through ctest, then pytest
+# against the installed package.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 
 bash scripts/setup.sh --test
+
+bash scripts/lint.sh
 
 echo "== C++ unit tests (ctest)"
 cmake -S . -B build/ctest -DROTE_BUILD_TESTS=ON -DROTE_BUILD_PYTHON=OFF -DCMAKE_BUILD_TYPE=Release >/dev/null

@@ -63,8 +63,15 @@ class ToyNet(nn.Module):
         return {"config": copy.deepcopy(self.config), "model": self.state_dict(), "format": self.checkpoint_format}
 
 
-TOY = Detector("toy", ToyNet, lambda c: copy.deepcopy(c), ToyNet.checkpoint_format, ("loss", "height"),
-               has_fbs=False, config_marker="toy_width")
+TOY = Detector(
+    "toy",
+    ToyNet,
+    lambda c: copy.deepcopy(c),
+    ToyNet.checkpoint_format,
+    ("loss", "height"),
+    has_fbs=False,
+    config_marker="toy_width",
+)
 
 
 def toy_config(batch_size: int) -> dict:

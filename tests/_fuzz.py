@@ -76,7 +76,7 @@ def _at(rng, data: bytes) -> int:
 
 
 def truncate(data, rng, ctx):
-    return data[:_at(rng, data)]
+    return data[: _at(rng, data)]
 
 
 def flip_bits(data, rng, ctx):
@@ -102,12 +102,12 @@ def insert_bytes(data, rng, ctx):
 
 def delete_bytes(data, rng, ctx):
     k = _at(rng, data)
-    return data[:k] + data[k + int(rng.integers(1, 17)):]
+    return data[:k] + data[k + int(rng.integers(1, 17)) :]
 
 
 def duplicate_bytes(data, rng, ctx):
     k = _at(rng, data)
-    return data[:k] + data[k:k + int(rng.integers(1, 65))] + data[k:]
+    return data[:k] + data[k : k + int(rng.integers(1, 65))] + data[k:]
 
 
 def append_bytes(data, rng, ctx):
@@ -122,8 +122,25 @@ BYTE_MUTATORS = [truncate, flip_bits, set_bytes, insert_bytes, delete_bytes, dup
 
 # --------------------------------------------------------------------------- text mutations
 
-BAD_TOKENS = ["nan", "-nan", "NaN", "inf", "-inf", "Infinity", "1e999", "-1e999", "1e-999", "x", "1.2.3", "0x1F",
-              "--1", "1,5", "\u00e9", "9" * 40, "-0"]
+BAD_TOKENS = [
+    "nan",
+    "-nan",
+    "NaN",
+    "inf",
+    "-inf",
+    "Infinity",
+    "1e999",
+    "-1e999",
+    "1e-999",
+    "x",
+    "1.2.3",
+    "0x1F",
+    "--1",
+    "1,5",
+    "\u00e9",
+    "9" * 40,
+    "-0",
+]
 
 
 def _lines(data: bytes):
@@ -143,7 +160,7 @@ def drop_line(data, rng, ctx):
 def duplicate_line(data, rng, ctx):
     lines = _lines(data)
     k = _at(rng, lines)
-    return _joined(lines[:k + 1] + [lines[k]] + lines[k + 1:])
+    return _joined(lines[: k + 1] + [lines[k]] + lines[k + 1 :])
 
 
 def swap_lines(data, rng, ctx):
@@ -159,7 +176,7 @@ def join_lines(data, rng, ctx):
     if not breaks:
         return data
     k = breaks[int(rng.integers(0, len(breaks)))]
-    return (text[:k] + " " + text[k + 1:]).encode("utf-8")
+    return (text[:k] + " " + text[k + 1 :]).encode("utf-8")
 
 
 def _tokens(text: str):
@@ -198,17 +215,27 @@ def duplicate_token(data, rng, ctx):
 
 def scale_number(data, rng, ctx):
     """A number times 10^k or negated: plausible text, maybe an implausible value."""
+
     def edit(t):
         try:
             v = float(t)
         except ValueError:
             return t
         return repr(-v if rng.random() < 0.3 else v * 10.0 ** int(rng.choice([-6, -3, -1, 1, 2, 3, 6])))
+
     return _edit_token(data, rng, edit)
 
 
-TEXT_MUTATORS = [drop_line, duplicate_line, swap_lines, join_lines, bad_token, drop_token, duplicate_token,
-                 scale_number]
+TEXT_MUTATORS = [
+    drop_line,
+    duplicate_line,
+    swap_lines,
+    join_lines,
+    bad_token,
+    drop_token,
+    duplicate_token,
+    scale_number,
+]
 
 
 # --------------------------------------------------------------------------- the judge

@@ -3,7 +3,7 @@ for each, valid files to start from, rote's reader, a strict reference
 parser (tests/_fuzz.py explains the verdicts) and mutations of its own.
 
 The references are written from the formats (rote/data/kitti.py,
-rote/data/traversals.py, rote/io.py, rote/eval/io.py, the shipped configs,
+rote/data/traversals.py, rote/data/detections.py, rote/eval/annotations.py, the shipped configs,
 rote's checkpoint layout), not from the readers.
 """
 
@@ -18,7 +18,6 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
-
 from _fuzz import Invalid, Kind, Maybe, Valid
 
 FID = "000000"
@@ -42,8 +41,17 @@ def _rot(axis, angle):
 
 def make_dataset(folder: Path) -> Path:
     """A one-scan KITTI-layout dataset with every file rote reads for a scan."""
-    from rote.data import (Calibration, Labels, Traversal, write_calib, write_labels, write_point_labels, write_pose,
-                           write_traversals, write_velodyne)
+    from rote.data import (
+        Calibration,
+        Labels,
+        Traversal,
+        write_calib,
+        write_labels,
+        write_point_labels,
+        write_pose,
+        write_traversals,
+        write_velodyne,
+    )
 
     root = folder / "ds"
     rng = np.random.default_rng(7)
@@ -57,22 +65,35 @@ def make_dataset(folder: Path) -> Path:
     calib = Calibration(p2, _rot(2, 0.005) @ _rot(0, 0.004), tr)
     write_calib(root / "calib" / f"{FID}.txt", calib)
     n = 3
-    write_labels(root / "label_2" / f"{FID}.txt", Labels(
-        np.array(["Car", "Pedestrian", "DontCare"]), np.array([0.0, 0.3, -1]), np.array([0, 1, -1]),
-        np.array([-1.57, 0.2, -10]), np.array([[100, 150, 300, 250], [400, 160, 430, 260], [700, 170, 750, 200.0]]),
-        np.array([[1.5, 1.6, 3.9], [1.8, 0.6, 0.8], [-1, -1, -1]]),
-        np.array([[2.0, 1.7, 15.0], [-3.5, 1.6, 9.0], [-1000, -1000, -1000]]), np.array([1.5, -0.4, -10.0])[:n]))
+    write_labels(
+        root / "label_2" / f"{FID}.txt",
+        Labels(
+            np.array(["Car", "Pedestrian", "DontCare"]),
+            np.array([0.0, 0.3, -1]),
+            np.array([0, 1, -1]),
+            np.array([-1.57, 0.2, -10]),
+            np.array([[100, 150, 300, 250], [400, 160, 430, 260], [700, 170, 750, 200.0]]),
+            np.array([[1.5, 1.6, 3.9], [1.8, 0.6, 0.8], [-1, -1, -1]]),
+            np.array([[2.0, 1.7, 15.0], [-3.5, 1.6, 9.0], [-1000, -1000, -1000]]),
+            np.array([1.5, -0.4, -10.0])[:n],
+        ),
+    )
     pose = np.eye(4)
     pose[:3, :3] = _rot(2, 0.3)
     pose[:3, 3] = [105.25, -3.5, 2.0]
     write_pose(root / "poses" / f"{FID}.txt", pose)
     (root / "ppscore").mkdir()
     np.save(root / "ppscore" / f"{FID}.npy", rng.uniform(0, 1, N_POINTS).astype(np.float32))
-    write_traversals(root / "traversals.json", [
-        Traversal("0", [FID, "000001"], [[105.25, -3.5, 2.0], [110.0, -3.4, 2.0]]),
-        Traversal("1", ["000002"], [[105.5, -3.1, 2.0]]),
-        Traversal("2", ["000003", "000004"], [[104.9, -3.8, 2.0], [109.7, -3.6, 2.1]])],
-        generator={"preset": "test", "seed": 0}, instances=[{"Car:moving": [3]}, {}, {}])
+    write_traversals(
+        root / "traversals.json",
+        [
+            Traversal("0", [FID, "000001"], [[105.25, -3.5, 2.0], [110.0, -3.4, 2.0]]),
+            Traversal("1", ["000002"], [[105.5, -3.1, 2.0]]),
+            Traversal("2", ["000003", "000004"], [[104.9, -3.8, 2.0], [109.7, -3.6, 2.1]]),
+        ],
+        generator={"preset": "test", "seed": 0},
+        instances=[{"Car:moving": [3]}, {}, {}],
+    )
     (root / "ImageSets").mkdir()
     (root / "ImageSets" / "train.txt").write_text("000000\n000001\n000002\n")
     return root
@@ -80,9 +101,16 @@ def make_dataset(folder: Path) -> Path:
 
 def _dataset_ctx(folder: Path, part: str) -> dict:
     root = make_dataset(folder)
-    rel = {"velodyne": f"velodyne/{FID}.bin", "point_labels": f"point_labels/{FID}.bin",
-           "calib": f"calib/{FID}.txt", "label_2": f"label_2/{FID}.txt", "poses": f"poses/{FID}.txt",
-           "ppscore": f"ppscore/{FID}.npy", "traversals": "traversals.json", "split": "ImageSets/train.txt"}[part]
+    rel = {
+        "velodyne": f"velodyne/{FID}.bin",
+        "point_labels": f"point_labels/{FID}.bin",
+        "calib": f"calib/{FID}.txt",
+        "label_2": f"label_2/{FID}.txt",
+        "poses": f"poses/{FID}.txt",
+        "ppscore": f"ppscore/{FID}.npy",
+        "traversals": "traversals.json",
+        "split": "ImageSets/train.txt",
+    }[part]
     return {"root": root, "path": root / rel}
 
 
@@ -154,7 +182,9 @@ def _set_value(dtype, value):
             if len(v):
                 v[int(rng.integers(0, len(v)))] = value
             return v
+
         return _records(data, dtype, rng, edit)
+
     mutate.__name__ = f"set_{value}"
     return mutate
 
@@ -162,6 +192,7 @@ def _set_value(dtype, value):
 def _as_dtype(src, dst):
     def mutate(data, rng, ctx):
         return _records(data, src, rng, lambda v: v.astype(dst))
+
     mutate.__name__ = f"as_{np.dtype(dst).str}"
     return mutate
 
@@ -169,23 +200,39 @@ def _as_dtype(src, dst):
 def _drop_record(size):
     def mutate(data, rng, ctx):
         k = int(rng.integers(0, max(1, len(data) // size))) * size
-        return data[:k] + data[k + size:]
+        return data[:k] + data[k + size :]
+
     return mutate
 
 
 def _duplicate_record(size):
     def mutate(data, rng, ctx):
         k = int(rng.integers(0, max(1, len(data) // size))) * size
-        return data[:k + size] + data[k:]
+        return data[: k + size] + data[k:]
+
     return mutate
 
 
 VELODYNE = Kind(
-    "velodyne .bin", lambda f: _dataset_ctx(f, "velodyne"), read_frame, velodyne_reference,
+    "velodyne .bin",
+    lambda f: _dataset_ctx(f, "velodyne"),
+    read_frame,
+    velodyne_reference,
     lambda frame, pts: _equal(frame.points, pts),
-    mutators=[_set_value("<f4", np.nan), _set_value("<f4", np.inf), _set_value("<f4", -np.inf),
-              _set_value("<f4", 3e38), _set_value("<f4", 2e4), _as_dtype("<f4", "<f8"), _as_dtype("<f4", "<f2"),
-              _as_dtype("<f4", ">f4"), _as_dtype("<f4", "<i4"), _drop_record(16), _duplicate_record(16)])
+    mutators=[
+        _set_value("<f4", np.nan),
+        _set_value("<f4", np.inf),
+        _set_value("<f4", -np.inf),
+        _set_value("<f4", 3e38),
+        _set_value("<f4", 2e4),
+        _as_dtype("<f4", "<f8"),
+        _as_dtype("<f4", "<f2"),
+        _as_dtype("<f4", ">f4"),
+        _as_dtype("<f4", "<i4"),
+        _drop_record(16),
+        _duplicate_record(16),
+    ],
+)
 
 
 def point_labels_reference(ctx, data):
@@ -200,11 +247,22 @@ def point_labels_reference(ctx, data):
 
 
 POINT_LABELS = Kind(
-    "point_labels .bin", lambda f: _dataset_ctx(f, "point_labels"), read_frame, point_labels_reference,
+    "point_labels .bin",
+    lambda f: _dataset_ctx(f, "point_labels"),
+    read_frame,
+    point_labels_reference,
     lambda frame, v: _equal(frame.point_labels[0], v[0]) and _equal(frame.point_labels[1], v[1]),
-    mutators=[_set_value("<u4", 99), _set_value("<u4", 0xFFFFFFFF), _set_value("<u4", (7 << 16) | 10),
-              _as_dtype("<u4", "<u2"), _as_dtype("<u4", "<u8"), _as_dtype("<u4", "<f4"), _drop_record(4),
-              _duplicate_record(4)])
+    mutators=[
+        _set_value("<u4", 99),
+        _set_value("<u4", 0xFFFFFFFF),
+        _set_value("<u4", (7 << 16) | 10),
+        _as_dtype("<u4", "<u2"),
+        _as_dtype("<u4", "<u8"),
+        _as_dtype("<u4", "<f4"),
+        _drop_record(4),
+        _duplicate_record(4),
+    ],
+)
 
 
 # --------------------------------------------------------------------------- calib, labels, poses
@@ -224,8 +282,11 @@ def calib_reference(ctx, data):
             raise Invalid(f"{key} twice")
         mats[key] = np.array(_finite_floats(rest.split()))
     found = {}
-    for name, keys, size in (("P2", ("P2",), 12), ("R0", ("R0_rect", "R_rect"), 9),
-                             ("Tr", ("Tr_velo_to_cam", "Tr_velo_cam"), 12)):
+    for name, keys, size in (
+        ("P2", ("P2",), 12),
+        ("R0", ("R0_rect", "R_rect"), 9),
+        ("Tr", ("Tr_velo_to_cam", "Tr_velo_cam"), 12),
+    ):
         key = next((k for k in keys if k in mats), None)
         if key is None or mats[key].size != size:
             raise Invalid(f"no {name} of {size} values")
@@ -237,7 +298,9 @@ def calib_reference(ctx, data):
 
 
 def _same_calib(frame, v):
-    return _equal(frame.calib.P2, v[0]) and _equal(frame.calib.R0_rect, v[1]) and _equal(frame.calib.Tr_velo_to_cam, v[2])
+    return (
+        _equal(frame.calib.P2, v[0]) and _equal(frame.calib.R0_rect, v[1]) and _equal(frame.calib.Tr_velo_to_cam, v[2])
+    )
 
 
 CALIB = Kind("calib .txt", lambda f: _dataset_ctx(f, "calib"), read_frame, calib_reference, _same_calib, text=True)
@@ -274,12 +337,18 @@ def _same_labels(frame, v):
     return _equal(got, values) if names else len(lab) == 0
 
 
-LABELS = Kind("label_2 .txt (rote.data)", lambda f: _dataset_ctx(f, "label_2"), read_frame, labels_reference,
-              _same_labels, text=True)
+LABELS = Kind(
+    "label_2 .txt (rote.data)",
+    lambda f: _dataset_ctx(f, "label_2"),
+    read_frame,
+    labels_reference,
+    _same_labels,
+    text=True,
+)
 
 
 def _read_eval_labels(ctx):
-    from rote.eval.io import read_annos
+    from rote.eval.annotations import read_annos
 
     return read_annos(ctx["root"] / "label_2")
 
@@ -291,13 +360,29 @@ def _same_eval_labels(annos, v):
         return False
     if not names:
         return all(np.asarray(a[k]).size == 0 for k in ("bbox", "location", "dimensions"))
-    got = np.column_stack([a["truncated"], a["occluded"], a["alpha"], a["bbox"], a["dimensions"][:, [1, 2, 0]],
-                           a["location"], a["rotation_y"]] + ([a["score"]] if "score" in a else []))
+    got = np.column_stack(
+        [
+            a["truncated"],
+            a["occluded"],
+            a["alpha"],
+            a["bbox"],
+            a["dimensions"][:, [1, 2, 0]],
+            a["location"],
+            a["rotation_y"],
+        ]
+        + ([a["score"]] if "score" in a else [])
+    )
     return _equal(got, values)
 
 
-EVAL_LABELS = Kind("label_2 .txt (rote.eval)", lambda f: _dataset_ctx(f, "label_2"), _read_eval_labels,
-                   labels_reference, _same_eval_labels, text=True)
+EVAL_LABELS = Kind(
+    "label_2 .txt (rote.eval)",
+    lambda f: _dataset_ctx(f, "label_2"),
+    _read_eval_labels,
+    labels_reference,
+    _same_eval_labels,
+    text=True,
+)
 
 
 def pose_reference(ctx, data):
@@ -312,8 +397,14 @@ def pose_reference(ctx, data):
     return Valid(pose)
 
 
-POSES = Kind("poses .txt", lambda f: _dataset_ctx(f, "poses"), read_frame, pose_reference,
-             lambda frame, pose: _equal(frame.pose, pose), text=True)
+POSES = Kind(
+    "poses .txt",
+    lambda f: _dataset_ctx(f, "poses"),
+    read_frame,
+    pose_reference,
+    lambda frame, pose: _equal(frame.pose, pose),
+    text=True,
+)
 
 
 # --------------------------------------------------------------------------- PP-scores
@@ -339,6 +430,7 @@ def _npy_rewrite(edit, name):
         buf = io.BytesIO()
         np.save(buf, edit(tau.copy(), rng))
         return buf.getvalue()
+
     mutate.__name__ = name
     return mutate
 
@@ -347,6 +439,7 @@ def _at_random(value):
     def edit(tau, rng):
         tau[int(rng.integers(0, len(tau)))] = value
         return tau
+
     return edit
 
 
@@ -357,16 +450,27 @@ def _read_ppscore(ctx):
 
 
 PPSCORE = Kind(
-    "ppscore .npy", lambda f: _dataset_ctx(f, "ppscore"), _read_ppscore, ppscore_reference, _equal,
-    mutators=[_npy_rewrite(_at_random(np.nan), "nan"), _npy_rewrite(_at_random(np.inf), "inf"),
-              _npy_rewrite(_at_random(1.5), "above_1"), _npy_rewrite(_at_random(-0.25), "below_0"),
-              _npy_rewrite(lambda t, r: t.astype(np.float64), "float64"),
-              _npy_rewrite(lambda t, r: t.astype(np.float16), "float16"),
-              _npy_rewrite(lambda t, r: (t * 100).astype(np.int32), "int32"),
-              _npy_rewrite(lambda t, r: t.astype(">f4"), "big_endian"),
-              _npy_rewrite(lambda t, r: t[:-1], "one_short"), _npy_rewrite(lambda t, r: np.append(t, t[:1]), "one_long"),
-              _npy_rewrite(lambda t, r: t.reshape(-1, 2), "2d"), _npy_rewrite(lambda t, r: t[:0], "empty_array"),
-              _npy_rewrite(lambda t, r: np.array(t.tolist(), dtype=object).astype(str), "strings")])
+    "ppscore .npy",
+    lambda f: _dataset_ctx(f, "ppscore"),
+    _read_ppscore,
+    ppscore_reference,
+    _equal,
+    mutators=[
+        _npy_rewrite(_at_random(np.nan), "nan"),
+        _npy_rewrite(_at_random(np.inf), "inf"),
+        _npy_rewrite(_at_random(1.5), "above_1"),
+        _npy_rewrite(_at_random(-0.25), "below_0"),
+        _npy_rewrite(lambda t, r: t.astype(np.float64), "float64"),
+        _npy_rewrite(lambda t, r: t.astype(np.float16), "float16"),
+        _npy_rewrite(lambda t, r: (t * 100).astype(np.int32), "int32"),
+        _npy_rewrite(lambda t, r: t.astype(">f4"), "big_endian"),
+        _npy_rewrite(lambda t, r: t[:-1], "one_short"),
+        _npy_rewrite(lambda t, r: np.append(t, t[:1]), "one_long"),
+        _npy_rewrite(lambda t, r: t.reshape(-1, 2), "2d"),
+        _npy_rewrite(lambda t, r: t[:0], "empty_array"),
+        _npy_rewrite(lambda t, r: np.array(t.tolist(), dtype=object).astype(str), "strings"),
+    ],
+)
 
 
 # --------------------------------------------------------------------------- traversals.json, ImageSets
@@ -390,8 +494,11 @@ def traversals_reference(ctx, data):
             raise Invalid("a name that is not a str")
         if not isinstance(frames, list) or not all(isinstance(f, str) and f for f in frames):
             raise Invalid("frames not a list of str")
-        if not isinstance(pos, list) or len(pos) != len(frames) or not all(
-                isinstance(p, list) and len(p) == 3 and all(type(x) in (int, float) for x in p) for p in pos):
+        if (
+            not isinstance(pos, list)
+            or len(pos) != len(frames)
+            or not all(isinstance(p, list) and len(p) == 3 and all(type(x) in (int, float) for x in p) for p in pos)
+        ):
             raise Invalid("positions not one [x, y, z] per frame")
         if not all(math.isfinite(x) for p in pos for x in p):
             raise Invalid("a NaN or inf position")
@@ -403,8 +510,14 @@ def traversals_reference(ctx, data):
 
 
 def _same_traversals(travs, v):
-    return travs is not None and len(travs) == len(v) and all(
-        t.name == name and t.frames == frames and _equal(t.positions, pos) for t, (name, frames, pos) in zip(travs, v))
+    return (
+        travs is not None
+        and len(travs) == len(v)
+        and all(
+            t.name == name and t.frames == frames and _equal(t.positions, pos)
+            for t, (name, frames, pos) in zip(travs, v)
+        )
+    )
 
 
 def _json_edit(edit, name):
@@ -412,6 +525,7 @@ def _json_edit(edit, name):
         doc = json.loads(data)
         out = edit(doc, rng)
         return json.dumps(doc if out is None else out).encode()
+
     mutate.__name__ = name
     return mutate
 
@@ -420,6 +534,7 @@ def _in_traversal(key, value):
     def edit(doc, rng):
         t = doc["traversals"][int(rng.integers(0, len(doc["traversals"])))]
         t[key] = value(t[key], rng) if callable(value) else value
+
     return edit
 
 
@@ -428,6 +543,7 @@ def _in_position(value):
         t = doc["traversals"][int(rng.integers(0, len(doc["traversals"])))]
         row = t["positions"][int(rng.integers(0, len(t["positions"])))]
         row[int(rng.integers(0, 3))] = value
+
     return edit
 
 
@@ -459,9 +575,15 @@ TRAVERSAL_MUTATORS = [
     _json_edit(lambda d, r: d["traversals"], "top_level_list"),
 ]
 
-TRAVERSALS = Kind("traversals.json", lambda f: _dataset_ctx(f, "traversals"),
-                  lambda ctx: __import__("rote.data", fromlist=["KittiDataset"]).KittiDataset(ctx["root"]).traversals,
-                  traversals_reference, _same_traversals, text=True, mutators=TRAVERSAL_MUTATORS)
+TRAVERSALS = Kind(
+    "traversals.json",
+    lambda f: _dataset_ctx(f, "traversals"),
+    lambda ctx: __import__("rote.data", fromlist=["KittiDataset"]).KittiDataset(ctx["root"]).traversals,
+    traversals_reference,
+    _same_traversals,
+    text=True,
+    mutators=TRAVERSAL_MUTATORS,
+)
 
 
 def split_reference(ctx, data):
@@ -473,16 +595,28 @@ def split_reference(ctx, data):
     return Valid(ids)
 
 
-SPLIT = Kind("ImageSets split .txt", lambda f: _dataset_ctx(f, "split"),
-             lambda ctx: __import__("rote.data", fromlist=["KittiDataset"]).KittiDataset(ctx["root"], "train").frame_ids,
-             split_reference, lambda got, ids: list(got) == ids, text=True)
+SPLIT = Kind(
+    "ImageSets split .txt",
+    lambda f: _dataset_ctx(f, "split"),
+    lambda ctx: __import__("rote.data", fromlist=["KittiDataset"]).KittiDataset(ctx["root"], "train").frame_ids,
+    split_reference,
+    lambda got, ids: list(got) == ids,
+    text=True,
+)
 
 
 # --------------------------------------------------------------------------- detections
 
 
-CAMERA_TRAIL = {"truncated": (), "occluded": (), "alpha": (), "bbox": (4,), "dimensions": (3,), "location": (3,),
-                "rotation_y": ()}
+CAMERA_TRAIL = {
+    "truncated": (),
+    "occluded": (),
+    "alpha": (),
+    "bbox": (4,),
+    "dimensions": (3,),
+    "location": (3,),
+    "rotation_y": (),
+}
 BOX_TRAIL = {"score": (), "boxes_lidar": (7,), **CAMERA_TRAIL}
 
 
@@ -492,11 +626,22 @@ def make_detections(rng=None, scans=3) -> list:
     for s in range(scans):
         n = [4, 0, 2][s % 3]
         boxes = np.column_stack([rng.uniform(0, 50, (n, 3)), rng.uniform(0.5, 4, (n, 3)), rng.uniform(-3, 3, n)])
-        dets.append({"frame_id": f"{s:06d}", "name": np.array(["Car", "Pedestrian", "Cyclist", "Car"][:n]),
-                     "score": rng.uniform(0, 1, n).astype(np.float32), "boxes_lidar": boxes.astype(np.float32),
-                     "truncated": np.zeros(n), "occluded": np.zeros(n), "alpha": rng.uniform(-3, 3, n),
-                     "bbox": rng.uniform(0, 500, (n, 4)), "dimensions": boxes[:, [3, 5, 4]],
-                     "location": boxes[:, :3], "rotation_y": boxes[:, 6], "metadata": {"note": "kept"}})
+        dets.append(
+            {
+                "frame_id": f"{s:06d}",
+                "name": np.array(["Car", "Pedestrian", "Cyclist", "Car"][:n]),
+                "score": rng.uniform(0, 1, n).astype(np.float32),
+                "boxes_lidar": boxes.astype(np.float32),
+                "truncated": np.zeros(n),
+                "occluded": np.zeros(n),
+                "alpha": rng.uniform(-3, 3, n),
+                "bbox": rng.uniform(0, 500, (n, 4)),
+                "dimensions": boxes[:, [3, 5, 4]],
+                "location": boxes[:, :3],
+                "rotation_y": boxes[:, 6],
+                "metadata": {"note": "kept"},
+            }
+        )
     return dets
 
 
@@ -536,7 +681,7 @@ def _names(value):
 
 
 def detections_reference_of(obj) -> list:
-    """The per-scan detections of the OpenPCDet layout (rote/io.py's module doc), strictly."""
+    """The per-scan detections of the OpenPCDet layout (rote/data/detections.py's module doc), strictly."""
     if not isinstance(obj, (list, tuple)):
         raise Invalid("not a list of scans")
     out, seen = [], set()
@@ -572,7 +717,7 @@ def detections_reference_of(obj) -> list:
 
 
 def _safe_unpickle(data):
-    from rote.safe_pickle import loads
+    from rote.utils.safe_pickle import loads
 
     try:
         return loads(data, "<fuzz>")
@@ -581,11 +726,12 @@ def _safe_unpickle(data):
 
 
 def _same_detections(got, want) -> bool:
-    from rote.io import frame_key
+    from rote.data.detections import frame_key
 
     return len(got) == len(want) and all(
         frame_key(g["frame_id"]) == w["frame_id"] and all(_equal(g[k], v) for k, v in w.items() if k != "frame_id")
-        for g, w in zip(got, want))
+        for g, w in zip(got, want)
+    )
 
 
 def _pickle_edit(edit, name):
@@ -593,6 +739,7 @@ def _pickle_edit(edit, name):
         obj = _safe_unpickle(data)
         out = edit(obj, rng)
         return pickle.dumps(obj if out is None else out, protocol=4)
+
     mutate.__name__ = name
     return mutate
 
@@ -601,6 +748,7 @@ def _in_scan(field, change):
     def edit(dets, rng):
         det = dets[int(rng.choice([0, 2]))]  # scans with boxes
         det[field] = change(det[field], rng) if callable(change) else change
+
     return edit
 
 
@@ -609,6 +757,7 @@ def _element(value):
         arr = np.array(arr, dtype=np.float64 if np.asarray(arr).dtype.kind != "f" else None)
         arr.flat[int(rng.integers(0, arr.size))] = value
         return arr
+
     return change
 
 
@@ -653,15 +802,19 @@ def _write_pickle(folder: Path, name: str, obj) -> dict:
 
 
 def _load_detections(ctx):
-    from rote.io import load_detections
+    from rote.data.detections import load_detections
 
     return load_detections(ctx["path"])
 
 
 DETECTIONS_PKL = Kind(
-    "detections .pkl (rote.io)", lambda f: _write_pickle(f, "result.pkl", make_detections()), _load_detections,
-    lambda ctx, data: Valid(detections_reference_of(_safe_unpickle(data))), _same_detections,
-    mutators=[_pickle_edit(e, n) for e, n in DETECTION_EDITS])
+    "detections .pkl (rote.data.detections)",
+    lambda f: _write_pickle(f, "result.pkl", make_detections()),
+    _load_detections,
+    lambda ctx, data: Valid(detections_reference_of(_safe_unpickle(data))),
+    _same_detections,
+    mutators=[_pickle_edit(e, n) for e, n in DETECTION_EDITS],
+)
 
 
 def npz_reference(ctx, data):
@@ -685,13 +838,18 @@ def npz_reference(ctx, data):
         if value.ndim == 0 or value.shape[0] != rows:
             raise Invalid(f"{key} of the wrong length")
         for i, s in enumerate(scans):
-            s[name] = value[offsets[i]:offsets[i + 1]] if kind == "box" else value[i].item() if value[i].ndim == 0 \
+            s[name] = (
+                value[offsets[i] : offsets[i + 1]]
+                if kind == "box"
+                else value[i].item()
+                if value[i].ndim == 0
                 else value[i]
+            )
     return Valid(detections_reference_of(scans))
 
 
 def _write_npz(folder: Path) -> dict:
-    from rote.io import save_detections
+    from rote.data.detections import save_detections
 
     path = folder / "result.npz"
     save_detections([{k: v for k, v in d.items() if k != "metadata"} for d in make_detections()], path)
@@ -706,6 +864,7 @@ def _npz_edit(edit, name):
         buf = io.BytesIO()
         np.savez(buf, **arrays)
         return buf.getvalue()
+
     mutate.__name__ = name
     return mutate
 
@@ -713,33 +872,52 @@ def _npz_edit(edit, name):
 def _npz_set(key, change):
     def edit(arrays, rng):
         arrays[key] = change(arrays[key], rng)
+
     return edit
 
 
-NPZ_MUTATORS = [_npz_edit(e, n) for e, n in [
-    (_npz_set("__counts__", lambda c, r: c.astype(float) + 0.5), "counts_float"),
-    (_npz_set("__counts__", lambda c, r: c[:, None]), "counts_2d"),
-    (_npz_set("__counts__", lambda c, r: c - 5), "counts_negative"),
-    (_npz_set("__counts__", lambda c, r: c + 1), "counts_too_many"),
-    (_npz_set("__counts__", lambda c, r: np.asarray(c.sum())), "counts_0d"),
-    (lambda a, r: _drop(a, "__counts__"), "no_counts"),
-    (lambda a, r: _drop(a, "__format__"), "no_format"),
-    (_npz_set("__format__", lambda c, r: np.array("rote-detections/0")), "other_format"),
-    (_npz_set("box/score", lambda c, r: np.where(np.arange(len(c)) == 1, np.nan, c)), "score_nan"),
-    (_npz_set("box/boxes_lidar", lambda c, r: c[:-1]), "boxes_short"),
-    (_npz_set("box/boxes_lidar", lambda c, r: np.asarray(c[0, 0])), "boxes_0d"),
-    (_npz_set("scan/frame_id", lambda c, r: np.asarray(c[0])), "frames_0d"),
-    (_npz_set("scan/frame_id", lambda c, r: np.arange(len(c))), "frames_ints"),
-    (_npz_set("scan/frame_id", lambda c, r: np.array([c[0]] * len(c))), "frames_twice"),
-    (_npz_set("box/name", lambda c, r: np.arange(len(c))), "names_ints"),
-]]
+NPZ_MUTATORS = [
+    _npz_edit(e, n)
+    for e, n in [
+        (_npz_set("__counts__", lambda c, r: c.astype(float) + 0.5), "counts_float"),
+        (_npz_set("__counts__", lambda c, r: c[:, None]), "counts_2d"),
+        (_npz_set("__counts__", lambda c, r: c - 5), "counts_negative"),
+        (_npz_set("__counts__", lambda c, r: c + 1), "counts_too_many"),
+        (_npz_set("__counts__", lambda c, r: np.asarray(c.sum())), "counts_0d"),
+        (lambda a, r: _drop(a, "__counts__"), "no_counts"),
+        (lambda a, r: _drop(a, "__format__"), "no_format"),
+        (_npz_set("__format__", lambda c, r: np.array("rote-detections/0")), "other_format"),
+        (_npz_set("box/score", lambda c, r: np.where(np.arange(len(c)) == 1, np.nan, c)), "score_nan"),
+        (_npz_set("box/boxes_lidar", lambda c, r: c[:-1]), "boxes_short"),
+        (_npz_set("box/boxes_lidar", lambda c, r: np.asarray(c[0, 0])), "boxes_0d"),
+        (_npz_set("scan/frame_id", lambda c, r: np.asarray(c[0])), "frames_0d"),
+        (_npz_set("scan/frame_id", lambda c, r: np.arange(len(c))), "frames_ints"),
+        (_npz_set("scan/frame_id", lambda c, r: np.array([c[0]] * len(c))), "frames_twice"),
+        (_npz_set("box/name", lambda c, r: np.arange(len(c))), "names_ints"),
+    ]
+]
 
-DETECTIONS_NPZ = Kind("detections .npz (rote.io)", _write_npz, _load_detections, npz_reference, _same_detections,
-                      mutators=NPZ_MUTATORS)
+DETECTIONS_NPZ = Kind(
+    "detections .npz (rote.data.detections)",
+    _write_npz,
+    _load_detections,
+    npz_reference,
+    _same_detections,
+    mutators=NPZ_MUTATORS,
+)
 
 
-EVAL_COLUMNS = {"truncated": 0, "occluded": 0, "alpha": 0, "bbox": 4, "dimensions": 3, "location": 3,
-                "rotation_y": 0, "score": 0, "boxes_lidar": 7}
+EVAL_COLUMNS = {
+    "truncated": 0,
+    "occluded": 0,
+    "alpha": 0,
+    "bbox": 4,
+    "dimensions": 3,
+    "location": 3,
+    "rotation_y": 0,
+    "score": 0,
+    "boxes_lidar": 7,
+}
 
 
 def eval_result_reference(ctx, data):
@@ -755,8 +933,7 @@ def eval_result_reference(ctx, data):
             names = np.asarray(a["name"])
         except Exception:  # noqa: BLE001
             raise Invalid("names not an array") from None
-        if names.ndim != 1 or (names.size and not (names.dtype.kind in "US"
-                                                    or all(isinstance(x, str) for x in names))):
+        if names.ndim != 1 or (names.size and not (names.dtype.kind in "US" or all(isinstance(x, str) for x in names))):
             raise Invalid("names not 1-D str")
         if names.dtype.kind == "U" and names.size and np.ascontiguousarray(names).view(np.uint32).max() > 0x10FFFF:
             raise Invalid("a name that is not text")
@@ -789,7 +966,7 @@ def eval_result_reference(ctx, data):
 
 
 def _read_eval_result(ctx):
-    from rote.eval.io import read_annos
+    from rote.eval.annotations import read_annos
 
     return read_annos(ctx["path"])
 
@@ -799,20 +976,27 @@ def _same_field(got, want) -> bool:
     got = np.asarray(got, np.float64)
     if want.size == 0:
         return got.size == 0
-    got = got.reshape(want.shape[0], -1)[:, :want.reshape(want.shape[0], -1).shape[1]]
+    got = got.reshape(want.shape[0], -1)[:, : want.reshape(want.shape[0], -1).shape[1]]
     return _equal(got, want.reshape(want.shape[0], -1))
 
 
 def _same_eval_result(got, want):
     return len(got) == len(want) and all(
-        g.get("frame_id") == w["frame_id"] and list(np.asarray(g["name"]).astype(str)) == list(w["name"])
+        g.get("frame_id") == w["frame_id"]
+        and list(np.asarray(g["name"]).astype(str)) == list(w["name"])
         and all(_same_field(g[k], v) for k, v in w.items() if k not in ("frame_id", "name"))
-        for g, w in zip(got, want))
+        for g, w in zip(got, want)
+    )
 
 
 EVAL_RESULT = Kind(
-    "result.pkl (rote.eval)", lambda f: _write_pickle(f, "result.pkl", make_detections()), _read_eval_result,
-    eval_result_reference, _same_eval_result, mutators=[_pickle_edit(e, n) for e, n in DETECTION_EDITS])
+    "result.pkl (rote.eval)",
+    lambda f: _write_pickle(f, "result.pkl", make_detections()),
+    _read_eval_result,
+    eval_result_reference,
+    _same_eval_result,
+    mutators=[_pickle_edit(e, n) for e, n in DETECTION_EDITS],
+)
 
 
 # --------------------------------------------------------------------------- YAML configs
@@ -835,8 +1019,22 @@ def _replace_at(doc, path, value):
     doc[path[-1]] = value(doc[path[-1]]) if callable(value) else value
 
 
-LEAF_VALUES = [float("nan"), float("inf"), float("-inf"), lambda v: v + 0.5 if isinstance(v, (int, float)) else 0.5,
-               "x", [1, 2], {"a": 1}, None, True, 10 ** 30, -1, 0, lambda v: str(v), "2024-13-01"]
+LEAF_VALUES = [
+    float("nan"),
+    float("inf"),
+    float("-inf"),
+    lambda v: v + 0.5 if isinstance(v, (int, float)) else 0.5,
+    "x",
+    [1, 2],
+    {"a": 1},
+    None,
+    True,
+    10**30,
+    -1,
+    0,
+    lambda v: str(v),
+    "2024-13-01",
+]
 
 
 def _config_edit(doc, rng):
@@ -902,7 +1100,6 @@ def _config_kind(name: str, shipped: str, loader: str) -> Kind:
         return {"path": path}
 
     def read(ctx):
-        import rote.models
 
         module, func = loader.rsplit(".", 1)
         return getattr(__import__(module, fromlist=[func]), func)(ctx["path"])
@@ -937,15 +1134,19 @@ def tiny_pointrcnn_config() -> dict:
 
     cfg = load_config("small")
     m = cfg["model"]
-    m["backbone"]["sa"] = [{"npoint": 64, "radii": [1.0], "nsamples": [8], "mlps": [[8]]},
-                           {"npoint": 16, "radii": [2.0], "nsamples": [8], "mlps": [[16]]}]
+    m["backbone"]["sa"] = [
+        {"npoint": 64, "radii": [1.0], "nsamples": [8], "mlps": [[8]]},
+        {"npoint": 16, "radii": [2.0], "nsamples": [8], "mlps": [[16]]},
+    ]
     m["backbone"]["fp"] = [[16], [16]]
     m["point_head"]["cls_fc"] = [16]
     m["point_head"]["reg_fc"] = [16]
     rh = m["roi_head"]
     rh.update(num_points=16, xyz_up=[8])
-    rh["sa"] = [{"npoint": 4, "radius": 0.6, "nsample": 8, "mlp": [8, 16]},
-                {"npoint": None, "radius": 100.0, "nsample": 8, "mlp": [16, 16]}]
+    rh["sa"] = [
+        {"npoint": 4, "radius": 0.6, "nsample": 8, "mlp": [8, 16]},
+        {"npoint": None, "radius": 100.0, "nsample": 8, "mlp": [16, 16]},
+    ]
     rh["cls_fc"] = [16]
     rh["reg_fc"] = [16]
     return cfg
@@ -960,8 +1161,12 @@ def _checkpoint_setup(folder: Path) -> dict:
     torch.manual_seed(0)
     model = PointRCNN(tiny_pointrcnn_config())
     path = save_checkpoint(folder / "model.pt", model.checkpoint())
-    return {"path": path, "state": {k: v.clone() for k, v in model.state_dict().items()},
-            "config": model.checkpoint()["config"], "format": model.checkpoint_format}
+    return {
+        "path": path,
+        "state": {k: v.clone() for k, v in model.state_dict().items()},
+        "config": model.checkpoint()["config"],
+        "format": model.checkpoint_format,
+    }
 
 
 def checkpoint_reference(ctx, data):
@@ -1005,6 +1210,7 @@ def _ckpt_edit(edit, name):
         buf = io.BytesIO()
         torch.save(ckpt if out is None else out, buf)
         return buf.getvalue()
+
     mutate.__name__ = name
     return mutate
 
@@ -1014,6 +1220,7 @@ def _a_weight(change, floating=True):
         names = [k for k, v in ckpt["model"].items() if v.is_floating_point() == floating and v.numel()]
         k = names[int(rng.integers(0, len(names)))]
         ckpt["model"][k] = change(ckpt["model"][k].clone(), rng)
+
     return edit
 
 
@@ -1021,28 +1228,32 @@ def _weight_value(value):
     def change(t, rng):
         t.view(-1)[int(rng.integers(0, t.numel()))] = value
         return t
+
     return change
 
 
-CHECKPOINT_MUTATORS = [_ckpt_edit(e, n) for e, n in [
-    (_a_weight(_weight_value(float("nan"))), "weight_nan"),
-    (_a_weight(_weight_value(float("inf"))), "weight_inf"),
-    (_a_weight(lambda t, r: t.double()), "weight_float64"),
-    (_a_weight(lambda t, r: t.half()), "weight_float16"),
-    (_a_weight(lambda t, r: t.to(__import__("torch").int32)), "weight_int"),
-    (_a_weight(lambda t, r: t.reshape(-1)[:-1] if t.numel() > 1 else t.reshape(1, 1)), "weight_shape"),
-    (_a_weight(lambda t, r: t.float(), floating=False), "counter_float"),
-    (lambda c, r: _drop(c["model"], next(iter(c["model"]))), "weight_missing"),
-    (lambda c, r: c["model"].update(extra=__import__("torch").zeros(2)), "weight_unknown"),
-    (lambda c, r: c.update(format="rote.PVRCNN/1"), "format_pvrcnn"),
-    (lambda c, r: c.update(format="other/1"), "format_other"),
-    (lambda c, r: _drop(c, "config"), "no_config"),
-    (lambda c, r: c.update(config="small"), "config_a_str"),
-    (lambda c, r: c.update(model=list(c["model"].values())), "weights_a_list"),
-    (lambda c, r: _config_edit(c["config"], r), "config_edit"),
-    (lambda c, r: _config_edit(c["config"], r), "config_edit"),
-    (lambda c, r: [c], "a_list"),
-]]
+CHECKPOINT_MUTATORS = [
+    _ckpt_edit(e, n)
+    for e, n in [
+        (_a_weight(_weight_value(float("nan"))), "weight_nan"),
+        (_a_weight(_weight_value(float("inf"))), "weight_inf"),
+        (_a_weight(lambda t, r: t.double()), "weight_float64"),
+        (_a_weight(lambda t, r: t.half()), "weight_float16"),
+        (_a_weight(lambda t, r: t.to(__import__("torch").int32)), "weight_int"),
+        (_a_weight(lambda t, r: t.reshape(-1)[:-1] if t.numel() > 1 else t.reshape(1, 1)), "weight_shape"),
+        (_a_weight(lambda t, r: t.float(), floating=False), "counter_float"),
+        (lambda c, r: _drop(c["model"], next(iter(c["model"]))), "weight_missing"),
+        (lambda c, r: c["model"].update(extra=__import__("torch").zeros(2)), "weight_unknown"),
+        (lambda c, r: c.update(format="rote.PVRCNN/1"), "format_pvrcnn"),
+        (lambda c, r: c.update(format="other/1"), "format_other"),
+        (lambda c, r: _drop(c, "config"), "no_config"),
+        (lambda c, r: c.update(config="small"), "config_a_str"),
+        (lambda c, r: c.update(model=list(c["model"].values())), "weights_a_list"),
+        (lambda c, r: _config_edit(c["config"], r), "config_edit"),
+        (lambda c, r: _config_edit(c["config"], r), "config_edit"),
+        (lambda c, r: [c], "a_list"),
+    ]
+]
 
 
 def _load_model(ctx):
@@ -1051,9 +1262,31 @@ def _load_model(ctx):
     return load_model(ctx["path"])
 
 
-CHECKPOINT = Kind("checkpoint .pt", _checkpoint_setup, _load_model, checkpoint_reference, _same_weights,
-                  mutators=CHECKPOINT_MUTATORS, cost=4)
+CHECKPOINT = Kind(
+    "checkpoint .pt",
+    _checkpoint_setup,
+    _load_model,
+    checkpoint_reference,
+    _same_weights,
+    mutators=CHECKPOINT_MUTATORS,
+    cost=4,
+)
 
 
-KINDS = [VELODYNE, POINT_LABELS, CALIB, LABELS, EVAL_LABELS, POSES, PPSCORE, TRAVERSALS, SPLIT, DETECTIONS_PKL,
-         DETECTIONS_NPZ, EVAL_RESULT, POINTRCNN_CONFIG, PVRCNN_CONFIG, CHECKPOINT]
+KINDS = [
+    VELODYNE,
+    POINT_LABELS,
+    CALIB,
+    LABELS,
+    EVAL_LABELS,
+    POSES,
+    PPSCORE,
+    TRAVERSALS,
+    SPLIT,
+    DETECTIONS_PKL,
+    DETECTIONS_NPZ,
+    EVAL_RESULT,
+    POINTRCNN_CONFIG,
+    PVRCNN_CONFIG,
+    CHECKPOINT,
+]

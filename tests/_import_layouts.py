@@ -34,8 +34,12 @@ def world(route_length=120.0, traversals=3, seed=1, azimuth_steps=200, preset="l
     key = (route_length, traversals, seed, azimuth_steps, preset)
     if key not in _CACHE:
         p = get_preset(preset)
-        pr = get_preset(p, route_length=route_length, traversals=traversals,
-                        lidar=dataclasses.replace(p.lidar, azimuth_steps=azimuth_steps))
+        pr = get_preset(
+            p,
+            route_length=route_length,
+            traversals=traversals,
+            lidar=dataclasses.replace(p.lidar, azimuth_steps=azimuth_steps),
+        )
         root = _TMP / f"world-{len(_CACHE)}"
         simulate(root, pr, seed=seed, workers=1, progress=False)
         _CACHE[key] = root
@@ -44,7 +48,7 @@ def world(route_length=120.0, traversals=3, seed=1, azimuth_steps=200, preset="l
 
 def world_ppscores(root, mode="map"):
     """rote ppscore on the world itself (once)."""
-    from rote.jobs import run_ppscore_job
+    from rote.method.ppscore_job import run_ppscore_job
 
     key = ("pp", str(root), mode)
     if key not in _CACHE:
@@ -146,9 +150,12 @@ def write_kitti_odometry(src_root, dst, *, per_sequence_frame=False, semantic=Tr
         p2 = np.array([[707.0, 0, 601.0, 45.0], [0, 707.0, 183.0, -0.3], [0, 0, 1, 0.005]])
         p0 = p2.copy()
         p0[:, 3] = 0
-        (sd / "calib.txt").write_text("".join(f"{n}: " + " ".join(f"{v:.12e}" for v in m.ravel()) + "\n"
-                                              for n, m in (("P0", p0), ("P1", p0), ("P2", p2), ("P3", p2),
-                                                           ("Tr", tr[:3]))))
+        (sd / "calib.txt").write_text(
+            "".join(
+                f"{n}: " + " ".join(f"{v:.12e}" for v in m.ravel()) + "\n"
+                for n, m in (("P0", p0), ("P1", p0), ("P2", p2), ("P3", p2), ("Tr", tr[:3]))
+            )
+        )
         lines = []
         first = None
         for i, fid in enumerate(trav.frames):
@@ -171,9 +178,11 @@ def write_kitti_odometry(src_root, dst, *, per_sequence_frame=False, semantic=Tr
 # ----------------------------------------------------------------------------- nuScenes-style tables
 
 FLAVOUR_K = {"nuscenes": rz(np.pi / 2), "lyft": rz(np.pi), "ithaca365": np.eye(4)}
-CATEGORY = {"nuscenes": {"Car": "vehicle.car", "Pedestrian": "human.pedestrian.adult", "Cyclist": "vehicle.bicycle"},
-            "lyft": {"Car": "car", "Pedestrian": "pedestrian", "Cyclist": "bicycle"},
-            "ithaca365": {"Car": "car", "Pedestrian": "pedestrian", "Cyclist": "bicyclist"}}
+CATEGORY = {
+    "nuscenes": {"Car": "vehicle.car", "Pedestrian": "human.pedestrian.adult", "Cyclist": "vehicle.bicycle"},
+    "lyft": {"Car": "car", "Pedestrian": "pedestrian", "Cyclist": "bicycle"},
+    "ithaca365": {"Car": "car", "Pedestrian": "pedestrian", "Cyclist": "bicyclist"},
+}
 ITHACA_DATES = ["11-19-2021", "11-22-2021", "12-01-2021", "12-06-2021"]
 
 
@@ -203,10 +212,28 @@ def write_tables(src_root, dst, flavour, *, key_every=2, location_spacing=12.0, 
     tdir.mkdir(parents=True, exist_ok=True)
     k = FLAVOUR_K[flavour]
     cols = 4 if flavour == "ithaca365" else 5
-    T = {name: [] for name in ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor", "log",
-                               "sample_annotation", "instance", "category", "attribute", "visibility", "map")}
-    T["sensor"] = [{"token": "sen_lidar", "channel": "LIDAR_TOP", "modality": "lidar"},
-                   {"token": "sen_cam", "channel": "CAM_FRONT", "modality": "camera"}]
+    T = {
+        name: []
+        for name in (
+            "scene",
+            "sample",
+            "sample_data",
+            "ego_pose",
+            "calibrated_sensor",
+            "sensor",
+            "log",
+            "sample_annotation",
+            "instance",
+            "category",
+            "attribute",
+            "visibility",
+            "map",
+        )
+    }
+    T["sensor"] = [
+        {"token": "sen_lidar", "channel": "LIDAR_TOP", "modality": "lidar"},
+        {"token": "sen_cam", "channel": "CAM_FRONT", "modality": "camera"},
+    ]
     T["category"] = [{"token": f"cat_{c}", "name": n, "description": ""} for c, n in CATEGORY[flavour].items()]
     T["visibility"] = [{"token": "1", "level": "v80-100", "description": ""}]
     sd_tokens, sample_tokens = {}, {}
@@ -214,15 +241,34 @@ def write_tables(src_root, dst, flavour, *, key_every=2, location_spacing=12.0, 
     locations = []
     for t, trav in enumerate(ds.traversals):
         log = f"log{t}"
-        T["log"].append({"token": log, "logfile": log, "vehicle": "v", "date_captured": "2021-11-19",
-                         "location": "boston-seaport" if flavour == "nuscenes" else "somewhere"})
+        T["log"].append(
+            {
+                "token": log,
+                "logfile": log,
+                "vehicle": "v",
+                "date_captured": "2021-11-19",
+                "location": "boston-seaport" if flavour == "nuscenes" else "somewhere",
+            }
+        )
         c_lidar = sensor_to_ego(t, flavour)
-        T["calibrated_sensor"].append({"token": f"cs{t}", "sensor_token": "sen_lidar",
-                                       "translation": c_lidar[:3, 3].tolist(), "rotation": quat_wxyz(c_lidar[:3, :3]),
-                                       "camera_intrinsic": []})
-        T["calibrated_sensor"].append({"token": f"cscam{t}", "sensor_token": "sen_cam", "translation": [1.5, 0, 1.5],
-                                       "rotation": [0.5, -0.5, 0.5, -0.5],
-                                       "camera_intrinsic": [[1000, 0, 800], [0, 1000, 450], [0, 0, 1]]})
+        T["calibrated_sensor"].append(
+            {
+                "token": f"cs{t}",
+                "sensor_token": "sen_lidar",
+                "translation": c_lidar[:3, 3].tolist(),
+                "rotation": quat_wxyz(c_lidar[:3, :3]),
+                "camera_intrinsic": [],
+            }
+        )
+        T["calibrated_sensor"].append(
+            {
+                "token": f"cscam{t}",
+                "sensor_token": "sen_cam",
+                "translation": [1.5, 0, 1.5],
+                "rotation": [0.5, -0.5, 0.5, -0.5],
+                "camera_intrinsic": [[1000, 0, 800], [0, 1000, 450], [0, 0, 1]],
+            }
+        )
         frames = trav.frames
         if flavour == "ithaca365":
             s = np.array([route_s[f] for f in frames])
@@ -239,19 +285,39 @@ def write_tables(src_root, dst, flavour, *, key_every=2, location_spacing=12.0, 
         key_list = sorted(keys)
         samples = [f"s{t}_{i}" for i in key_list]
         for a, i in enumerate(key_list):
-            T["sample"].append({"token": samples[a], "timestamp": 1_000_000 * t + 500_000 * i, "scene_token": scene,
-                                "prev": samples[a - 1] if a else "", "next": samples[a + 1] if a + 1 < len(samples)
-                                else ""})
-        T["scene"].append({"token": scene, "name": name, "description": "", "log_token": log,
-                           "nbr_samples": len(samples), "first_sample_token": samples[0],
-                           "last_sample_token": samples[-1]})
+            T["sample"].append(
+                {
+                    "token": samples[a],
+                    "timestamp": 1_000_000 * t + 500_000 * i,
+                    "scene_token": scene,
+                    "prev": samples[a - 1] if a else "",
+                    "next": samples[a + 1] if a + 1 < len(samples) else "",
+                }
+            )
+        T["scene"].append(
+            {
+                "token": scene,
+                "name": name,
+                "description": "",
+                "log_token": log,
+                "nbr_samples": len(samples),
+                "first_sample_token": samples[0],
+                "last_sample_token": samples[-1],
+            }
+        )
         sds = [f"sd{t}_{i}" for i in range(len(frames))]
         for i, fid in enumerate(frames):
             pose = ds.pose(fid)
             e = pose @ np.linalg.inv(k) @ np.linalg.inv(c_lidar)  # so that E . C . K is the world's pose
             ep = f"ep{t}_{i}"
-            T["ego_pose"].append({"token": ep, "translation": e[:3, 3].tolist(), "rotation": quat_wxyz(e[:3, :3]),
-                                  "timestamp": 1_000_000 * t + 250_000 * i})
+            T["ego_pose"].append(
+                {
+                    "token": ep,
+                    "translation": e[:3, 3].tolist(),
+                    "rotation": quat_wxyz(e[:3, :3]),
+                    "timestamp": 1_000_000 * t + 250_000 * i,
+                }
+            )
             pts = ds.points(fid).astype(np.float64)
             native = pts.copy()
             native[:, :3] = pts[:, :3] @ k[:3, :3].T
@@ -268,36 +334,85 @@ def write_tables(src_root, dst, flavour, *, key_every=2, location_spacing=12.0, 
                 fn = f"data/LIDAR_TOP/{t}_{i}.bin"
             (root / fn).parent.mkdir(parents=True, exist_ok=True)
             native.astype("<f4").tofile(root / fn)
-            rec = {"token": sds[i], "sample_token": sample, "ego_pose_token": ep, "calibrated_sensor_token": f"cs{t}",
-                   "filename": fn, "fileformat": "bin" if flavour != "nuscenes" else "pcd", "width": 0, "height": 0,
-                   "timestamp": 1_000_000 * t + 250_000 * i, "is_key_frame": is_key,
-                   "prev": sds[i - 1] if i else "", "next": sds[i + 1] if i + 1 < len(sds) else ""}
+            rec = {
+                "token": sds[i],
+                "sample_token": sample,
+                "ego_pose_token": ep,
+                "calibrated_sensor_token": f"cs{t}",
+                "filename": fn,
+                "fileformat": "bin" if flavour != "nuscenes" else "pcd",
+                "width": 0,
+                "height": 0,
+                "timestamp": 1_000_000 * t + 250_000 * i,
+                "is_key_frame": is_key,
+                "prev": sds[i - 1] if i else "",
+                "next": sds[i + 1] if i + 1 < len(sds) else "",
+            }
             if flavour == "ithaca365":
                 bad = (t, key_list.index(i)) in bad_pos_type if is_key else False
                 rec["location_token"] = keys[i] if is_key else ""
-                rec["bestpos"] = {"field.pos_type.type": 16 if bad else 56,
-                                  "field.hgt_stdev": float((hgt or {}).get(t, 0.01 * (t + 1)))}
+                rec["bestpos"] = {
+                    "field.pos_type.type": 16 if bad else 56,
+                    "field.hgt_stdev": float((hgt or {}).get(t, 0.01 * (t + 1))),
+                }
             T["sample_data"].append(rec)
             sd_tokens[fid] = sds[i]
             sample_tokens[fid] = sample if is_key else ""
             if is_key:
-                T["sample_data"].append({"token": f"cam{t}_{i}", "sample_token": sample, "ego_pose_token": ep,
-                                         "calibrated_sensor_token": f"cscam{t}", "filename": f"samples/CAM/{t}_{i}.jpg",
-                                         "fileformat": "jpg", "width": 1600, "height": 900, "timestamp": 0,
-                                         "is_key_frame": True, "prev": "", "next": ""})
+                T["sample_data"].append(
+                    {
+                        "token": f"cam{t}_{i}",
+                        "sample_token": sample,
+                        "ego_pose_token": ep,
+                        "calibrated_sensor_token": f"cscam{t}",
+                        "filename": f"samples/CAM/{t}_{i}.jpg",
+                        "fileformat": "jpg",
+                        "width": 1600,
+                        "height": 900,
+                        "timestamp": 0,
+                        "is_key_frame": True,
+                        "prev": "",
+                        "next": "",
+                    }
+                )
                 boxes, names = ds.boxes(fid)
                 for b, (box, cname) in enumerate(zip(boxes, names)):
                     c = pose[:3, :3] @ box[:3] + pose[:3, 3]
                     r = pose[:3, :3] @ Rotation.from_euler("z", box[6]).as_matrix()
                     tok = f"a{t}_{i}_{b}"
-                    T["instance"].append({"token": f"i{tok}", "category_token": f"cat_{cname}", "nbr_annotations": 1,
-                                          "first_annotation_token": tok, "last_annotation_token": tok})
-                    T["sample_annotation"].append({
-                        "token": tok, "sample_token": sample, "instance_token": f"i{tok}", "attribute_tokens": [],
-                        "visibility_token": "1", "translation": c.tolist(), "size": [box[4], box[3], box[5]],
-                        "rotation": quat_wxyz(r), "num_lidar_pts": 10, "num_radar_pts": 0, "prev": "", "next": ""})
-    T["map"] = [{"token": "map0", "log_tokens": [r["token"] for r in T["log"]], "category": "semantic_prior",
-                 "filename": "maps/map.png"}]
+                    T["instance"].append(
+                        {
+                            "token": f"i{tok}",
+                            "category_token": f"cat_{cname}",
+                            "nbr_annotations": 1,
+                            "first_annotation_token": tok,
+                            "last_annotation_token": tok,
+                        }
+                    )
+                    T["sample_annotation"].append(
+                        {
+                            "token": tok,
+                            "sample_token": sample,
+                            "instance_token": f"i{tok}",
+                            "attribute_tokens": [],
+                            "visibility_token": "1",
+                            "translation": c.tolist(),
+                            "size": [box[4], box[3], box[5]],
+                            "rotation": quat_wxyz(r),
+                            "num_lidar_pts": 10,
+                            "num_radar_pts": 0,
+                            "prev": "",
+                            "next": "",
+                        }
+                    )
+    T["map"] = [
+        {
+            "token": "map0",
+            "log_tokens": [r["token"] for r in T["log"]],
+            "category": "semantic_prior",
+            "filename": "maps/map.png",
+        }
+    ]
     (root / "maps").mkdir(exist_ok=True)
     import matplotlib.image
 

@@ -46,7 +46,7 @@ from typing import Callable
 
 import numpy as np
 
-from rote.lockfile import LOCK_NAME, is_temp_file
+from rote.utils.lockfile import LOCK_NAME, is_temp_file
 
 
 @dataclass
@@ -164,8 +164,9 @@ def contents(job: Job, root: Path) -> tuple[dict, list]:
 
 def partial_files(job: Job, left: dict, reference: dict) -> list:
     """Files a kill left under a finished name whose content is not the finished one's."""
-    return sorted(rel for rel, d in left.items()
-                  if rel in reference and _volatile_of(job, rel) is None and d != reference[rel])
+    return sorted(
+        rel for rel, d in left.items() if rel in reference and _volatile_of(job, rel) is None and d != reference[rel]
+    )
 
 
 def differences(now: dict, stray: list, reference: dict) -> list:
@@ -182,8 +183,9 @@ def differences(now: dict, stray: list, reference: dict) -> list:
 def start(job: Job, log: Path) -> subprocess.Popen:
     # A session of its own: the kill reaches the job's worker processes too.
     with open(log, "ab") as f:
-        return subprocess.Popen([sys.executable, *job.argv], cwd=job.cwd, stdout=f, stderr=subprocess.STDOUT,
-                                start_new_session=True)
+        return subprocess.Popen(
+            [sys.executable, *job.argv], cwd=job.cwd, stdout=f, stderr=subprocess.STDOUT, start_new_session=True
+        )
 
 
 def wait_for_lock(job: Job, proc: subprocess.Popen, timeout: float = 300.0) -> bool:
@@ -242,16 +244,24 @@ def check_refused(job: Job, holder: subprocess.Popen) -> None:
     folder and the holder's pid named."""
     os.killpg(holder.pid, signal.SIGSTOP)
     try:
-        second = subprocess.run([sys.executable, *job.argv], cwd=job.cwd, capture_output=True, text=True,
-                                timeout=600)
+        second = subprocess.run([sys.executable, *job.argv], cwd=job.cwd, capture_output=True, text=True, timeout=600)
     finally:
         os.killpg(holder.pid, signal.SIGCONT)
     assert second.returncode == 2, f"{job.name}: second run exit status {second.returncode}\n{second.stderr}"
     assert "in use by another rote run" in second.stderr and f"pid {holder.pid}" in second.stderr, second.stderr
 
 
-def trials(job: Job, ref: dict, *, kills: int, rng: np.random.Generator, figures: Figures, logs: Path,
-           concurrent: bool = False, window: tuple = (0.02, 1.0)) -> None:
+def trials(
+    job: Job,
+    ref: dict,
+    *,
+    kills: int,
+    rng: np.random.Generator,
+    figures: Figures,
+    logs: Path,
+    concurrent: bool = False,
+    window: tuple = (0.02, 1.0),
+) -> None:
     """`kills` landed SIGKILLs, each at a random moment of a run (uniform
     over `window`, a share of the reference's duration, from the moment the
     job holds its lock); a run that finishes first ends its chain, which is
@@ -289,15 +299,17 @@ def trials(job: Job, ref: dict, *, kills: int, rng: np.random.Generator, figures
                 _after_kill(job, ref, figures)
                 continue
         if proc.wait() != 0:
-            raise AssertionError(f"{job.name}: exit status {proc.returncode}\n"
-                                 f"{log.read_text(errors='replace')[-4000:]}")
+            raise AssertionError(
+                f"{job.name}: exit status {proc.returncode}\n{log.read_text(errors='replace')[-4000:]}"
+            )
         if was_fresh:  # the machine is faster than when the reference ran
             scale = min(scale, time.monotonic() - locked_at)
         figures.missed += 1
         _compare(job, ref, figures)
         fresh = True  # a finished chain: the next kill starts from an empty folder
-    raise AssertionError(f"{job.name}: {figures.missed} runs finished before their kill time; "
-                         f"{landed} of {kills} kills landed")
+    raise AssertionError(
+        f"{job.name}: {figures.missed} runs finished before their kill time; {landed} of {kills} kills landed"
+    )
 
 
 def _after_kill(job: Job, ref: dict, figures: Figures) -> None:

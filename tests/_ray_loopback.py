@@ -32,8 +32,14 @@ def _free_port() -> int:
 
 
 def _ports() -> list:
-    names = ["node-manager-port", "object-manager-port", "dashboard-agent-listen-port", "dashboard-agent-grpc-port",
-             "metrics-export-port", "runtime-env-agent-port"]
+    names = [
+        "node-manager-port",
+        "object-manager-port",
+        "dashboard-agent-listen-port",
+        "dashboard-agent-grpc-port",
+        "metrics-export-port",
+        "runtime-env-agent-port",
+    ]
     return [f"--{n}={_free_port()}" for n in names]
 
 
@@ -42,12 +48,20 @@ class LoopbackCluster:
     of `cpus` CPUs each; ``c.address`` is the head's GCS address
     (HOST:PORT) to give ``ray.init`` or ``--address``."""
 
-    def __init__(self, workers: int = 1, cpus: int = 1, object_store_mb: int = 80, nice: int = 19,
-                 timeout: float = 180.0, grace: float = 3.0, client: bool = False):
+    def __init__(
+        self,
+        workers: int = 1,
+        cpus: int = 1,
+        object_store_mb: int = 80,
+        nice: int = 19,
+        timeout: float = 180.0,
+        grace: float = 3.0,
+        client: bool = False,
+    ):
         self.n_workers, self.cpus, self.timeout, self.grace = workers, cpus, timeout, grace
         # client: the head also serves Ray Client (needs grpcio) at ray://127.0.0.1:client_port.
         self.client_port = _free_port() if client else None
-        self.object_store = object_store_mb * 2 ** 20
+        self.object_store = object_store_mb * 2**20
         self.nice = nice
         # Short: Ray's unix sockets live under it (paths of at most 107 bytes).
         self.tmp = Path(tempfile.mkdtemp(prefix="rote-ray-", dir="/tmp"))
@@ -56,23 +70,40 @@ class LoopbackCluster:
         self.address = f"127.0.0.1:{self.port}"
 
     def _launch(self, name: str, args: list) -> None:
-        cmd = [sys.executable, "-m", "ray.scripts.scripts", "start", *args, "--num-cpus", str(self.cpus),
-               "--object-store-memory", str(self.object_store), "--node-ip-address", "127.0.0.1",
-               "--disable-usage-stats", "--include-log-monitor", "false", "--block"]
+        cmd = [
+            sys.executable,
+            "-m",
+            "ray.scripts.scripts",
+            "start",
+            *args,
+            "--num-cpus",
+            str(self.cpus),
+            "--object-store-memory",
+            str(self.object_store),
+            "--node-ip-address",
+            "127.0.0.1",
+            "--disable-usage-stats",
+            "--include-log-monitor",
+            "false",
+            "--block",
+        ]
         if self.nice:
             cmd = ["nice", "-n", str(self.nice), *cmd]
         env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0")
         with open(self.tmp / f"{name}.log", "w") as log:
-            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
-                                    start_new_session=True)
+            proc = subprocess.Popen(
+                cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, start_new_session=True
+            )
         self.procs.append((name, proc))
 
     def _wait(self, name: str, proc, ready, deadline: float) -> None:
         while not ready():
             if proc.poll() is not None or time.monotonic() > deadline:
                 tail = (self.tmp / f"{name}.log").read_text(errors="replace")[-3000:]
-                raise RuntimeError(f"`ray start` of the {name} node "
-                                   f"{'exited' if proc.poll() is not None else 'did not start in time'}:\n{tail}")
+                raise RuntimeError(
+                    f"`ray start` of the {name} node "
+                    f"{'exited' if proc.poll() is not None else 'did not start in time'}:\n{tail}"
+                )
             time.sleep(0.2)
 
     def _started(self, name: str) -> bool:
@@ -107,9 +138,19 @@ class LoopbackCluster:
     def _start_once(self) -> LoopbackCluster:
         deadline = time.monotonic() + self.timeout
         try:
-            self._launch("head", ["--head", f"--port={self.port}", "--temp-dir", str(self.tmp),
-                                  "--include-dashboard", "false", *_ports(),
-                                  *([f"--ray-client-server-port={self.client_port}"] if self.client_port else [])])
+            self._launch(
+                "head",
+                [
+                    "--head",
+                    f"--port={self.port}",
+                    "--temp-dir",
+                    str(self.tmp),
+                    "--include-dashboard",
+                    "false",
+                    *_ports(),
+                    *([f"--ray-client-server-port={self.client_port}"] if self.client_port else []),
+                ],
+            )
             self._wait("head", self.procs[0][1], self._gcs_listening, deadline)
             for i in range(self.n_workers):
                 self._launch(f"worker{i}", [f"--address={self.address}", *_ports()])

@@ -34,11 +34,11 @@ def ref_sq_dists(points, queries) -> np.ndarray:
     out = np.empty((len(q), len(p)), dtype=np.float64)
     chunk = max(1, 2_000_000 // max(1, len(p)))
     for s in range(0, len(q), chunk):
-        qc = q[s:s + chunk]
+        qc = q[s : s + chunk]
         dx = p[None, :, 0] - qc[:, None, 0]
         dy = p[None, :, 1] - qc[:, None, 1]
         dz = p[None, :, 2] - qc[:, None, 2]
-        out[s:s + chunk] = dx * dx + dy * dy + dz * dz
+        out[s : s + chunk] = dx * dx + dy * dy + dz * dz
     return out
 
 
@@ -60,8 +60,8 @@ def ref_knn(points, queries, k):
     ids = np.arange(n)
     for i in range(len(queries)):
         order = np.lexsort((ids, d2[i]))[:k]  # nearest first, ties: lower index first
-        idx[i, :len(order)] = order
-        dist[i, :len(order)] = np.sqrt(d2[i, order])
+        idx[i, : len(order)] = order
+        dist[i, : len(order)] = np.sqrt(d2[i, order])
     return idx, dist
 
 
@@ -80,11 +80,11 @@ def ref_counts_one(points, queries, radius) -> np.ndarray:
     r2 = radius * radius
     chunk = max(1, 2_000_000 // len(p))
     for s in range(0, len(q), chunk):
-        qc = q[s:s + chunk]
+        qc = q[s : s + chunk]
         dx = p[None, :, 0] - qc[:, None, 0]
         dy = p[None, :, 1] - qc[:, None, 1]
         dz = p[None, :, 2] - qc[:, None, 2]
-        out[s:s + chunk] = ((dx * dx + dy * dy + dz * dz) < r2).sum(axis=1)
+        out[s : s + chunk] = ((dx * dx + dy * dy + dz * dz) < r2).sum(axis=1)
     return out
 
 
@@ -123,7 +123,7 @@ def ref_transform(frames, poses, reference_pose, max_range=None, ego_box=None):
         hom = np.concatenate([p, np.ones((len(p), 1))], axis=1)
         w = (to_ref @ np.asarray(pose, np.float64) @ hom.T).T[:, :3]
         if max_range is not None:
-            keep &= w[:, 0] ** 2 + w[:, 1] ** 2 <= max_range ** 2
+            keep &= w[:, 0] ** 2 + w[:, 1] ** 2 <= max_range**2
         parts.append(w[keep])
     return np.concatenate(parts) if parts else np.empty((0, 3))
 
@@ -207,7 +207,7 @@ def ref_nms(boxes, scores, thr, three_d):
 
 
 # ----------------------------------------------------------------------
-# Point-detector index ops (rote.ops) on torch tensors, float64 from float32
+# Point-detector index ops (rote.geometry.ops) on torch tensors, float64 from float32
 # coordinates.
 # (from tests/test_ops.py)
 
@@ -255,7 +255,7 @@ def ref_three_nn(unknown, known):
 
 
 def ref_inside(points, box, enlarge):
-    """Point-in-box rule of rote.boxes for one box grown by `enlarge` per side."""
+    """Point-in-box rule of rote.geometry.boxes for one box grown by `enlarge` per side."""
     x, y, z, dx, dy, dz, h = (float(v) for v in box)
     p = points.astype(np.float32).astype(np.float64)
     c, s = math.cos(h), math.sin(h)
@@ -355,12 +355,18 @@ class Reference:
         self.gts, self.dts = gts, dts
         self.ov = {}
         for m in ("bbox", "bev", "3d"):
-            self.ov[m] = [np.array([[ref_overlap(m, g, i, d, j) for i in range(len(g["name"]))]
-                                    for j in range(len(d["name"]))]).reshape(len(d["name"]), len(g["name"]))
-                          for g, d in zip(gts, dts)]
-        self.dc = [np.array([[ref_dontcare_overlap(g, i, d, j) for i in range(len(g["name"]))]
-                             for j in range(len(d["name"]))]).reshape(len(d["name"]), len(g["name"]))
-                   for g, d in zip(gts, dts)]
+            self.ov[m] = [
+                np.array(
+                    [[ref_overlap(m, g, i, d, j) for i in range(len(g["name"]))] for j in range(len(d["name"]))]
+                ).reshape(len(d["name"]), len(g["name"]))
+                for g, d in zip(gts, dts)
+            ]
+        self.dc = [
+            np.array(
+                [[ref_dontcare_overlap(g, i, d, j) for i in range(len(g["name"]))] for j in range(len(d["name"]))]
+            ).reshape(len(d["name"]), len(g["name"]))
+            for g, d in zip(gts, dts)
+        ]
 
     # Status rules: 0 valid, 1 ignored, -1 not considered.
     @staticmethod
@@ -473,7 +479,8 @@ class Reference:
                     if ds[j] != 0 or j in taken:
                         continue
                     if metric in ("bbox", "aos") and any(
-                            g["name"][i].lower() == "dontcare" and self.dc[s][j, i] > o for i in range(len(gs))):
+                        g["name"][i].lower() == "dontcare" and self.dc[s][j, i] > o for i in range(len(gs))
+                    ):
                         continue
                     fp += 1
             prec[k] = tp / (tp + fp) if tp + fp else 0.0
@@ -490,11 +497,14 @@ class Reference:
 
 def ref_ap(gt, dt, cls, th, lo, hi):
     """docs/method.md §6.3, step by step, with Python loops."""
+
     def dist(b):
         return float(np.hypot(b[0], b[1]))
 
-    gts = {s: [b for n, b in zip(g["name"], g["boxes_lidar"]) if n.lower() == cls and lo <= dist(b) < hi]
-           for s, g in enumerate(gt)}
+    gts = {
+        s: [b for n, b in zip(g["name"], g["boxes_lidar"]) if n.lower() == cls and lo <= dist(b) < hi]
+        for s, g in enumerate(gt)
+    }
     preds = []
     for s, d in enumerate(dt):
         for n, b, sc in zip(d["name"], d["boxes_lidar"], d["score"]):

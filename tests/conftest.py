@@ -17,8 +17,12 @@ try:
 except ImportError:  # the test extra is not installed: the property tests skip themselves
     pass
 else:
-    _common = dict(deadline=None, database=None, print_blob=True,
-                   suppress_health_check=[_HealthCheck.too_slow, _HealthCheck.data_too_large])
+    _common = dict(
+        deadline=None,
+        database=None,
+        print_blob=True,
+        suppress_health_check=[_HealthCheck.too_slow, _HealthCheck.data_too_large],
+    )
     _settings.register_profile("short", max_examples=100, derandomize=True, **_common)
     _settings.register_profile("long", max_examples=100 * 100, derandomize=False, **_common)
     _profile = _os.environ.get("ROTE_HYPOTHESIS", "short")
@@ -26,7 +30,8 @@ else:
         raise ValueError(f"ROTE_HYPOTHESIS must be 'short' or 'long', got {_profile!r}")
     _settings.load_profile(_profile)
     if _os.environ.get("ROTE_HYPOTHESIS_EXAMPLES"):
-        _settings.register_profile(_profile + "-n", _settings.get_profile(_profile),
-                                   max_examples=int(_os.environ["ROTE_HYPOTHESIS_EXAMPLES"]))
+        _settings.register_profile(
+            _profile + "-n", _settings.get_profile(_profile), max_examples=int(_os.environ["ROTE_HYPOTHESIS_EXAMPLES"])
+        )
         _settings.load_profile(_profile + "-n")
 # ------------------------------------------------------------ end hypothesis

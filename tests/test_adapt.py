@@ -11,9 +11,9 @@ import yaml
 from test_models import tiny_config
 from test_train import tiny_world
 
-from rote.cli import main
-from rote.io import load_detections
-from rote.jobs.ppscore import run_ppscore_job
+from rote.apps.cli import main
+from rote.data.detections import load_detections
+from rote.method.ppscore_job import run_ppscore_job
 
 
 @pytest.fixture(scope="module")
@@ -29,8 +29,23 @@ def source_ckpt(source_world):
     cfg["train"].update(epochs=1, batch_size=2)
     cfg["model"]["post"]["score_thresh"] = 0.0  # an untrained model: keep its boxes so the loop has some
     (base / "tiny.yaml").write_text(yaml.safe_dump(cfg))
-    assert main(["train", "--config", str(base / "tiny.yaml"), "--dataset", str(world), "--out", str(base / "run"),
-                 "--max-scans", "4", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--config",
+                str(base / "tiny.yaml"),
+                "--dataset",
+                str(world),
+                "--out",
+                str(base / "run"),
+                "--max-scans",
+                "4",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     return base / "run" / "model.pt"
 
 
@@ -42,8 +57,19 @@ def target(tmp_path_factory):
 
 
 def adapt_args(ckpt, target, out, *extra):
-    return ["adapt", "--source-ckpt", str(ckpt), "--target", str(target), "--out", str(out), "--max-scans", "4",
-            "--no-progress", *extra]
+    return [
+        "adapt",
+        "--source-ckpt",
+        str(ckpt),
+        "--target",
+        str(target),
+        "--out",
+        str(out),
+        "--max-scans",
+        "4",
+        "--no-progress",
+        *extra,
+    ]
 
 
 def test_rote_da_loop_end_to_end_and_resume(source_ckpt, target, tmp_path, capsys):
@@ -84,13 +110,42 @@ def test_rote_da_loop_end_to_end_and_resume(source_ckpt, target, tmp_path, capsy
 
 
 def test_vanilla_and_st3d(source_ckpt, target, tmp_path):
-    assert main(adapt_args(source_ckpt, target, tmp_path / "van", "--rounds", "1", "--method", "vanilla",
-                           "--score-threshold", "0.0")) == 0
+    assert (
+        main(
+            adapt_args(
+                source_ckpt,
+                target,
+                tmp_path / "van",
+                "--rounds",
+                "1",
+                "--method",
+                "vanilla",
+                "--score-threshold",
+                "0.0",
+            )
+        )
+        == 0
+    )
     dets = load_detections(tmp_path / "van" / "round_01" / "detections.pkl")
     pseudo = load_detections(tmp_path / "van" / "round_01" / "pseudo.pkl")
     assert sum(len(d["name"]) for d in pseudo) == sum(len(d["name"]) for d in dets)  # threshold 0: no filtering
-    assert main(adapt_args(source_ckpt, target, tmp_path / "st3d", "--rounds", "2", "--method", "st3d",
-                           "--continue-weights", "--eval-rounds", "last")) == 0
+    assert (
+        main(
+            adapt_args(
+                source_ckpt,
+                target,
+                tmp_path / "st3d",
+                "--rounds",
+                "2",
+                "--method",
+                "st3d",
+                "--continue-weights",
+                "--eval-rounds",
+                "last",
+            )
+        )
+        == 0
+    )
     pseudo = load_detections(tmp_path / "st3d" / "round_02" / "pseudo.pkl")
     assert all("ignored" in d for d in pseudo)
     rec = json.loads((tmp_path / "st3d" / "round_02" / "round.json").read_text())
@@ -149,6 +204,22 @@ def test_statistical_normalization_moves_source_cars_to_the_target_size(source_w
 
     db = GTDatabase.build(KittiDataset(source_world, "train"), ["Car"], transform=tf, progress=False)
     assert np.allclose(np.mean([e["box"][3:6] for e in db.entries], axis=0) - src, tgt - src, atol=0.1)
-    assert main(["train", "--config", str(source_world.parent / "tiny.yaml"), "--dataset", str(source_world),
-                 "--out", str(tmp_path / "sn"), "--max-scans", "4", "--sn-target", str(target),
-                 "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--config",
+                str(source_world.parent / "tiny.yaml"),
+                "--dataset",
+                str(source_world),
+                "--out",
+                str(tmp_path / "sn"),
+                "--max-scans",
+                "4",
+                "--sn-target",
+                str(target),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )

@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _references import ref_transform, ref_voxel  # the numpy reference
 
 import rote
-from _references import ref_transform, ref_voxel  # the numpy reference
 
 ATOL = 2e-5  # float32 rounding of coordinates up to ~100 m
 
@@ -109,8 +109,7 @@ def test_float64_and_layouts_of_frames():
     for v in variants:
         np.testing.assert_allclose(rote.aggregate_traversal(v, poses, ref), want, rtol=0, atol=ATOL)
     # Poses as nested lists and as float32 are converted too.
-    np.testing.assert_allclose(rote.aggregate_traversal(frames, poses.tolist(), ref.tolist()), want, rtol=0,
-                               atol=ATOL)
+    np.testing.assert_allclose(rote.aggregate_traversal(frames, poses.tolist(), ref.tolist()), want, rtol=0, atol=ATOL)
 
 
 def test_empty_frames():
@@ -139,13 +138,14 @@ def test_ego_box_matches_reference(ego_box):
 
 def test_ego_box_scalar_means_square():
     frames, poses, ref = make_frames(8)
-    np.testing.assert_array_equal(rote.aggregate_traversal(frames, poses, ref, ego_box=1.5),
-                                  rote.aggregate_traversal(frames, poses, ref, ego_box=(1.5, 1.5)))
+    np.testing.assert_array_equal(
+        rote.aggregate_traversal(frames, poses, ref, ego_box=1.5),
+        rote.aggregate_traversal(frames, poses, ref, ego_box=(1.5, 1.5)),
+    )
 
 
 def test_ego_box_is_strict_and_ignores_z():
-    f = np.float32([[2, 0, 0], [1.99, 1.99, 5], [-1.5, 0.3, -1], [0, 2, 0], [0, -2.0001, 0], [-2, -1, 0],
-                    [0, 0, 100]])
+    f = np.float32([[2, 0, 0], [1.99, 1.99, 5], [-1.5, 0.3, -1], [0, 2, 0], [0, -2.0001, 0], [-2, -1, 0], [0, 0, 100]])
     got = rote.aggregate_traversal([f], np.eye(4)[None], np.eye(4), ego_box=2.0)
     np.testing.assert_array_equal(got, f[[0, 3, 4, 5]])
 
@@ -215,8 +215,9 @@ def test_voxel_lattice_is_anchored_at_the_min_corner():
     f = np.float32([[0.3, 0.3, 0.3], [0.8, 0.3, 0.3], [1.2, 0.3, 0.3], [1.35, 0.3, 0.3], [0.35, 0.35, 0.35]])
     got = rote.aggregate_traversal([f], np.eye(4)[None], np.eye(4), voxel_size=1.0)
     # Relative to the min corner 0.3: voxels [0.3, 1.3) and [1.3, 2.3); first seen first.
-    np.testing.assert_allclose(got, [[(0.3 + 0.8 + 1.2 + 0.35) / 4, 0.3125, 0.3125], [1.35, 0.3, 0.3]],
-                               rtol=0, atol=1e-6)
+    np.testing.assert_allclose(
+        got, [[(0.3 + 0.8 + 1.2 + 0.35) / 4, 0.3125, 0.3125], [1.35, 0.3, 0.3]], rtol=0, atol=1e-6
+    )
     # A lattice anchored at 0 would have split them differently: (0.3, 0.8, 0.35) | (1.2, 1.35).
     assert len(got) == 2 and not np.allclose(got[0, 0], (0.3 + 0.8 + 0.35) / 3)
 
@@ -239,8 +240,10 @@ def test_all_options_together():
 
 def test_num_threads_results_identical():
     frames, poses, ref = make_frames(12, F=6)
-    outs = [rote.aggregate_traversal(frames, poses, ref, ego_box=2.0, max_range=25.0, voxel_size=0.5, num_threads=nt)
-            for nt in (1, 2, None)]
+    outs = [
+        rote.aggregate_traversal(frames, poses, ref, ego_box=2.0, max_range=25.0, voxel_size=0.5, num_threads=nt)
+        for nt in (1, 2, None)
+    ]
     np.testing.assert_array_equal(outs[0], outs[1])
     np.testing.assert_array_equal(outs[0], outs[2])
 
@@ -329,11 +332,16 @@ def test_frames_as_single_ndarray():
         rote.aggregate_traversal(np.zeros((2, 10, 3), np.float32), poses, ref)
 
 
-@pytest.mark.parametrize("bad,phrase", [(np.zeros((5, 2), np.float32), "shape"),
-                                        (np.float32([[0, 0, 0], [np.nan, 1, 1]]), "non-finite"),
-                                        (np.float32([[0, np.inf, 0]]), "non-finite"),
-                                        (np.array([["a", "b", "c"]]), "real numbers")],
-                         ids=["n_by_2", "nan", "inf", "strings"])
+@pytest.mark.parametrize(
+    "bad,phrase",
+    [
+        (np.zeros((5, 2), np.float32), "shape"),
+        (np.float32([[0, 0, 0], [np.nan, 1, 1]]), "non-finite"),
+        (np.float32([[0, np.inf, 0]]), "non-finite"),
+        (np.array([["a", "b", "c"]]), "real numbers"),
+    ],
+    ids=["n_by_2", "nan", "inf", "strings"],
+)
 def test_bad_frame(bad, phrase):
     frames, poses, ref = _ok()
     frames[1] = bad

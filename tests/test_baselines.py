@@ -3,13 +3,22 @@
 import numpy as np
 import pytest
 
-from rote.baselines import (ST3DMemoryBank, mean_box_size, st3d_threshold, statistical_normalization,
-                            vanilla_pseudo_labels)
+from rote.method.baselines import (
+    ST3DMemoryBank,
+    mean_box_size,
+    st3d_threshold,
+    statistical_normalization,
+    vanilla_pseudo_labels,
+)
 
 
 def _det(fid, names, scores, boxes):
-    return {"frame_id": fid, "name": np.array(names, dtype="<U10"), "score": np.array(scores, float),
-            "boxes_lidar": np.array(boxes, float).reshape(-1, 7)}
+    return {
+        "frame_id": fid,
+        "name": np.array(names, dtype="<U10"),
+        "score": np.array(scores, float),
+        "boxes_lidar": np.array(boxes, float).reshape(-1, 7),
+    }
 
 
 # --------------------------------------------------------------------------- SN
@@ -20,8 +29,13 @@ def test_statistical_normalization_hand_worked():
     # Points in the box's own axes (lx along heading, ly left, lz up from the centre).
     local = np.array([[1.0, 0.5, 0.25], [-1.9, -0.9, -0.7], [0.0, 0.0, 0.0]])
     c, s = np.cos(box[0, 6]), np.sin(box[0, 6])
-    world = np.column_stack([box[0, 0] + c * local[:, 0] - s * local[:, 1],
-                             box[0, 1] + s * local[:, 0] + c * local[:, 1], box[0, 2] + local[:, 2]])
+    world = np.column_stack(
+        [
+            box[0, 0] + c * local[:, 0] - s * local[:, 1],
+            box[0, 1] + s * local[:, 0] + c * local[:, 1],
+            box[0, 2] + local[:, 2],
+        ]
+    )
     outside = np.array([[30.0, 30.0, 0.0]])
     pts = np.column_stack([np.vstack([world, outside]), np.arange(4)]).astype(np.float32)  # + intensity
     src, tgt = np.array([4.0, 2.0, 1.5]), np.array([5.0, 2.2, 1.8])
@@ -29,15 +43,21 @@ def test_statistical_normalization_hand_worked():
     np.testing.assert_allclose(new_boxes[0, 3:6], [5.0, 2.2, 1.8])
     assert new_boxes[0, 2] == pytest.approx(1.0 + 0.15)  # bottom stays at z = 0.25
     scale = tgt / src
-    want_local = np.column_stack([local[:, 0] * scale[0], local[:, 1] * scale[1],
-                                  (local[:, 2] + 0.75) * scale[2] - 0.75])
-    want = np.column_stack([box[0, 0] + c * want_local[:, 0] - s * want_local[:, 1],
-                            box[0, 1] + s * want_local[:, 0] + c * want_local[:, 1], box[0, 2] + want_local[:, 2]])
+    want_local = np.column_stack(
+        [local[:, 0] * scale[0], local[:, 1] * scale[1], (local[:, 2] + 0.75) * scale[2] - 0.75]
+    )
+    want = np.column_stack(
+        [
+            box[0, 0] + c * want_local[:, 0] - s * want_local[:, 1],
+            box[0, 1] + s * want_local[:, 0] + c * want_local[:, 1],
+            box[0, 2] + want_local[:, 2],
+        ]
+    )
     np.testing.assert_allclose(new_pts[:3, :3], want, atol=1e-5)
     np.testing.assert_array_equal(new_pts[3], pts[3])  # outside points unchanged
     np.testing.assert_array_equal(new_pts[:, 3], pts[:, 3])  # intensity kept
     # The scaled points stay inside the scaled box, at the same relative positions.
-    rel_old = (local[:, :2] / (src[:2] / 2))
+    rel_old = local[:, :2] / (src[:2] / 2)
     rel_new = want_local[:, :2] / (tgt[:2] / 2)
     np.testing.assert_allclose(rel_old, rel_new)
     # About the centre in z instead.
@@ -99,8 +119,9 @@ def test_memory_bank_consistency_ensembling():
     assert r0["memory_counter"].tolist() == [0, 0, 0] and not r0["ignored"].any()
     # Round 1: box 0 matched with a lower score (kept), box 20 matched with a higher score (replaced),
     # the pedestrian unmatched (a Car at the same place does not match another class), a new car.
-    r1 = bank.update([_det("f", ["Car", "Car", "Car", "Car"], [0.8, 0.95, 0.9, 0.85],
-                           [_box(0.5), _box(20.3), _box(40), _box(60)])])[0]
+    r1 = bank.update(
+        [_det("f", ["Car", "Car", "Car", "Car"], [0.8, 0.95, 0.9, 0.85], [_box(0.5), _box(20.3), _box(40), _box(60)])]
+    )[0]
     assert r1["name"].tolist() == ["Car", "Car", "Pedestrian", "Car", "Car"]
     np.testing.assert_allclose(r1["score"], [0.9, 0.95, 0.8, 0.9, 0.85])
     np.testing.assert_allclose(r1["boxes_lidar"][:, 0], [0, 20.3, 40, 40, 60])
@@ -121,7 +142,7 @@ def test_memory_bank_consistency_ensembling():
 
 def test_memory_bank_against_direct():
     """Random rounds vs a direct per-box implementation of the rules."""
-    from rote.boxes import iou_bev
+    from rote.geometry.boxes import iou_bev
 
     rng = np.random.default_rng(0)
     bank = ST3DMemoryBank()

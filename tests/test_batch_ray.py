@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rote.batch import BackendUnavailable, Task, _check_outputs_seen, atomic_save_npy, run_batch
+from rote.utils.atomic import atomic_save_npy
+from rote.utils.parallel import BackendUnavailable, Task, _check_outputs_seen, run_batch
 
 
 def test_missing_ray_gives_a_clear_message(monkeypatch):
@@ -38,8 +39,11 @@ def test_outputs_a_worker_wrote_must_reach_the_driver(tmp_path):
     unseen = {str(here): ("t0", "a" * 56, now), str(gone): ("t1", "b" * 56, now - 1.0)}
     _check_outputs_seen(unseen, grace=5.0)  # within the grace time: no error yet
     assert list(unseen) == [str(gone)]
-    with pytest.raises(FileNotFoundError, match=r"task 't1' wrote .*gone\.npy on Ray node b{12}, but this machine "
-                                                r"does not see it .*same path"):
+    with pytest.raises(
+        FileNotFoundError,
+        match=r"task 't1' wrote .*gone\.npy on Ray node b{12}, but this machine "
+        r"does not see it .*same path",
+    ):
         _check_outputs_seen(unseen, grace=0.5)
     # A file that shows up late (a network filesystem's cache) is waited for.
     late = {str(gone): ("t1", "b" * 56, time.monotonic())}
@@ -49,12 +53,14 @@ def test_outputs_a_worker_wrote_must_reach_the_driver(tmp_path):
 
 
 def test_commands_take_the_ray_flags(tmp_path, capsys):
-    from rote.cli import build_parser, main
+    from rote.apps.cli import build_parser, main
 
     parser = build_parser()
-    for argv in (["ppscore", "DATA", "--mode", "window"],
-                 ["refine", "--detections", "DETS", "--dataset", "DATA", "--out", "x.pkl"],
-                 ["import", "nuscenes", "SRC", "--out", "DST"]):
+    for argv in (
+        ["ppscore", "DATA", "--mode", "window"],
+        ["refine", "--detections", "DETS", "--dataset", "DATA", "--out", "x.pkl"],
+        ["import", "nuscenes", "SRC", "--out", "DST"],
+    ):
         args = parser.parse_args([*argv, "--backend", "ray", "--address", "ray://head:10001", "--workers", "8"])
         assert (args.backend, args.address, args.workers) == ("ray", "ray://head:10001", 8)
     assert main(["import", "nuscenes", str(tmp_path), "--out", str(tmp_path / "o"), "--address", "auto"]) == 2
@@ -70,12 +76,14 @@ def test_unreachable_cluster_is_a_clean_error():
         port = s.getsockname()[1]
     t0 = time.monotonic()
     with pytest.raises(BackendUnavailable, match=f"cannot reach the Ray cluster at --address 127.0.0.1:{port}"):
-        run_batch(len, [Task("a", ((1,),))], backend="ray", backend_options={"address": f"127.0.0.1:{port}"},
-                  progress=False)
+        run_batch(
+            len, [Task("a", ((1,),))], backend="ray", backend_options={"address": f"127.0.0.1:{port}"}, progress=False
+        )
     assert time.monotonic() - t0 < 30
     with pytest.raises(BackendUnavailable, match="expected auto, HOST:PORT or ray://HOST:PORT"):
-        run_batch(len, [Task("a", ((1,),))], backend="ray", backend_options={"address": "head-without-port"},
-                  progress=False)
+        run_batch(
+            len, [Task("a", ((1,),))], backend="ray", backend_options={"address": "head-without-port"}, progress=False
+        )
 
 
 ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'rote[ray]'); the Ray backend is untested")
@@ -84,6 +92,7 @@ ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'rote
 # Ray Client (ray:// addresses): tested with ROTE_SLOW=1 where grpcio is installed.
 try:
     import grpc  # noqa: F401
+
     CLIENT = os.environ.get("ROTE_SLOW") == "1"
 except ImportError:
     CLIENT = False
@@ -116,6 +125,7 @@ def world():
     map-mode PP-scores (ppscore_map/) and noisy detections."""
     from _import_layouts import world as simulated
     from _import_layouts import world_ppscores
+
     from rote.data import KittiDataset
     from rote.sim.noisy_detector import NoisyDetector
 
@@ -140,7 +150,7 @@ def _files(root: Path) -> dict:
 
 
 def test_ppscore_command_on_two_nodes_matches_this_process(cluster, world, tmp_path):
-    from rote.jobs.ppscore import run_ppscore_job
+    from rote.method.ppscore_job import run_ppscore_job
 
     ds, _ = world
     some = ds.frame_ids[::3][:12]  # a dozen scans spread over the traversals keep it short
@@ -149,13 +159,33 @@ def test_ppscore_command_on_two_nodes_matches_this_process(cluster, world, tmp_p
         roots[name] = tmp_path / name
         shutil.copytree(ds.root, roots[name], ignore=shutil.ignore_patterns("ppscore*"))
         (roots[name] / "ImageSets" / "some.txt").write_text("".join(f"{f}\n" for f in some))
-    run_ppscore_job(roots["pool"], mode="window", split="some", workers=1, backend="serial", progress=False,
-                    report=False)
+    run_ppscore_job(
+        roots["pool"], mode="window", split="some", workers=1, backend="serial", progress=False, report=False
+    )
     # The command line, as on a cluster: a driver of its own joins through --address.
-    r = subprocess.run([sys.executable, "-m", "rote", "ppscore", str(roots["ray"]), "--mode", "window",
-                        "--split", "some", "--backend", "ray", "--address", cluster, "--no-progress"],
-                       cwd=tmp_path, env=dict(os.environ, RAY_USAGE_STATS_ENABLED="0"), capture_output=True,
-                       text=True, timeout=600)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rote",
+            "ppscore",
+            str(roots["ray"]),
+            "--mode",
+            "window",
+            "--split",
+            "some",
+            "--backend",
+            "ray",
+            "--address",
+            cluster,
+            "--no-progress",
+        ],
+        cwd=tmp_path,
+        env=dict(os.environ, RAY_USAGE_STATS_ENABLED="0"),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     pool = {k: v for k, v in _files(roots["pool"] / "ppscore").items() if k != "report.json"}
     on_ray = {k: v for k, v in _files(roots["ray"] / "ppscore").items() if k != "report.json"}
@@ -173,13 +203,32 @@ def test_ppscore_through_ray_client(cluster, world, tmp_path):
     shutil.copytree(ds.root, root, ignore=shutil.ignore_patterns("ppscore*"))
     (root / "ImageSets" / "some.txt").write_text("".join(f"{f}\n" for f in some))
     address = f"ray://127.0.0.1:{CLUSTER['client_port']}"
-    r = subprocess.run([sys.executable, "-m", "rote", "ppscore", str(root), "--mode", "window", "--split", "some",
-                        "--backend", "ray", "--address", address, "--no-progress"],
-                       cwd=tmp_path, env=dict(os.environ, RAY_USAGE_STATS_ENABLED="0"), capture_output=True,
-                       text=True, timeout=600)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rote",
+            "ppscore",
+            str(root),
+            "--mode",
+            "window",
+            "--split",
+            "some",
+            "--backend",
+            "ray",
+            "--address",
+            address,
+            "--no-progress",
+        ],
+        cwd=tmp_path,
+        env=dict(os.environ, RAY_USAGE_STATS_ENABLED="0"),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     assert "on Ray: 6 scan(s) computed on 2 node(s)" in r.stdout, r.stdout
-    from rote.jobs.ppscore import run_ppscore_job
+    from rote.method.ppscore_job import run_ppscore_job
 
     here = run_ppscore_job(root, mode="window", split="some", output="here", workers=1, progress=False, report=False)
     for f in some:
@@ -187,7 +236,7 @@ def test_ppscore_through_ray_client(cluster, world, tmp_path):
 
 
 def test_refine_on_two_nodes_matches_the_process_pool(cluster, world, tmp_path):
-    from rote.refine import refine
+    from rote.method.refine import refine
 
     ds, dets = world
     local = refine(dets, ds, workers=2, backend="process", chunk_size=6, progress=False, **PP)
@@ -198,8 +247,7 @@ def test_refine_on_two_nodes_matches_the_process_pool(cluster, world, tmp_path):
     assert on_ray.report.timings["chunks_computed"] == -(-len(dets) // 6)
     assert on_ray.report.timings["ray_nodes"] == 2 and "ray_nodes" not in local.report.timings
     # Run again on the same work folder: everything is resumed, nothing recomputed.
-    again = refine(dets, ds, workers=2, backend="ray", chunk_size=6, progress=False, work_dir=tmp_path / "work",
-                   **PP)
+    again = refine(dets, ds, workers=2, backend="ray", chunk_size=6, progress=False, work_dir=tmp_path / "work", **PP)
     assert again.report.timings["chunks_resumed"] == -(-len(dets) // 6)
     assert again.report.timings["chunks_computed"] == 0
     assert pickle.dumps(list(again)) == pickle.dumps(list(local))
@@ -207,6 +255,7 @@ def test_refine_on_two_nodes_matches_the_process_pool(cluster, world, tmp_path):
 
 def test_import_on_two_nodes_matches_threads(cluster, world, tmp_path):
     from _import_layouts import write_tables
+
     from rote.data.importers import import_dataset
 
     ds, _ = world
@@ -226,15 +275,18 @@ def test_import_on_two_nodes_matches_threads(cluster, world, tmp_path):
 
 def test_a_node_that_cannot_see_an_input(cluster, tmp_path):
     missing = tmp_path / "not-on-any-node" / "000000.bin"
-    with pytest.raises(FileNotFoundError, match=r"Ray node \w{12} \(host .*\) cannot see .*not-on-any-node.*000000"
-                                                r"\.bin: the ray backend needs the data on a filesystem that every "
-                                                r"node of the cluster mounts at the same path"):
+    with pytest.raises(
+        FileNotFoundError,
+        match=r"Ray node \w{12} \(host .*\) cannot see .*not-on-any-node.*000000"
+        r"\.bin: the ray backend needs the data on a filesystem that every "
+        r"node of the cluster mounts at the same path",
+    ):
         run_batch(len, [Task("a", ((1,),))], backend="ray", inputs=[tmp_path, missing], progress=False)
 
 
 def test_errors_from_ray_workers_are_clean(cluster, world, tmp_path):
     from rote.data import KittiDataset
-    from rote.refine import refine
+    from rote.method.refine import refine
 
     ds, dets = world
     root = tmp_path / "copy"
@@ -250,7 +302,8 @@ def test_errors_from_ray_workers_are_clean(cluster, world, tmp_path):
 SCRIPT = textwrap.dedent("""
     import json, sys, time
     import numpy as np
-    from rote.batch import Task, atomic_save_npy, run_batch
+    from rote.utils.atomic import atomic_save_npy
+    from rote.utils.parallel import Task, run_batch
 
     def work(i, path):
         time.sleep(0.25)
@@ -272,8 +325,13 @@ def test_killed_ray_job_redoes_only_unfinished_tasks(cluster, tmp_path):
     out = tmp_path / "out"
     out.mkdir()
     env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0")
-    proc = subprocess.Popen([sys.executable, str(script), str(out), cluster], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(out), cluster],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.time() + 240
     while len(list(out.glob("*.npy"))) < 4:
         assert proc.poll() is None, proc.stderr.read()
@@ -286,8 +344,9 @@ def test_killed_ray_job_redoes_only_unfinished_tasks(cluster, tmp_path):
     assert 4 <= len(done_before) < 24
     # Run again (from this process, a driver on the cluster already): the same
     # tasks and outputs, written by a function of rote's own.
-    tasks = [Task(f"t{i}", (out / f"{i:03d}.npy", np.full(1000, i, np.int64)), [out / f"{i:03d}.npy"])
-             for i in range(24)]
+    tasks = [
+        Task(f"t{i}", (out / f"{i:03d}.npy", np.full(1000, i, np.int64)), [out / f"{i:03d}.npy"]) for i in range(24)
+    ]
     res = run_batch(atomic_save_npy, tasks, workers=2, backend="ray", progress=False)
     finished = {f"t{int(n[:3])}" for n in done_before}
     assert {t.key for t in res.skipped} >= finished  # nothing finished is redone
@@ -298,7 +357,7 @@ def test_killed_ray_job_redoes_only_unfinished_tasks(cluster, tmp_path):
 
 
 def test_ppscore_map_mode_refuses_a_backend(world):
-    from rote.jobs.ppscore import run_ppscore_job
+    from rote.method.ppscore_job import run_ppscore_job
 
     ds, _ = world
     with pytest.raises(ValueError, match="map mode runs in this process"):

@@ -1,4 +1,4 @@
-"""rote.boxes against public values (mmcv, mmdetection3d), shapely polygons and
+"""rote.geometry.boxes against public values (mmcv, mmdetection3d), shapely polygons and
 brute-force point tests, on random and adversarial inputs."""
 
 import math
@@ -8,31 +8,36 @@ import pytest
 
 shapely = pytest.importorskip("shapely")
 
-from rote import boxes as B  # noqa: E402
 from _references import ref_box_iou, ref_matrix, ref_nms, ref_points_in_boxes, ref_rect_iou  # noqa: E402
 
+from rote.geometry import boxes as B  # noqa: E402
 
 # ------------------------------------------------------------------ helpers
 
 
 def random_rects(rng, n, spread=6.0):
-    return np.column_stack([
-        rng.uniform(-spread, spread, (n, 2)),
-        rng.uniform(0.2, 5.0, (n, 2)),
-        rng.uniform(-2 * np.pi, 2 * np.pi, n),
-    ])
+    return np.column_stack(
+        [
+            rng.uniform(-spread, spread, (n, 2)),
+            rng.uniform(0.2, 5.0, (n, 2)),
+            rng.uniform(-2 * np.pi, 2 * np.pi, n),
+        ]
+    )
 
 
 def random_lidar_boxes(rng, n, spread=6.0):
-    return np.column_stack([
-        rng.uniform(-spread, spread, (n, 2)),
-        rng.uniform(-1.0, 1.0, n),
-        rng.uniform(0.3, 5.0, (n, 3)),
-        rng.uniform(-np.pi, np.pi, n),
-    ])
+    return np.column_stack(
+        [
+            rng.uniform(-spread, spread, (n, 2)),
+            rng.uniform(-1.0, 1.0, n),
+            rng.uniform(0.3, 5.0, (n, 3)),
+            rng.uniform(-np.pi, np.pi, n),
+        ]
+    )
 
 
 # ------------------------------------------------------------ public values
+
 
 def test_rotated_iou_2d_mmcv_values():
     a = [[1, 1, 3, 4, 0.5], [2, 2, 3, 4, 0.6], [7, 7, 8, 8, 0.4]]
@@ -50,10 +55,10 @@ def _bottom_to_centre(rows):
 
 
 def test_iou_3d_mmdet3d_values():
-    a = _bottom_to_centre([[1.8, -2.5, -1.8, 1.75, 3.39, 1.65, -1.6615927],
-                           [8.9, -2.5, -1.6, 1.54, 4.01, 1.57, -1.5215927]])
-    b = _bottom_to_centre([[1.2, -3.0, -1.9, 1.8, 3.4, 1.7, -1.9],
-                           [8.1, -2.9, -1.8, 1.5, 4.1, 1.6, -1.8]])
+    a = _bottom_to_centre(
+        [[1.8, -2.5, -1.8, 1.75, 3.39, 1.65, -1.6615927], [8.9, -2.5, -1.6, 1.54, 4.01, 1.57, -1.5215927]]
+    )
+    b = _bottom_to_centre([[1.2, -3.0, -1.9, 1.8, 3.4, 1.7, -1.9], [8.1, -2.9, -1.8, 1.5, 4.1, 1.6, -1.8]])
     got = B.iou_3d(a, b)
     assert got[0, 0] == pytest.approx(0.3710, abs=1e-4)
     assert got[1, 1] == pytest.approx(0.3322, abs=1e-4)
@@ -62,6 +67,7 @@ def test_iou_3d_mmdet3d_values():
 
 
 # ------------------------------------------------------- against shapely
+
 
 def test_rotated_iou_random_matches_shapely():
     rng = np.random.default_rng(0)
@@ -214,14 +220,17 @@ def test_points_in_boxes_random():
 
 def test_points_on_box_faces():
     box = np.array([[1.0, 2.0, 0.5, 4.0, 2.0, 1.0, 0.0]])
-    pts = np.array([
-        [3.0, 2.0, 0.5],   # on the +x face: outside (strict)
-        [1.0, 3.0, 0.5],   # on the +y face: outside
-        [1.0, 2.0, 1.0],   # on the top face: inside (|dz| <= dz/2)
-        [1.0, 2.0, 0.0],   # on the bottom face: inside
-        [2.999, 2.999, 0.999],
-        [1.0, 2.0, 1.0001],
-    ], dtype=np.float32)
+    pts = np.array(
+        [
+            [3.0, 2.0, 0.5],  # on the +x face: outside (strict)
+            [1.0, 3.0, 0.5],  # on the +y face: outside
+            [1.0, 2.0, 1.0],  # on the top face: inside (|dz| <= dz/2)
+            [1.0, 2.0, 0.0],  # on the bottom face: inside
+            [2.999, 2.999, 0.999],
+            [1.0, 2.0, 1.0001],
+        ],
+        dtype=np.float32,
+    )
     np.testing.assert_array_equal(B.points_in_boxes(pts, box), [-1, -1, 0, 0, 0, -1])
 
 

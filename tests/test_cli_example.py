@@ -17,8 +17,9 @@ def run_rote(*args, timeout=120):
     env = dict(os.environ)
     env["PYTHONPATH"] = PACKAGE_ROOT + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env["MPLBACKEND"] = "Agg"
-    return subprocess.run([sys.executable, "-m", "rote", *args], capture_output=True, text=True, env=env,
-                          timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "rote", *args], capture_output=True, text=True, env=env, timeout=timeout
+    )
 
 
 def test_example_runs_reports_auroc_and_writes_png(tmp_path):

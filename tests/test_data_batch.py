@@ -1,12 +1,12 @@
-"""The resumable batch runner and atomic writes (rote.batch)."""
+"""The resumable batch runner and atomic writes (rote.utils.parallel)."""
 
 import os
 
 import numpy as np
 import pytest
 
-from rote.batch import (BACKENDS, BatchError, Task, atomic_open, atomic_save_npy, atomic_write_text,
-                        register_backend, run_batch)
+from rote.utils.atomic import atomic_open, atomic_save_npy, atomic_write_text
+from rote.utils.parallel import BACKENDS, BatchError, Task, register_backend, run_batch
 
 
 def write_square(path, value, fail=False):
@@ -35,8 +35,7 @@ def test_runs_all_then_skips_finished(tmp_path, workers, backend):
 @pytest.mark.parametrize("workers,backend", [(1, None), (2, None), (2, "thread")])
 def test_failure_keeps_finished_work_and_resumes(tmp_path, workers, backend):
     with pytest.raises(BatchError, match=r"task 't3' failed: RuntimeError: boom at 3") as err:
-        run_batch(write_square, tasks_for(tmp_path, 5, fail_at=3), workers=workers, backend=backend,
-                  progress=False)
+        run_batch(write_square, tasks_for(tmp_path, 5, fail_at=3), workers=workers, backend=backend, progress=False)
     assert "run again to resume" in str(err.value)
     assert not (tmp_path / "3.txt").exists()
     if workers == 1:  # serial: everything before the failure is on disk
@@ -50,8 +49,13 @@ def test_failure_keeps_finished_work_and_resumes(tmp_path, workers, backend):
 
 def test_closures_run_serially_and_callbacks_fire(tmp_path):
     seen = []
-    res = run_batch(lambda x: x + 1, [Task(str(i), (i,)) for i in range(3)], workers=1, progress=False,
-                    on_result=lambda task, r: seen.append((task.key, r)))
+    res = run_batch(
+        lambda x: x + 1,
+        [Task(str(i), (i,)) for i in range(3)],
+        workers=1,
+        progress=False,
+        on_result=lambda task, r: seen.append((task.key, r)),
+    )
     assert seen == [("0", 1), ("1", 2), ("2", 3)] and res.results == {"0": 1, "1": 2, "2": 3}
 
 
@@ -75,8 +79,13 @@ def test_custom_backend_is_used(tmp_path):
     register_backend("test-reverse", reverse)
     try:
         order = []
-        run_batch(lambda i: order.append(i), [Task(str(i), (i,)) for i in range(3)], workers=2,
-                  backend="test-reverse", progress=False)
+        run_batch(
+            lambda i: order.append(i),
+            [Task(str(i), (i,)) for i in range(3)],
+            workers=2,
+            backend="test-reverse",
+            progress=False,
+        )
         assert order == [2, 1, 0] and calls == [2]
     finally:
         BACKENDS.pop("test-reverse")

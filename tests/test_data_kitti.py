@@ -5,9 +5,25 @@ import json
 import numpy as np
 import pytest
 
-from rote.data import (Calibration, KittiDataset, Labels, Traversal, TraversalSet, read_calib, read_labels,
-                       read_point_labels, read_pose, read_traversals, read_velodyne, write_calib, write_labels,
-                       write_point_labels, write_pose, write_traversals, write_velodyne)
+from rote.data import (
+    Calibration,
+    KittiDataset,
+    Labels,
+    Traversal,
+    TraversalSet,
+    read_calib,
+    read_labels,
+    read_point_labels,
+    read_pose,
+    read_traversals,
+    read_velodyne,
+    write_calib,
+    write_labels,
+    write_point_labels,
+    write_pose,
+    write_traversals,
+    write_velodyne,
+)
 
 CANONICAL = np.array([[0, -1, 0], [0, 0, -1], [1, 0, 0]], float)
 
@@ -22,15 +38,26 @@ def kitti_calib(rng=None):
         rot = rz @ rx @ rot
     tr = np.hstack([rot, np.array([[-0.004], [-0.076], [-0.27]])])
     p2 = np.array([[721.5377, 0, 609.5593, 44.857], [0, 721.5377, 172.854, 0.2163], [0, 0, 1, 0.0027]])
-    r0 = np.eye(3) if rng is None else np.array([[0.9999, 0.0098, -0.0074], [-0.0099, 0.9999, -0.0043],
-                                                 [0.0074, 0.0044, 1.0]])
+    r0 = (
+        np.eye(3)
+        if rng is None
+        else np.array([[0.9999, 0.0098, -0.0074], [-0.0099, 0.9999, -0.0043], [0.0074, 0.0044, 1.0]])
+    )
     return Calibration(p2, r0, tr)
 
 
 def random_boxes(rng, n):
-    return np.column_stack([rng.uniform(5, 60, n), rng.uniform(-20, 20, n), rng.uniform(-1.5, 0, n),
-                            rng.uniform(3, 5, n), rng.uniform(1.4, 2, n), rng.uniform(1.3, 1.9, n),
-                            rng.uniform(-np.pi, np.pi, n)])
+    return np.column_stack(
+        [
+            rng.uniform(5, 60, n),
+            rng.uniform(-20, 20, n),
+            rng.uniform(-1.5, 0, n),
+            rng.uniform(3, 5, n),
+            rng.uniform(1.4, 2, n),
+            rng.uniform(1.3, 1.9, n),
+            rng.uniform(-np.pi, np.pi, n),
+        ]
+    )
 
 
 def test_velodyne_roundtrip_and_errors(tmp_path):
@@ -102,11 +129,17 @@ def test_box_conversions_roundtrip(perturbed):
 
 def make_labels(n=3, score=False):
     rng = np.random.default_rng(3)
-    return Labels(np.array(["Car", "Pedestrian", "Cyclist"][:n]), np.round(rng.uniform(0, 1, n), 2),
-                  rng.integers(0, 3, n), np.round(rng.uniform(-3, 3, n), 2),
-                  np.round(rng.uniform(0, 1000, (n, 4)), 2), np.round(rng.uniform(0.5, 4, (n, 3)), 2),
-                  np.round(rng.uniform(-10, 40, (n, 3)), 2), np.round(rng.uniform(-3, 3, n), 2),
-                  np.round(rng.uniform(0, 1, n), 4) if score else None)
+    return Labels(
+        np.array(["Car", "Pedestrian", "Cyclist"][:n]),
+        np.round(rng.uniform(0, 1, n), 2),
+        rng.integers(0, 3, n),
+        np.round(rng.uniform(-3, 3, n), 2),
+        np.round(rng.uniform(0, 1000, (n, 4)), 2),
+        np.round(rng.uniform(0.5, 4, (n, 3)), 2),
+        np.round(rng.uniform(-10, 40, (n, 3)), 2),
+        np.round(rng.uniform(-3, 3, n), 2),
+        np.round(rng.uniform(0, 1, n), 4) if score else None,
+    )
 
 
 @pytest.mark.parametrize("score", [False, True])
@@ -156,8 +189,10 @@ def test_pose_and_point_labels_roundtrip(tmp_path):
 
 
 def test_traversals_roundtrip_and_errors(tmp_path):
-    travs = [Traversal("a", ["000000", "000001"], [[0, 0, 1.7], [5, 0, 1.7]]),
-             Traversal("b", ["000002"], [[0.5, 0.2, 1.7]])]
+    travs = [
+        Traversal("a", ["000000", "000001"], [[0, 0, 1.7], [5, 0, 1.7]]),
+        Traversal("b", ["000002"], [[0.5, 0.2, 1.7]]),
+    ]
     write_traversals(tmp_path / "t.json", travs, note={"k": 1})
     back = read_traversals(tmp_path / "t.json")
     assert [t.name for t in back] == ["a", "b"]
@@ -186,9 +221,19 @@ def write_frame(root, fid, calib, boxes, rng):
     write_calib(root / "calib" / f"{fid}.txt", calib)
     loc, dims, ry = calib.boxes_lidar_to_camera(boxes)
     n = len(boxes)
-    write_labels(root / "label_2" / f"{fid}.txt",
-                 Labels(np.array(["Car"] * (n - 1) + ["DontCare"]), np.zeros(n), np.zeros(n, int), np.zeros(n),
-                        np.zeros((n, 4)), dims, loc, ry))
+    write_labels(
+        root / "label_2" / f"{fid}.txt",
+        Labels(
+            np.array(["Car"] * (n - 1) + ["DontCare"]),
+            np.zeros(n),
+            np.zeros(n, int),
+            np.zeros(n),
+            np.zeros((n, 4)),
+            dims,
+            loc,
+            ry,
+        ),
+    )
 
 
 def test_kitti_dataset_flat_layout(tmp_path):

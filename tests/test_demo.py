@@ -10,8 +10,8 @@ import re
 import pytest
 from test_models import tiny_config
 
-from rote.cli import main
-from rote.demo import ADAPT_RUNS, demo_settings, run_demo, stage_keys, stages_of
+from rote.apps.cli import main
+from rote.apps.demo import ADAPT_RUNS, demo_settings, run_demo, stage_keys, stages_of
 
 WORLD = {"traversals": 2, "route_length": 100.0, "azimuth_steps": 500, "val_fraction": 0.3, "split_gap": 20.0}
 
@@ -20,11 +20,19 @@ def tiny_settings(**kw):
     cfg = tiny_config()
     cfg["train"].update(batch_size=2)
     cfg["model"]["post"]["score_thresh"] = 0.0  # an untrained model: keep its boxes so that the loop has some
-    base = dict(source={"preset": "kitti-like", **WORLD, "split": "trainval"},
-                target={"preset": "lyft-like", **WORLD, "traversals": 3},
-                source_val={"preset": "kitti-like", **WORLD}, config=cfg, source_epochs=1,
-                in_domain_epochs=1, sn_epochs=1, rounds=1, max_target_scans=4, max_source_scans=6,
-                runs=list(ADAPT_RUNS))  # the ablation too (off in small by default), so that Table 3 is checked
+    base = dict(
+        source={"preset": "kitti-like", **WORLD, "split": "trainval"},
+        target={"preset": "lyft-like", **WORLD, "traversals": 3},
+        source_val={"preset": "kitti-like", **WORLD},
+        config=cfg,
+        source_epochs=1,
+        in_domain_epochs=1,
+        sn_epochs=1,
+        rounds=1,
+        max_target_scans=4,
+        max_source_scans=6,
+        runs=list(ADAPT_RUNS),
+    )  # the ablation too (off in small by default), so that Table 3 is checked
     base.update(kw)
     return demo_settings("small", **base)
 
@@ -61,8 +69,14 @@ def test_report_has_every_table_with_numbers_in_range(demo):
             assert len(vals) == 12 and all(0 <= v <= 100 for v in vals)
     assert "1 self-training rounds of 1 epoch(s), maximum learning rate 0.0001;" in md  # small's self_training_lr
     abl = _table(md, "## Table 3: ablation")
-    assert [r[:3] for r in abl[:6]] == [["", "", ""], ["x", "", ""], ["", "x", "x"], ["x", "", "x"], ["x", "x", ""],
-                                        ["x", "x", "x"]]
+    assert [r[:3] for r in abl[:6]] == [
+        ["", "", ""],
+        ["x", "", ""],
+        ["", "x", "x"],
+        ["x", "", "x"],
+        ["x", "x", ""],
+        ["x", "x", "x"],
+    ]
     assert abl[6][0] == "No Adaptation" and all(0 <= float(v) <= 100 for r in abl for v in r[3:] if v)
     # Table 1's Rote-DA row is the last round of the rote-da stage, its No Adaptation row the source model.
     rep = json.loads((out / "report.json").read_text())
@@ -84,12 +98,19 @@ def test_report_has_every_table_with_numbers_in_range(demo):
         assert 0 <= rep["val_objects"][c]["objects"] <= rep["val_objects"][c]["boxes"]
     # The domain gap: the source model on a held-out world of its own domain against No Adaptation.
     gap = _table(md, "## The domain gap per class")
-    assert [r[0].split(" (")[0].split(",")[0] for r in gap] == ["Source model", "No Adaptation", "In Domain",
-                                                                 "Gap: held-out source world minus No Adaptation"]
+    assert [r[0].split(" (")[0].split(",")[0] for r in gap] == [
+        "Source model",
+        "No Adaptation",
+        "In Domain",
+        "Gap: held-out source world minus No Adaptation",
+    ]
     for i, c in enumerate(("Car", "Pedestrian", "Cyclist"), 1):
         home, away = (float(gap[r][i].split(" (")[0]) for r in (0, 1))
         assert float(gap[3][i]) == pytest.approx(home - away, abs=0.11)
-        assert rep["domain_gap"][c]["source_val"]["strict"] == rep["evals"]["source_val"]["ap"]["R40"]["strict"]["bev"][c]["0-80"]
+        assert (
+            rep["domain_gap"][c]["source_val"]["strict"]
+            == rep["evals"]["source_val"]["ap"]["R40"]["strict"]["bev"][c]["0-80"]
+        )
         assert rep["domain_gap"][c]["no_adaptation"]["strict"] == pytest.approx(float(targets[i - 1][2]), abs=0.051)
     assert set(rep["source_val_objects"]) == {"Car", "Pedestrian", "Cyclist"}
     # The share of the gap each method closes, from the same AP.
@@ -162,8 +183,11 @@ def test_world_preset_contents_are_part_of_the_keys(monkeypatch):
 
     base = stage_keys(stages_of(tiny_settings()))
     kitti = presets.PRESETS["kitti-like"]
-    monkeypatch.setitem(presets.PRESETS, "kitti-like",
-                        dataclasses.replace(kitti, car=dataclasses.replace(kitti.car, std=(0.5, 0.2, 0.2))))
+    monkeypatch.setitem(
+        presets.PRESETS,
+        "kitti-like",
+        dataclasses.replace(kitti, car=dataclasses.replace(kitti.car, std=(0.5, 0.2, 0.2))),
+    )
     changed = stage_keys(stages_of(tiny_settings()))
     assert base["source"] != changed["source"] and base["target"] == changed["target"]
     assert base["source_model"] != changed["source_model"]
@@ -182,8 +206,8 @@ def test_in_domain_starts_from_the_source_model_or_from_scratch():
 def test_ablation_rows_are_opt_in_for_small(capsys):
     import argparse
 
-    from rote.commands.demo import register, settings_of
-    from rote.demo import MAIN_RUNS
+    from rote.apps.commands.demo_cmd import register, settings_of
+    from rote.apps.demo import MAIN_RUNS
 
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers())
@@ -241,8 +265,8 @@ def test_bad_input(tmp_path, capsys):
 
 
 def test_report_without_the_ablation(demo, tmp_path):
-    from rote.demo import ABLATION_RUNS, MAIN_RUNS
-    from rote.report import write_report
+    from rote.apps.demo import ABLATION_RUNS, MAIN_RUNS
+    from rote.apps.report import write_report
 
     out, res = demo
     skip = {f"adapt-{r}" for r in ABLATION_RUNS}
@@ -270,8 +294,9 @@ def test_pvrcnn_rows(demo, tmp_path):
     res = run_demo(out, settings, progress=False)
     ran = {n for n, r in res["stages"].items() if r["status"] == "ran"}
     assert ran == {"pvrcnn_source_model", "pvrcnn_no_adaptation", "pvrcnn_adapt-rote-da", "pvrcnn_adapt-vanilla"}
-    adapt_json = json.loads((out / "cache" / res["stages"]["pvrcnn_adapt-rote-da"]["folder"] / "run" /
-                             "adapt.json").read_text())
+    adapt_json = json.loads(
+        (out / "cache" / res["stages"]["pvrcnn_adapt-rote-da"]["folder"] / "run" / "adapt.json").read_text()
+    )
     assert adapt_json["fbs"] is False and adapt_json["pof"] and adapt_json["fbf"]
     md = (out / "report.md").read_text()
     rows = _table(md, "### AP_BEV, strict IoU")
@@ -291,7 +316,7 @@ def test_pvrcnn_rows(demo, tmp_path):
 def test_git_commit_only_of_a_rote_checkout(tmp_path):
     import subprocess
 
-    from rote.report import _git_commit
+    from rote.apps.report import _git_commit
 
     def git(*args):
         subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)

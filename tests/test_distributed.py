@@ -28,8 +28,8 @@ from _distributed_worker import ToyNet, toy_config, train_toy
 from test_models import tiny_config
 from test_train import tiny_world
 
-from rote.cli import main
-from rote.io import load_detections
+from rote.apps.cli import main
+from rote.data.detections import load_detections
 from rote.training import distributed
 from rote.training.distributed import World, world_from_env
 from rote.training.trainer import seed_everything
@@ -41,8 +41,9 @@ TIMEOUT_S = 600
 def torchrun(*args, cwd=HERE):
     """`args` under ``torchrun --standalone --nproc_per_node 2`` (a free port on loopback)."""
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", *map(str, args)]
-    return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=TIMEOUT_S,
-                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    return subprocess.run(
+        cmd, cwd=cwd, capture_output=True, text=True, timeout=TIMEOUT_S, env={**os.environ, "OMP_NUM_THREADS": "1"}
+    )
 
 
 def ok(proc):
@@ -73,9 +74,11 @@ def log_of(run) -> list:
 def test_the_launch_is_read_from_torchrun_variables_and_bad_ones_are_named():
     assert world_from_env({}) == World() and not World().distributed
     assert world_from_env({"RANK": "3", "WORLD_SIZE": "4", "LOCAL_RANK": "1"}) == World(3, 4, 1)
-    for env, problem in (({"WORLD_SIZE": "2"}, "RANK is not"), ({"RANK": "2", "WORLD_SIZE": "2", "LOCAL_RANK": "0"},
-                                                               "RANK=2 is outside 0..1"),
-                         ({"RANK": "x", "WORLD_SIZE": "2", "LOCAL_RANK": "0"}, "RANK='x' is not an integer")):
+    for env, problem in (
+        ({"WORLD_SIZE": "2"}, "RANK is not"),
+        ({"RANK": "2", "WORLD_SIZE": "2", "LOCAL_RANK": "0"}, "RANK=2 is outside 0..1"),
+        ({"RANK": "x", "WORLD_SIZE": "2", "LOCAL_RANK": "0"}, "RANK='x' is not an integer"),
+    ):
         with pytest.raises(ValueError, match=problem):
             world_from_env(env)
 
@@ -133,8 +136,7 @@ def test_a_killed_two_process_run_resumes_and_ends_where_the_whole_run_ends(worl
     assert not (run / "checkpoints" / "epoch_002.pt").exists() and not (run / "model.pt").exists()
     ok(torchrun("_distributed_worker.py", world, run, 2))
     assert [r["epoch"] for r in log_of(run) if r["event"] == "start"] == [0, 1]
-    assert [(r["epoch"], r["iter"]) for r in log_of(run) if r["event"] == "iter"] == \
-        [(1, 0), (1, 1), (2, 0), (2, 1)]
+    assert [(r["epoch"], r["iter"]) for r in log_of(run) if r["event"] == "iter"] == [(1, 0), (1, 1), (2, 0), (2, 1)]
     whole, resumed = weights(toy_runs["two_b2"]), weights(run)
     assert all(torch.allclose(whole[k], resumed[k], rtol=1e-6, atol=1e-7) for k in whole)
     # A run of two processes is resumed by two: one process is refused, naming both.
@@ -150,18 +152,67 @@ def test_pointrcnn_trains_and_predicts_split_across_two_ranks(world, tmp_path, c
     path = tmp_path / "tiny.yaml"
     path.write_text(yaml.safe_dump(cfg))
     run = tmp_path / "run"
-    ok(torchrun("-m", "rote", "train", "--config", path, "--dataset", world, "--out", run, "--max-scans", 4,
-                "--no-progress", "--device", "cpu"))
+    ok(
+        torchrun(
+            "-m",
+            "rote",
+            "train",
+            "--config",
+            path,
+            "--dataset",
+            world,
+            "--out",
+            run,
+            "--max-scans",
+            4,
+            "--no-progress",
+            "--device",
+            "cpu",
+        )
+    )
     assert [r["global_batch"] for r in log_of(run) if r["event"] == "start"] == [2]
     assert len([r for r in log_of(run) if r["event"] == "iter"]) == 2  # 4 scans, 2 per step: rank 0 logs
     # Split in whole batches of 3 (8 val scans: 3 on rank 0, 5 on rank 1), joined in scan order.
     two = tmp_path / "two.pkl"
-    ok(torchrun("-m", "rote", "predict", "--ckpt", run / "model.pt", "--dataset", world, "--out", two,
-                "--batch-size", 3, "--no-progress", "--device", "cpu"))
+    ok(
+        torchrun(
+            "-m",
+            "rote",
+            "predict",
+            "--ckpt",
+            run / "model.pt",
+            "--dataset",
+            world,
+            "--out",
+            two,
+            "--batch-size",
+            3,
+            "--no-progress",
+            "--device",
+            "cpu",
+        )
+    )
     one = tmp_path / "one.pkl"
     with one_thread():
-        assert main(["predict", "--ckpt", str(run / "model.pt"), "--dataset", str(world), "--out", str(one),
-                     "--batch-size", "3", "--no-progress", "--device", "cpu"]) == 0
+        assert (
+            main(
+                [
+                    "predict",
+                    "--ckpt",
+                    str(run / "model.pt"),
+                    "--dataset",
+                    str(world),
+                    "--out",
+                    str(one),
+                    "--batch-size",
+                    "3",
+                    "--no-progress",
+                    "--device",
+                    "cpu",
+                ]
+            )
+            == 0
+        )
     a, b = load_detections(one), load_detections(two)
     assert [d["frame_id"] for d in a] == [d["frame_id"] for d in b] and len(a) == 8
     assert sum(len(d["name"]) for d in a) > 0
@@ -180,8 +231,24 @@ def test_adapt_under_torchrun_predicts_as_one_process_and_has_one_writer(world, 
     torch.manual_seed(0)
     source = tmp_path / "source.pt"
     torch.save(PointRCNN(cfg).checkpoint(), source)
-    args = ["adapt", "--source-ckpt", source, "--target", world, "--method", "vanilla", "--score-threshold", 0,
-            "--rounds", 1, "--max-scans", 4, "--no-progress", "--device", "cpu"]
+    args = [
+        "adapt",
+        "--source-ckpt",
+        source,
+        "--target",
+        world,
+        "--method",
+        "vanilla",
+        "--score-threshold",
+        0,
+        "--rounds",
+        1,
+        "--max-scans",
+        4,
+        "--no-progress",
+        "--device",
+        "cpu",
+    ]
     ok(torchrun("-m", "rote", *args, "--out", tmp_path / "two"))
     with one_thread():
         assert main([str(a) for a in args] + ["--out", str(tmp_path / "one")]) == 0

@@ -12,10 +12,17 @@ CLASSES = ("Car", "Pedestrian")
 def anno(fid, rows, score=None):
     """rows: (name, x, z) boxes in the camera frame, KITTI-sized."""
     dims = {"Car": [3.9, 1.56, 1.6], "Pedestrian": [0.8, 1.75, 0.6]}
-    a = {"frame_id": fid, "name": np.array([r[0] for r in rows], dtype="<U16"),
-         "truncated": np.zeros(len(rows)), "occluded": np.zeros(len(rows)), "alpha": np.zeros(len(rows)),
-         "bbox": np.zeros((len(rows), 4)), "dimensions": np.array([dims[r[0]] for r in rows]).reshape(-1, 3),
-         "location": np.array([[r[1], 1.7, r[2]] for r in rows]).reshape(-1, 3), "rotation_y": np.zeros(len(rows))}
+    a = {
+        "frame_id": fid,
+        "name": np.array([r[0] for r in rows], dtype="<U16"),
+        "truncated": np.zeros(len(rows)),
+        "occluded": np.zeros(len(rows)),
+        "alpha": np.zeros(len(rows)),
+        "bbox": np.zeros((len(rows), 4)),
+        "dimensions": np.array([dims[r[0]] for r in rows]).reshape(-1, 3),
+        "location": np.array([[r[1], 1.7, r[2]] for r in rows]).reshape(-1, 3),
+        "rotation_y": np.zeros(len(rows)),
+    }
     if score is not None:
         a["score"] = np.asarray(score, float)
     return a

@@ -5,9 +5,9 @@ import json
 
 import numpy as np
 import pytest
+from _references import ref_ap  # docs/method.md §6.3 with Python loops
 
 from rote.eval import distance
-from _references import ref_ap  # docs/method.md §6.3 with Python loops
 
 CAR1 = ([1.0, 1.0, 1.0, 4.0, 2.0, 1.5, 0.0], 1.0)
 CAR2 = ([3.0, 3.0, 1.0, 4.0, 2.0, 1.5, 0.0], 0.7)
@@ -20,14 +20,17 @@ def scan(*boxes, det=False):
     return anno
 
 
-@pytest.mark.parametrize("gt,dt,expected", [
-    ((CAR1,), (CAR1,), 1.0),
-    ((CAR1, CAR2), (CAR1,), 0.4444),
-    ((CAR1,), (CAR1, CAR2), 0.9938),
-    ((CAR2,), (CAR1, CAR2), 0.2000),
-    ((CAR1,), (), 0.0),
-    ((), (CAR1,), 0.0),
-])
+@pytest.mark.parametrize(
+    "gt,dt,expected",
+    [
+        ((CAR1,), (CAR1,), 1.0),
+        ((CAR1, CAR2), (CAR1,), 0.4444),
+        ((CAR1,), (CAR1, CAR2), 0.9938),
+        ((CAR2,), (CAR1, CAR2), 0.2000),
+        ((CAR1,), (), 0.0),
+        ((), (CAR1,), 0.0),
+    ],
+)
 def test_nuscenes_devkit_values(gt, dt, expected):
     res = distance.evaluate([scan(*gt)], [scan(*dt, det=True)], ["car"], thresholds=(2.0,))
     assert res.ap("car", 2.0, (0, 80)) == pytest.approx(expected, abs=1e-4)
@@ -44,8 +47,9 @@ def random_scenes(seed, num_scans=40):
     for _ in range(num_scans):
         n = int(rng.integers(0, 10))
         names = rng.choice(["Car", "Pedestrian", "Cyclist", "Truck"], n)
-        boxes = np.column_stack([rng.uniform(-70, 70, (n, 2)), rng.normal(0, 1, n), rng.uniform(0.5, 5, (n, 3)),
-                                 rng.uniform(-3, 3, n)])
+        boxes = np.column_stack(
+            [rng.uniform(-70, 70, (n, 2)), rng.normal(0, 1, n), rng.uniform(0.5, 5, (n, 3)), rng.uniform(-3, 3, n)]
+        )
         gt.append({"name": names, "boxes_lidar": boxes})
         keep = rng.random(n) < 0.8
         dboxes = boxes[keep].copy()

@@ -11,9 +11,11 @@ import pytest
 
 shapely = pytest.importorskip("shapely")
 
-from rote import cli  # noqa: E402
-from rote.eval import io, kitti  # noqa: E402
 from _references import Reference, to_anno  # noqa: E402  (the slow reference)
+
+from rote.apps import cli  # noqa: E402
+from rote.eval import annotations as io  # noqa: E402
+from rote.eval import kitti
 
 CLASSES = ("Car", "Pedestrian", "Cyclist")
 STRICT = {"car": 0.7, "pedestrian": 0.5, "cyclist": 0.5}
@@ -22,12 +24,30 @@ LOOSE_3D = {"car": 0.5, "pedestrian": 0.25, "cyclist": 0.25}
 
 # ------------------------------------------------------------ random scenes
 
+
 def random_scenes(seed, num_scans=30, max_gt=12):
     rng = np.random.default_rng(seed)
-    names = ["Car", "Car", "Car", "Pedestrian", "Pedestrian", "Cyclist", "Van", "Person_sitting", "Truck",
-             "DontCare", "car"]
-    size = {"Car": (4.0, 1.6, 1.8), "Van": (5.0, 2.2, 2.0), "Truck": (9.0, 3.0, 2.5), "Pedestrian": (0.8, 1.8, 0.6),
-            "Person_sitting": (0.8, 1.2, 0.6), "Cyclist": (1.8, 1.7, 0.6)}
+    names = [
+        "Car",
+        "Car",
+        "Car",
+        "Pedestrian",
+        "Pedestrian",
+        "Cyclist",
+        "Van",
+        "Person_sitting",
+        "Truck",
+        "DontCare",
+        "car",
+    ]
+    size = {
+        "Car": (4.0, 1.6, 1.8),
+        "Van": (5.0, 2.2, 2.0),
+        "Truck": (9.0, 3.0, 2.5),
+        "Pedestrian": (0.8, 1.8, 0.6),
+        "Person_sitting": (0.8, 1.2, 0.6),
+        "Cyclist": (1.8, 1.7, 0.6),
+    }
     gts, dts = [], []
     for _ in range(num_scans):
         n = int(rng.integers(0, max_gt + 1))
@@ -36,20 +56,39 @@ def random_scenes(seed, num_scans=30, max_gt=12):
             name = str(rng.choice(names))
             if name == "DontCare":
                 x1, y1 = rng.uniform(0, 1000), rng.uniform(100, 300)
-                rows.append(dict(name=name, trunc=-1.0, occ=-1.0, alpha=-10.0,
-                                 bbox=[x1, y1, x1 + rng.uniform(10, 120), y1 + rng.uniform(10, 80)],
-                                 dims=[-1.0, -1.0, -1.0], loc=[-1000.0, -1000.0, -1000.0], ry=-10.0))
+                rows.append(
+                    dict(
+                        name=name,
+                        trunc=-1.0,
+                        occ=-1.0,
+                        alpha=-10.0,
+                        bbox=[x1, y1, x1 + rng.uniform(10, 120), y1 + rng.uniform(10, 80)],
+                        dims=[-1.0, -1.0, -1.0],
+                        loc=[-1000.0, -1000.0, -1000.0],
+                        ry=-10.0,
+                    )
+                )
                 continue
             l, h, w = np.array(size[name.capitalize() if name == "car" else name]) * rng.uniform(0.85, 1.15, 3)
             z = float(rng.choice([rng.uniform(2, 85), 30.0, 50.0, 80.0], p=[0.85, 0.05, 0.05, 0.05]))
             x = rng.uniform(-0.6, 0.6) * z
             bh = float(rng.choice([rng.uniform(8, 120), rng.uniform(45, 150), 25.0, 40.0], p=[0.4, 0.4, 0.1, 0.1]))
             x1, y1 = rng.uniform(0, 1100), rng.uniform(100, 250)
-            trunc = float(rng.choice([0.0, 0.1, 0.15, 0.2, 0.3, 0.45, 0.5, 0.7], p=[.4, .1, .1, .1, .1, .1, .05, .05]))
-            rows.append(dict(name=name, trunc=trunc, occ=float(rng.choice(4, p=[0.5, 0.25, 0.15, 0.1])),
-                             alpha=rng.uniform(-np.pi, np.pi),
-                             bbox=[x1, y1, x1 + bh * rng.uniform(0.5, 2), y1 + bh],
-                             dims=[l, h, w], loc=[x, rng.uniform(1.2, 2.0), z], ry=rng.uniform(-np.pi, np.pi)))
+            trunc = float(
+                rng.choice([0.0, 0.1, 0.15, 0.2, 0.3, 0.45, 0.5, 0.7], p=[0.4, 0.1, 0.1, 0.1, 0.1, 0.1, 0.05, 0.05])
+            )
+            rows.append(
+                dict(
+                    name=name,
+                    trunc=trunc,
+                    occ=float(rng.choice(4, p=[0.5, 0.25, 0.15, 0.1])),
+                    alpha=rng.uniform(-np.pi, np.pi),
+                    bbox=[x1, y1, x1 + bh * rng.uniform(0.5, 2), y1 + bh],
+                    dims=[l, h, w],
+                    loc=[x, rng.uniform(1.2, 2.0), z],
+                    ry=rng.uniform(-np.pi, np.pi),
+                )
+            )
         # Two ground truths sharing a box now and then (a detection can only take one).
         if rows and rng.random() < 0.3 and rows[0]["name"] != "DontCare":
             rows.append(dict(rows[0]))
@@ -61,21 +100,40 @@ def random_scenes(seed, num_scans=30, max_gt=12):
             jit = 0.2 if name.lower() == "car" else 0.06
             loc = np.array(r["loc"]) + rng.normal(0, jit, 3)
             bbox = np.array(r["bbox"]) + rng.normal(0, 4, 4)
-            det.append(dict(name=name, alpha=r["alpha"] + rng.normal(0, 0.3), bbox=bbox,
-                            dims=np.array(r["dims"]) * rng.uniform(0.9, 1.1, 3), loc=loc,
-                            ry=r["ry"] + rng.normal(0, 0.15), score=round(rng.uniform(0.05, 1.0), 2)))
+            det.append(
+                dict(
+                    name=name,
+                    alpha=r["alpha"] + rng.normal(0, 0.3),
+                    bbox=bbox,
+                    dims=np.array(r["dims"]) * rng.uniform(0.9, 1.1, 3),
+                    loc=loc,
+                    ry=r["ry"] + rng.normal(0, 0.15),
+                    score=round(rng.uniform(0.05, 1.0), 2),
+                )
+            )
             if rng.random() < 0.15:  # a duplicate detection
                 det.append(dict(det[-1], score=round(rng.uniform(0.05, 1.0), 2)))
         for _ in range(int(rng.integers(0, 6))):  # false positives, some near real boxes
             z = rng.uniform(2, 85)
             base = rows[int(rng.integers(len(rows)))] if rows and rng.random() < 0.5 else None
-            loc = (np.array(base["loc"]) + rng.normal(0, 1.5, 3)) if base and base["name"] != "DontCare" else \
-                np.array([rng.uniform(-0.6, 0.6) * z, 1.6, z])
+            loc = (
+                (np.array(base["loc"]) + rng.normal(0, 1.5, 3))
+                if base and base["name"] != "DontCare"
+                else np.array([rng.uniform(-0.6, 0.6) * z, 1.6, z])
+            )
             bh = rng.uniform(8, 120)
             x1, y1 = rng.uniform(0, 1100), rng.uniform(100, 250)
-            det.append(dict(name=str(rng.choice(["Car", "Pedestrian", "Cyclist"])), alpha=rng.uniform(-3, 3),
-                            bbox=[x1, y1, x1 + bh, y1 + bh], dims=[rng.uniform(0.5, 4.5), 1.6, rng.uniform(0.5, 2)],
-                            loc=loc, ry=rng.uniform(-3, 3), score=round(rng.uniform(0.05, 1.0), 2)))
+            det.append(
+                dict(
+                    name=str(rng.choice(["Car", "Pedestrian", "Cyclist"])),
+                    alpha=rng.uniform(-3, 3),
+                    bbox=[x1, y1, x1 + bh, y1 + bh],
+                    dims=[rng.uniform(0.5, 4.5), 1.6, rng.uniform(0.5, 2)],
+                    loc=loc,
+                    ry=rng.uniform(-3, 3),
+                    score=round(rng.uniform(0.05, 1.0), 2),
+                )
+            )
         gts.append(to_anno(rows, False))
         dts.append(to_anno(det, True))
     return gts, dts
@@ -100,10 +158,12 @@ def test_overlap_matrices_match_reference(scenes):
     gc = np.array([len(g["name"]) for g in gts])
     dc = np.array([len(d["name"]) for d in dts])
     cam = lambda annos, sign=1: np.concatenate(  # noqa: E731
-        [np.column_stack([a["location"], a["dimensions"], sign * a["rotation_y"]]) for a in annos])
+        [np.column_stack([a["location"], a["dimensions"], sign * a["rotation_y"]]) for a in annos]
+    )
     bev, d3 = _core.eval_camera_box_overlaps(cam(gts), cam(dts), gc, dc, True, True, 0)
-    iou, over = _core.eval_image_box_overlaps(np.concatenate([g["bbox"] for g in gts]),
-                                              np.concatenate([d["bbox"] for d in dts]), gc, dc, 0)
+    iou, over = _core.eval_image_box_overlaps(
+        np.concatenate([g["bbox"] for g in gts]), np.concatenate([d["bbox"] for d in dts]), gc, dc, 0
+    )
     flat = lambda mats: np.concatenate([m.ravel() for m in mats])  # noqa: E731
     np.testing.assert_allclose(bev, flat(ref.ov["bev"]), atol=1e-10)
     np.testing.assert_allclose(d3, flat(ref.ov["3d"]), atol=1e-10)
@@ -174,12 +234,22 @@ def test_more_random_scenes(seed):
 
 # --------------------------------------------------------- closed forms
 
+
 def perfect_scene(n_boxes, rng, yaw=True):
     rows = []
     for k in range(n_boxes):
-        rows.append(dict(name="Car", trunc=0.0, occ=0.0, alpha=0.3, bbox=[10.0 * k, 100, 10.0 * k + 60, 160],
-                         dims=[3.9, 1.56, 1.6], loc=[rng.uniform(-15, 15), 1.7, 5.0 + 7.0 * k],
-                         ry=rng.uniform(-np.pi, np.pi) if yaw else 0.0))
+        rows.append(
+            dict(
+                name="Car",
+                trunc=0.0,
+                occ=0.0,
+                alpha=0.3,
+                bbox=[10.0 * k, 100, 10.0 * k + 60, 160],
+                dims=[3.9, 1.56, 1.6],
+                loc=[rng.uniform(-15, 15), 1.7, 5.0 + 7.0 * k],
+                ry=rng.uniform(-np.pi, np.pi) if yaw else 0.0,
+            )
+        )
     return rows
 
 
@@ -231,14 +301,16 @@ def test_thresholds_selection_and_empty_class():
 
 # ------------------------------------------------------------- API shape
 
+
 def test_result_api(scenes):
     gts, dts, _ = scenes
     res = kitti.evaluate(gts, dts)
     d = res.to_dict()
     json.dumps(d)
     assert d["ap"]["R40"]["strict"]["3d"]["Car"]["moderate"] == res.ap("3d", "Car", "moderate")
-    assert d["ap"]["R11"]["loose"]["bev"]["Cyclist"]["hard"] == res.ap("bev", "Cyclist", "hard", recall_points=11,
-                                                                        overlap="loose")
+    assert d["ap"]["R11"]["loose"]["bev"]["Cyclist"]["hard"] == res.ap(
+        "bev", "Cyclist", "hard", recall_points=11, overlap="loose"
+    )
     text = res.table()
     assert "Car" in text and "moderate" in text and f"{res.ap('3d', 'Car', 'moderate'):.1f}" in text
     assert res.table(fmt="latex").count(r"\\") >= 9
@@ -298,14 +370,24 @@ def test_bad_input(scenes):
 
 # ---------------------------------------------------------- readers + CLI
 
+
 def write_label_dir(path, annos, with_score):
     path.mkdir()
     for k, a in enumerate(annos):
         lines = []
         for i in range(len(a["name"])):
             l, h, w = a["dimensions"][i]
-            vals = [a["truncated"][i] if "truncated" in a else 0.0, a["occluded"][i] if "occluded" in a else 0,
-                    a["alpha"][i], *a["bbox"][i], h, w, l, *a["location"][i], a["rotation_y"][i]]
+            vals = [
+                a["truncated"][i] if "truncated" in a else 0.0,
+                a["occluded"][i] if "occluded" in a else 0,
+                a["alpha"][i],
+                *a["bbox"][i],
+                h,
+                w,
+                l,
+                *a["location"][i],
+                a["rotation_y"][i],
+            ]
             if with_score:
                 vals.append(a["score"][i])
             lines.append(" ".join([a["name"][i]] + [repr(float(v)) for v in vals]))
@@ -362,8 +444,18 @@ def test_cli_eval(tmp_path, scenes, capsys):
     gts, dts, _ = scenes
     write_label_dir(tmp_path / "gt", gts, False)
     write_label_dir(tmp_path / "det", dts, True)
-    rc = cli.main(["eval", "--gt", str(tmp_path / "gt"), "--det", str(tmp_path / "det"), "--by-range",
-                   "--json", str(tmp_path / "out.json")])
+    rc = cli.main(
+        [
+            "eval",
+            "--gt",
+            str(tmp_path / "gt"),
+            "--det",
+            str(tmp_path / "det"),
+            "--by-range",
+            "--json",
+            str(tmp_path / "out.json"),
+        ]
+    )
     out = capsys.readouterr().out
     assert rc == 0
     assert "0-30" in out and "Car" in out
@@ -374,8 +466,19 @@ def test_cli_eval(tmp_path, scenes, capsys):
     result = [dict(dts[k], frame_id=f"{k:06d}") for k in range(len(dts))]
     with open(tmp_path / "result.pkl", "wb") as f:
         pickle.dump(result, f)
-    rc = cli.main(["eval", "--gt", str(tmp_path / "gt"), "--det", str(tmp_path / "result.pkl"),
-                   "--metric", "distance", "--json", str(tmp_path / "d.json")])
+    rc = cli.main(
+        [
+            "eval",
+            "--gt",
+            str(tmp_path / "gt"),
+            "--det",
+            str(tmp_path / "result.pkl"),
+            "--metric",
+            "distance",
+            "--json",
+            str(tmp_path / "d.json"),
+        ]
+    )
     assert rc == 0 and "AP @2 m" in capsys.readouterr().out
     assert json.loads((tmp_path / "d.json").read_text())["metric"] == "distance"
     rc = cli.main(["eval", "--gt", str(tmp_path / "nope"), "--det", str(tmp_path / "det")])

@@ -16,7 +16,6 @@ seed and the mutation's index, which reproduce it.
 import os
 
 import pytest
-
 from _fuzz import FAILURES, fuzz, mutators_of
 from _fuzz_kinds import KINDS
 
@@ -32,8 +31,9 @@ def test_broken_files_get_a_documented_error_or_their_true_content(kind, tmp_pat
     print(f"\n{kind.name}: {count} mutated files, " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
     assert sum(counts.values()) == count
     assert counts["refused"] > 0 and counts["accepted"] > 0  # both outcomes occur: the judge is not one-sided
-    shown = "\n".join(f"  seed {SEED} mutation {i} ({name}): {outcome}: {detail}"
-                      for i, name, outcome, detail in failures[:10])
+    shown = "\n".join(
+        f"  seed {SEED} mutation {i} ({name}): {outcome}: {detail}" for i, name, outcome, detail in failures[:10]
+    )
     assert not failures, f"{len(failures)} of {count} mutated files: {dict((o, counts[o]) for o in FAILURES)}\n{shown}"
 
 
@@ -45,7 +45,6 @@ import pickle
 
 import numpy as np
 import torch
-
 from _fuzz_kinds import FID, N_POINTS, _checkpoint_setup, make_dataset, make_detections
 
 
@@ -93,28 +92,37 @@ def test_scan_files_that_are_not_whole_records_or_hold_nan(dataset):
 def test_text_files_with_nan_bad_bytes_or_impossible_values(dataset):
     calib, label, pose = (dataset.path(k, FID) for k in ("calib", "label_2", "poses"))
     text = calib.read_text()
-    for broken, match in ((text.replace("R0_rect: 9", "R0_rect: 7", 1), "not a rotation"),
-                          (text + text.splitlines()[2] + "\n", "P2 is given twice"),
-                          (text.replace("P3: ", "P3: nan "), "NaN or inf"),
-                          (text.replace("P2:", "P2\xff:"), None)):
+    for broken, match in (
+        (text.replace("R0_rect: 9", "R0_rect: 7", 1), "not a rotation"),
+        (text + text.splitlines()[2] + "\n", "P2 is given twice"),
+        (text.replace("P3: ", "P3: nan "), "NaN or inf"),
+        (text.replace("P2:", "P2\xff:"), None),
+    ):
         calib.write_bytes(broken.encode("latin-1") if "\xff" in broken else broken.encode())
         _refused(calib, lambda: dataset.calib(FID), match)
     calib.write_text(text)
     lines = label.read_text().splitlines()
     car = lines[0].split()
-    for field, value, match in ((2, "1.5", "occluded"), (2, "7", "occluded"), (8, "-1.50", "negative box size"),
-                                (12, "nan", "NaN or inf"), (11, "inf", "NaN or inf")):
-        label.write_text("\n".join([" ".join(car[:field] + [value] + car[field + 1:])] + lines[1:]) + "\n")
+    for field, value, match in (
+        (2, "1.5", "occluded"),
+        (2, "7", "occluded"),
+        (8, "-1.50", "negative box size"),
+        (12, "nan", "NaN or inf"),
+        (11, "inf", "NaN or inf"),
+    ):
+        label.write_text("\n".join([" ".join(car[:field] + [value] + car[field + 1 :])] + lines[1:]) + "\n")
         _refused(label, lambda: dataset.labels(FID), match)
-        from rote.eval.io import read_annos
+        from rote.eval.annotations import read_annos
 
         _refused(label, lambda: read_annos(label.parent), match)
     label.write_bytes(b"Car \xff" + label.read_bytes())
     _refused(label, lambda: dataset.labels(FID), "UTF-8")
     good = np.loadtxt(pose)
-    for edit, match in ((lambda p: p.__setitem__((0, 0), 2.0), "not a rotation"),
-                        (lambda p: p.__setitem__((3, 3), 5.0), "last row"),
-                        (lambda p: p.__setitem__((2, 2), -1.0), "reflection")):
+    for edit, match in (
+        (lambda p: p.__setitem__((0, 0), 2.0), "not a rotation"),
+        (lambda p: p.__setitem__((3, 3), 5.0), "last row"),
+        (lambda p: p.__setitem__((2, 2), -1.0), "reflection"),
+    ):
         bad = good.copy()
         edit(bad)
         np.savetxt(pose, bad)
@@ -124,9 +132,13 @@ def test_text_files_with_nan_bad_bytes_or_impossible_values(dataset):
 def test_ppscore_files_checked_against_their_scan(dataset):
     path = dataset.path("ppscore", FID)
     tau = np.load(path)
-    for bad, match in ((tau[:-1], "39 PP-scores for a scan of 40"), (np.where(np.arange(N_POINTS) == 2, np.nan, tau),
-                                                                     "non-finite"),
-                       (tau * 3, "outside"), ((tau * 100).astype(np.int32), "float"), (tau.reshape(2, -1), "1-D")):
+    for bad, match in (
+        (tau[:-1], "39 PP-scores for a scan of 40"),
+        (np.where(np.arange(N_POINTS) == 2, np.nan, tau), "non-finite"),
+        (tau * 3, "outside"),
+        ((tau * 100).astype(np.int32), "float"),
+        (tau.reshape(2, -1), "1-D"),
+    ):
         np.save(path, bad)
         _refused(path, lambda: dataset.ppscore(FID), match)
     path.write_bytes(path.read_bytes()[:60])
@@ -140,11 +152,13 @@ def test_traversals_and_splits_of_the_wrong_types(dataset):
 
     path = dataset.root / "traversals.json"
     doc = json.loads(path.read_text())
-    for edit, match in ((lambda d: d["traversals"][0].update(frames="000000"), "list of frame ids"),
-                        (lambda d: d["traversals"][0].update(frames=[0, 1]), "list of frame ids"),
-                        (lambda d: d["traversals"][0]["positions"][0].__setitem__(0, "1.5"), r"\[x, y, z\]"),
-                        (lambda d: d["traversals"][0]["positions"][0].__setitem__(0, float("nan")), "non-finite"),
-                        (lambda d: d["traversals"][1]["frames"].__setitem__(0, FID), "appears twice")):
+    for edit, match in (
+        (lambda d: d["traversals"][0].update(frames="000000"), "list of frame ids"),
+        (lambda d: d["traversals"][0].update(frames=[0, 1]), "list of frame ids"),
+        (lambda d: d["traversals"][0]["positions"][0].__setitem__(0, "1.5"), r"\[x, y, z\]"),
+        (lambda d: d["traversals"][0]["positions"][0].__setitem__(0, float("nan")), "non-finite"),
+        (lambda d: d["traversals"][1]["frames"].__setitem__(0, FID), "appears twice"),
+    ):
         bad = json.loads(json.dumps(doc))
         edit(bad)
         path.write_text(json.dumps(bad))
@@ -159,8 +173,8 @@ def test_traversals_and_splits_of_the_wrong_types(dataset):
 
 
 def test_detection_files_with_damaged_strings_counts_or_frame_ids(tmp_path):
-    from rote.eval.io import read_annos
-    from rote.io import load_detections, save_detections
+    from rote.data.detections import load_detections, save_detections
+    from rote.eval.annotations import read_annos
 
     dets = make_detections()
     path = tmp_path / "result.pkl"
@@ -184,8 +198,12 @@ def test_detection_files_with_damaged_strings_counts_or_frame_ids(tmp_path):
     npz = tmp_path / "result.npz"
     save_detections([{k: v for k, v in d.items() if k != "metadata"} for d in make_detections()], npz)
     arrays = dict(np.load(npz))
-    for key, value, match in (("__counts__", arrays["__counts__"] + 0.5, "whole counts"), ("__counts__", None, "whole"),
-                              ("box/score", np.asarray(1.0), "no rows"), ("scan/frame_id", np.asarray("x"), "no rows")):
+    for key, value, match in (
+        ("__counts__", arrays["__counts__"] + 0.5, "whole counts"),
+        ("__counts__", None, "whole"),
+        ("box/score", np.asarray(1.0), "no rows"),
+        ("scan/frame_id", np.asarray("x"), "no rows"),
+    ):
         bad = dict(arrays)
         if value is None:
             del bad[key]
@@ -203,13 +221,16 @@ def test_configs_with_nan_or_fractional_counts(tmp_path):
 
     text = (CONFIG_DIR / "pointrcnn_small.yaml").read_text()
     path = tmp_path / "c.yaml"
-    for old, new, match in (("lr: 0.0015", "lr: .nan", "finite"), ("num_points: 4096", "num_points: 4096.5", "whole"),
-                            ("radii: [0.5, 1.0]", "radii: [0.5, .inf]", "finite"),
-                            ("nsamples: [16, 16]", "nsamples: [16, 1.5]", "whole"),
-                            ("mlps: [[16, 32], [16, 32]]", "mlps: [16, 32]", "list like"),
-                            ("lr: 0.0015", "lr: 2024-13-01", "not valid YAML"),
-                            ("Cyclist: 15}", "Cyclist: .inf}", "per_class.Cyclist must be a finite"),
-                            ("num_points: 4096", "num_points: 1000000000000", r"below 2\*\*31")):
+    for old, new, match in (
+        ("lr: 0.0015", "lr: .nan", "finite"),
+        ("num_points: 4096", "num_points: 4096.5", "whole"),
+        ("radii: [0.5, 1.0]", "radii: [0.5, .inf]", "finite"),
+        ("nsamples: [16, 16]", "nsamples: [16, 1.5]", "whole"),
+        ("mlps: [[16, 32], [16, 32]]", "mlps: [16, 32]", "list like"),
+        ("lr: 0.0015", "lr: 2024-13-01", "not valid YAML"),
+        ("Cyclist: 15}", "Cyclist: .inf}", "per_class.Cyclist must be a finite"),
+        ("num_points: 4096", "num_points: 1000000000000", r"below 2\*\*31"),
+    ):
         assert old in text, old
         path.write_text(text.replace(old, new, 1))
         _refused(path, lambda: load_config(path), match)
@@ -230,12 +251,14 @@ def test_checkpoints_with_damaged_or_unfitting_weights(tmp_path):
     path.write_bytes(bytes(bad))
     _refused(path, lambda: load_model(path), "damaged archive")
     ckpt = torch.load(io.BytesIO(good), weights_only=True)
-    for edit, match in ((lambda c: c["model"]["point_head.cls_layers.out.bias"].fill_(float("nan")), "NaN"),
-                        (lambda c: c["model"].pop("point_head.cls_layers.out.bias"), "no weight"),
-                        (lambda c: c["model"].update({"point_head.cls_layers.out.bias": torch.zeros(7)}), "needs"),
-                        (lambda c: c.pop("config"), "'config' dict"),
-                        (lambda c: c["config"]["data"].update(num_points=0.5), "whole number"),
-                        (lambda c: c["config"]["model"]["point_head"].update(cls_fc=[10 ** 30]), r"below 2\*\*31")):
+    for edit, match in (
+        (lambda c: c["model"]["point_head.cls_layers.out.bias"].fill_(float("nan")), "NaN"),
+        (lambda c: c["model"].pop("point_head.cls_layers.out.bias"), "no weight"),
+        (lambda c: c["model"].update({"point_head.cls_layers.out.bias": torch.zeros(7)}), "needs"),
+        (lambda c: c.pop("config"), "'config' dict"),
+        (lambda c: c["config"]["data"].update(num_points=0.5), "whole number"),
+        (lambda c: c["config"]["model"]["point_head"].update(cls_fc=[10**30]), r"below 2\*\*31"),
+    ):
         c = torch.load(io.BytesIO(good), weights_only=True)
         edit(c)
         torch.save(c, path)
@@ -260,7 +283,10 @@ def test_a_broken_scan_inside_a_job_is_a_one_line_error(tmp_path):
     simulate(root, preset, seed=3, workers=1, progress=False)
     scan = sorted((root / "velodyne").glob("*.bin"))[1]
     scan.write_bytes(scan.read_bytes() + b"\0")
-    run = subprocess.run([sys.executable, "-m", "rote", "ppscore", str(root), "--mode", "window", "--workers", "1",
-                          "--no-progress"], capture_output=True, text=True)
+    run = subprocess.run(
+        [sys.executable, "-m", "rote", "ppscore", str(root), "--mode", "window", "--workers", "1", "--no-progress"],
+        capture_output=True,
+        text=True,
+    )
     assert run.returncode == 2, run.stderr
     assert run.stderr.startswith("rote ppscore: error: ") and str(scan) in run.stderr and "Traceback" not in run.stderr

@@ -2,12 +2,12 @@
 
 import numpy as np
 import pytest
-
 from _import_layouts import rot4, world, world_ppscores, write_kitti_odometry
-from rote.cli import main
+
+from rote.apps.cli import main
 from rote.data import KittiDataset
 from rote.data.importers import ImportDataError, import_dataset
-from rote.jobs import run_ppscore_job
+from rote.method.ppscore_job import run_ppscore_job
 
 
 def _bias(angle_deg, shift):

@@ -5,15 +5,15 @@ import pickle
 
 import numpy as np
 import pytest
+from _import_layouts import lever_arm, rz, world, world_ppscores, write_lyft_kitti
 from scipy.spatial.transform import Rotation
 
-from _import_layouts import lever_arm, rz, world, world_ppscores, write_lyft_kitti
-from rote.cli import main
+from rote.apps.cli import main
 from rote.data import KittiDataset, read_labels
 from rote.data.importers import ImportDataError, import_dataset
 from rote.data.importers.base import ClassMap, euler_xyz_to_matrix, quat_to_matrix
 from rote.data.importers.lyft_kitti import lyft_kitti_pose
-from rote.jobs import run_ppscore_job
+from rote.method.ppscore_job import run_ppscore_job
 
 
 @pytest.fixture(scope="module")
@@ -125,15 +125,35 @@ def test_class_map_and_dynamic(tmp_path):
     cmap = tmp_path / "map.json"
     cmap.write_text(json.dumps({"Dynamic": "Car"}))
     out = tmp_path / "out"
-    assert main(["import", "lyft-kitti", str(root), "--out", str(out), "--track-list", str(tracks),
-                 "--class-map", str(cmap), "--copy", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "import",
+                "lyft-kitti",
+                str(root),
+                "--out",
+                str(out),
+                "--track-list",
+                str(tracks),
+                "--class-map",
+                str(cmap),
+                "--copy",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     ds = KittiDataset(out)
     assert not ds.path("velodyne", ds.frame_ids[0]).is_symlink()
     names = {n for f in ds.frame_ids for n in read_labels(ds.path("label_2", f)).names}
     assert names <= {"Car"} and names
     m = ClassMap({"vehicle.car": "Car", "human.pedestrian.*": "Pedestrian", "animal": None, "*": "DontCare"})
-    assert [m(n) for n in ("vehicle.car", "human.pedestrian.adult", "animal", "vehicle.bus")] == \
-        ["Car", "Pedestrian", None, "DontCare"]
+    assert [m(n) for n in ("vehicle.car", "human.pedestrian.adult", "animal", "vehicle.bus")] == [
+        "Car",
+        "Pedestrian",
+        None,
+        "DontCare",
+    ]
 
 
 def test_bad_input(src, tmp_path, capsys):
@@ -170,8 +190,12 @@ def test_bad_input(src, tmp_path, capsys):
         import_dataset("lyft-kitti", bad, tmp_path / "o6", track_list=wrong, progress=False)
     # A missing scan stops the import after reading the metadata, before any file is written.
     (bad / "training" / "velodyne" / f"{victim}.bin").unlink()
-    assert main(["import", "lyft-kitti", str(bad), "--out", str(tmp_path / "o7"), "--track-list", str(tl),
-                 "--no-progress"]) == 2
+    assert (
+        main(
+            ["import", "lyft-kitti", str(bad), "--out", str(tmp_path / "o7"), "--track-list", str(tl), "--no-progress"]
+        )
+        == 2
+    )
     assert f"velodyne/{victim}.bin" in capsys.readouterr().err
     assert not (tmp_path / "o7").exists()
 
@@ -184,8 +208,11 @@ def test_defective_scan_keeps_what_was_imported(tmp_path):
     good = vel.read_bytes()
     vel.write_bytes(good[:-6])  # truncated mid-point
     out = tmp_path / "out"
-    with pytest.raises(ImportDataError, match=rf"(?s){frames[-1]}.bin: .* not a whole number of points.*already imported "
-                                              "are kept"):
+    with pytest.raises(
+        ImportDataError,
+        match=rf"(?s){frames[-1]}.bin: .* not a whole number of points.*already imported "
+        "are kept",
+    ):
         import_dataset("lyft-kitti", root, out, track_list=tl, progress=False)
     assert len(list((out / "poses").glob("*.txt"))) == len(frames) - 1
     vel.write_bytes(good)
@@ -194,7 +221,7 @@ def test_defective_scan_keeps_what_was_imported(tmp_path):
 
 
 def test_track_list_pickle_through_the_restricted_unpickler(tmp_path):
-    pytest.importorskip("rote.safe_pickle")
+    pytest.importorskip("rote.utils.safe_pickle")
     root = tmp_path / "pk"
     tl, _, _ = write_lyft_kitti(world(), root, track_format="pickle")
     res = import_dataset("lyft-kitti", root, tmp_path / "out", track_list=tl, progress=False)

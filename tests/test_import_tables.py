@@ -4,12 +4,12 @@ import json
 
 import numpy as np
 import pytest
-
 from _import_layouts import FLAVOUR_K, sensor_to_ego, world, world_ppscores, write_tables
-from rote.cli import main
+
+from rote.apps.cli import main
 from rote.data import KittiDataset
 from rote.data.importers import ImportDataError, import_dataset
-from rote.jobs import run_ppscore_job
+from rote.method.ppscore_job import run_ppscore_job
 
 
 @pytest.fixture(scope="module", params=["nuscenes", "lyft", "ithaca365"])
@@ -53,8 +53,11 @@ def test_keyframes_poses_and_labels(tables, tmp_path):
         assert not ds.path("velodyne", f).is_symlink()
     # Ego positions are the ego poses, a lever arm away from the sensor.
     ego = np.array(ds.traversals.extra["ego"][1])
-    assert np.allclose(np.linalg.norm(ego[:, :2] - ds.traversals[1].positions[:, :2], axis=1),
-                       np.linalg.norm(sensor_to_ego(1, flavour)[:2, 3]), atol=0.05)
+    assert np.allclose(
+        np.linalg.norm(ego[:, :2] - ds.traversals[1].positions[:, :2], axis=1),
+        np.linalg.norm(sensor_to_ego(1, flavour)[:2, 3]),
+        atol=0.05,
+    )
 
 
 def test_sweeps_give_the_worlds_ppscores(tables, tmp_path):
@@ -85,14 +88,20 @@ def test_bad_tables(tmp_path):
         (tdir / f"{t}.json.off").rename(tdir / f"{t}.json")
     # A 4-column Lyft scan: named, and left out with --skip-bad.
     sdrows = json.loads((tdir / "sample_data.json").read_text())
-    victim = next(r for r in sdrows if r["is_key_frame"] and r["filename"].startswith("lidar/") and "_lidar1_1002" in
-                  r["filename"])
+    victim = next(
+        r
+        for r in sdrows
+        if r["is_key_frame"] and r["filename"].startswith("lidar/") and "_lidar1_1002" in r["filename"]
+    )
     path = root / victim["filename"]
     good = path.read_bytes()
     pts = np.frombuffer(good, "<f4").reshape(-1, 5)[:, :4]
     pts.astype("<f4").tofile(path)
-    with pytest.raises(ImportDataError, match=rf"(?s){victim['filename']}: 4 columns per point instead of Lyft's 5.*"
-                                              r"--skip-bad"):
+    with pytest.raises(
+        ImportDataError,
+        match=rf"(?s){victim['filename']}: 4 columns per point instead of Lyft's 5.*"
+        r"--skip-bad",
+    ):
         import_dataset("lyft", root, tmp_path / "o1", progress=False)
     res = import_dataset("lyft", root, tmp_path / "o1", skip_bad=True, progress=False)
     assert len(res.skipped) == 1 and "4 columns" in res.skipped[0][1]
@@ -102,8 +111,11 @@ def test_bad_tables(tmp_path):
     # A token that does not resolve; a missing table.
     rows = json.loads((tdir / "ego_pose.json").read_text())
     (tdir / "ego_pose.json").write_text(json.dumps(rows[1:]))
-    with pytest.raises(ImportDataError, match=rf"sample_data.json: sample_data {sdrows[0]['token']}: ego_pose token "
-                                              r"'ep0_0' does not resolve"):
+    with pytest.raises(
+        ImportDataError,
+        match=rf"sample_data.json: sample_data {sdrows[0]['token']}: ego_pose token "
+        r"'ep0_0' does not resolve",
+    ):
         import_dataset("lyft", root, tmp_path / "o2", progress=False)
     (tdir / "ego_pose.json").unlink()
     with pytest.raises(ImportDataError, match=r"missing table\(s\) ego_pose.json"):

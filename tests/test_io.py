@@ -1,21 +1,29 @@
-"""rote.io: OpenPCDet result.pkl and .npz round trips, checks, unknown keys."""
+"""rote.data.detections: OpenPCDet result.pkl and .npz round trips, checks, unknown keys."""
 
 import pickle
 
 import numpy as np
 import pytest
 
-from rote.io import check_detections, frame_key, load_detections, save_detections, select_boxes
+from rote.data.detections import check_detections, frame_key, load_detections, save_detections, select_boxes
 
 
 def _scan(fid, n, rng, extra=True):
-    d = {"frame_id": fid, "name": np.array(["Car", "Pedestrian", "Cyclist"])[rng.integers(0, 3, n)],
-         "score": rng.random(n).astype(np.float32),
-         "boxes_lidar": np.column_stack([rng.normal(0, 20, (n, 3)), rng.uniform(0.5, 5, (n, 3)),
-                                         rng.uniform(-3, 3, n)]).astype(np.float32),
-         "truncated": np.zeros(n), "occluded": np.zeros(n), "alpha": rng.uniform(-3, 3, n),
-         "bbox": rng.uniform(0, 500, (n, 4)), "dimensions": rng.uniform(1, 4, (n, 3)),
-         "location": rng.normal(0, 10, (n, 3)), "rotation_y": rng.uniform(-3, 3, n)}
+    d = {
+        "frame_id": fid,
+        "name": np.array(["Car", "Pedestrian", "Cyclist"])[rng.integers(0, 3, n)],
+        "score": rng.random(n).astype(np.float32),
+        "boxes_lidar": np.column_stack(
+            [rng.normal(0, 20, (n, 3)), rng.uniform(0.5, 5, (n, 3)), rng.uniform(-3, 3, n)]
+        ).astype(np.float32),
+        "truncated": np.zeros(n),
+        "occluded": np.zeros(n),
+        "alpha": rng.uniform(-3, 3, n),
+        "bbox": rng.uniform(0, 500, (n, 4)),
+        "dimensions": rng.uniform(1, 4, (n, 3)),
+        "location": rng.normal(0, 10, (n, 3)),
+        "rotation_y": rng.uniform(-3, 3, n),
+    }
     if extra:
         d["pred_labels"] = rng.integers(1, 4, n)
         d["cls_pred"] = rng.normal(size=(n, 3)).astype(np.float32)
@@ -76,17 +84,20 @@ def test_integer_frame_ids_and_empty_scan(tmp_path):
     assert back[0]["boxes_lidar"].shape == (0, 7)
 
 
-@pytest.mark.parametrize("change, msg", [
-    (lambda d: d.pop("score"), "missing field 'score'"),
-    (lambda d: d.update(score=d["score"][:-1]), "'score' must have shape"),
-    (lambda d: d.update(boxes_lidar=d["boxes_lidar"][:, :6]), "'boxes_lidar' must have shape"),
-    (lambda d: d["boxes_lidar"].__setitem__((0, 0), np.nan), "non-finite"),
-    (lambda d: d["boxes_lidar"].__setitem__((1, 4), -1.0), "negative size"),
-    (lambda d: d.update(name=np.arange(len(d["name"]))), "str class names"),
-    (lambda d: d.update(name=np.array(["Car", "", "Car", "Car"])), "empty class name"),
-    (lambda d: d.update(location=d["location"][:, :2]), "'location' must have shape"),
-    (lambda d: d.update(frame_id=None), "frame_id"),
-])
+@pytest.mark.parametrize(
+    "change, msg",
+    [
+        (lambda d: d.pop("score"), "missing field 'score'"),
+        (lambda d: d.update(score=d["score"][:-1]), "'score' must have shape"),
+        (lambda d: d.update(boxes_lidar=d["boxes_lidar"][:, :6]), "'boxes_lidar' must have shape"),
+        (lambda d: d["boxes_lidar"].__setitem__((0, 0), np.nan), "non-finite"),
+        (lambda d: d["boxes_lidar"].__setitem__((1, 4), -1.0), "negative size"),
+        (lambda d: d.update(name=np.arange(len(d["name"]))), "str class names"),
+        (lambda d: d.update(name=np.array(["Car", "", "Car", "Car"])), "empty class name"),
+        (lambda d: d.update(location=d["location"][:, :2]), "'location' must have shape"),
+        (lambda d: d.update(frame_id=None), "frame_id"),
+    ],
+)
 def test_bad_fields(change, msg):
     d = _scan("000001", 4, np.random.default_rng(3))
     change(d)

@@ -2,7 +2,7 @@
 and started again with the same command, ends with the bytes of an
 uninterrupted run, and no kill leaves a partial file under a finished
 name (the harness: tests/_kill_resume.py). Two runs on one folder at once:
-the second is refused (rote.lockfile), and a stale lock is taken over.
+the second is refused (rote.utils.lockfile), and a stale lock is taken over.
 
 Default: one kill per job at the cheapest settings. ``ROTE_KILL_TESTS=long``:
 several kills per job, larger settings (worker pools, the whole tiny demo)
@@ -27,13 +27,23 @@ import pytest
 import yaml
 from _import_layouts import world as import_world
 from _import_layouts import write_kitti_odometry, write_lyft_kitti
-from _kill_resume import (Figures, Job, Volatile, cpu_seconds, json_without, jsonl_without, lines_without, record,
-                          reference, trials)
+from _kill_resume import (
+    Figures,
+    Job,
+    Volatile,
+    cpu_seconds,
+    json_without,
+    jsonl_without,
+    lines_without,
+    record,
+    reference,
+    trials,
+)
 from test_models import tiny_config
 
-from rote.cli import main
-from rote.demo import run_demo
-from rote.lockfile import LOCK_NAME, FolderInUse, folder_lock, read_lock
+from rote.apps.cli import main
+from rote.apps.demo import run_demo
+from rote.utils.lockfile import LOCK_NAME, FolderInUse, folder_lock, read_lock
 
 LONG = os.environ.get("ROTE_KILL_TESTS") == "long"
 KILLS = 5 if LONG else 1
@@ -65,7 +75,7 @@ def world():
 @pytest.fixture(scope="module")
 def scored(world, base):
     """The world with map-mode PP-scores and a 4-scan val split (for adapt)."""
-    from rote.jobs.ppscore import run_ppscore_job
+    from rote.method.ppscore_job import run_ppscore_job
 
     root = base / "scored"
     linked_copy(world, root)
@@ -97,17 +107,26 @@ def rote(*args) -> list:
     return ["-m", "rote", *map(str, args)]
 
 
-TRAIN_LOG = Volatile("log.jsonl", "a start record per launch (a resume adds its own, with its wall-clock time); "
-                                  "each epoch's wall time and speed",
-                     jsonl_without("seconds", "scans_per_s", events=("start",)))
+TRAIN_LOG = Volatile(
+    "log.jsonl",
+    "a start record per launch (a resume adds its own, with its wall-clock time); each epoch's wall time and speed",
+    jsonl_without("seconds", "scans_per_s", events=("start",)),
+)
 
 
 def simulate_job(base):
     out = base / "simulate"
-    size = ["--route-length", 40, "--traversals", 3, "--workers", 2] if LONG else \
-        ["--route-length", 20, "--traversals", 2, "--workers", 1]
-    return Job("simulate", rote("simulate", "--preset", "lyft-like", *size, "--out", out, "--no-progress"), out,
-               out / LOCK_NAME)
+    size = (
+        ["--route-length", 40, "--traversals", 3, "--workers", 2]
+        if LONG
+        else ["--route-length", 20, "--traversals", 2, "--workers", 1]
+    )
+    return Job(
+        "simulate",
+        rote("simulate", "--preset", "lyft-like", *size, "--out", out, "--no-progress"),
+        out,
+        out / LOCK_NAME,
+    )
 
 
 def ppscore_job(base, dataset, mode):
@@ -116,38 +135,100 @@ def ppscore_job(base, dataset, mode):
         opts = ["--workers", 2] if LONG else ["--split", "val", "--workers", 1]
     else:
         opts = ["--workers", 2 if LONG else 1]
-    return Job(f"ppscore-{mode}", rote("ppscore", dataset, "--mode", mode, "--output", out.name, *opts,
-                                       "--no-progress"), out, out / LOCK_NAME)
+    return Job(
+        f"ppscore-{mode}",
+        rote("ppscore", dataset, "--mode", mode, "--output", out.name, *opts, "--no-progress"),
+        out,
+        out / LOCK_NAME,
+    )
 
 
 def refine_job(base, scored, detections):
     out = base / "refine"
     pseudo = out / "pseudo.pkl"
-    return Job("refine", rote("refine", "--detections", detections, "--dataset", scored, "--out", pseudo,
-                              "--report-json", out / "report.json", "--chunk-size", 8,
-                              "--workers", 2 if LONG else 1, "--no-progress"),
-               out, out / f".{pseudo.name}.work" / LOCK_NAME,
-               [Volatile("report.json", "the report's timings: wall times, and how many chunks the run "
-                                        "resumed rather than computed",
-                         json_without("timings", "seconds"))])
+    return Job(
+        "refine",
+        rote(
+            "refine",
+            "--detections",
+            detections,
+            "--dataset",
+            scored,
+            "--out",
+            pseudo,
+            "--report-json",
+            out / "report.json",
+            "--chunk-size",
+            8,
+            "--workers",
+            2 if LONG else 1,
+            "--no-progress",
+        ),
+        out,
+        out / f".{pseudo.name}.work" / LOCK_NAME,
+        [
+            Volatile(
+                "report.json",
+                "the report's timings: wall times, and how many chunks the run resumed rather than computed",
+                json_without("timings", "seconds"),
+            )
+        ],
+    )
 
 
 def train_job(base, world, tiny_yaml):
     out = base / "train"
-    return Job("train", rote("train", "--config", tiny_yaml, "--dataset", world, "--out", out, "--max-scans",
-                             8 if LONG else 2, "--no-progress"), out, out / LOCK_NAME, [TRAIN_LOG])
+    return Job(
+        "train",
+        rote(
+            "train",
+            "--config",
+            tiny_yaml,
+            "--dataset",
+            world,
+            "--out",
+            out,
+            "--max-scans",
+            8 if LONG else 2,
+            "--no-progress",
+        ),
+        out,
+        out / LOCK_NAME,
+        [TRAIN_LOG],
+    )
 
 
 def adapt_job(base, scored, ckpt):
     out = base / "adapt"
     times = json_without("seconds", "time")
-    return Job("adapt", rote("adapt", "--source-ckpt", ckpt, "--target", scored, "--out", out, "--rounds",
-                             2 if LONG else 1, "--max-scans", 4, "--val-split", "val4", "--no-progress"),
-               out, out / LOCK_NAME,
-               [Volatile("round_*/round.json", "the round's wall time and the clock time it ended", times),
-                Volatile("log.jsonl", "one record per round, with its wall time and clock time",
-                         jsonl_without("seconds", "time")),
-                Volatile("round_*/train/log.jsonl", TRAIN_LOG.reason, TRAIN_LOG.mask)])
+    return Job(
+        "adapt",
+        rote(
+            "adapt",
+            "--source-ckpt",
+            ckpt,
+            "--target",
+            scored,
+            "--out",
+            out,
+            "--rounds",
+            2 if LONG else 1,
+            "--max-scans",
+            4,
+            "--val-split",
+            "val4",
+            "--no-progress",
+        ),
+        out,
+        out / LOCK_NAME,
+        [
+            Volatile("round_*/round.json", "the round's wall time and the clock time it ended", times),
+            Volatile(
+                "log.jsonl", "one record per round, with its wall time and clock time", jsonl_without("seconds", "time")
+            ),
+            Volatile("round_*/train/log.jsonl", TRAIN_LOG.reason, TRAIN_LOG.mask),
+        ],
+    )
 
 
 def import_job(base, world, fmt):
@@ -162,13 +243,12 @@ def import_job(base, world, fmt):
         if not src.exists():
             tracks, _, _ = write_lyft_kitti(world, src)
         extra = ["--track-list", tracks]
-    return Job(f"import-{fmt}", rote("import", fmt, src, *extra, "--out", out, "--no-progress"), out,
-               out / LOCK_NAME)
+    return Job(f"import-{fmt}", rote("import", fmt, src, *extra, "--out", out, "--no-progress"), out, out / LOCK_NAME)
 
 
 DEMO_SCRIPT = textwrap.dedent("""
     import json, sys
-    from rote.demo import run_demo
+    from rote.apps.demo import run_demo
     only = sys.argv[3].split(",") if sys.argv[3] else None
     run_demo(sys.argv[1], json.loads(open(sys.argv[2]).read()), only=only, progress=False)
 """)
@@ -184,23 +264,42 @@ def demo_job(base):
     settings.write_text(json.dumps(tiny_settings() if LONG else tiny_settings(**short)))
     only = "" if LONG else "ppscore"
     stage_times = json_without("wall_s", "cpu_s", "finished", "status")
-    return Job("demo", ["-c", DEMO_SCRIPT, str(out), str(settings), only], out, out / LOCK_NAME,
-               [Volatile("cache/*/stage.json", "the stage's wall and CPU time and the clock time it ended",
-                         stage_times),
-                Volatile("demo.json", "wall times, the command line, and which stages this run computed or "
-                                      "reused (a resumed run reuses those finished before the kill)",
-                         json_without("wall_s", "cpu_s", "finished", "status", "argv")),
-                Volatile("report.md", "the time-per-stage table (computed or reused by this run, wall and CPU "
-                                      "seconds) and the clock time the report was written",
-                         lines_without(r"^\|[^|]*\|\s*(ran|reused)?\s*\|\s*\d+\s*\|\s*\d+\s*\||"
-                                       r"^Written \d{4}-\d\d-\d\d")),
-                Volatile("report.json", "the stages' records as in demo.json", stage_times),
-                Volatile("figures/stage_times.png", "a bar chart of the stages' wall times"),
-                Volatile("cache/*/round.json", "the self-training round's wall time and the clock time it ended",
-                         json_without("seconds", "time")),
-                Volatile("cache/*log.jsonl", TRAIN_LOG.reason + "; self-training: a record per round with its "
-                                             "wall time and clock time",
-                         jsonl_without("seconds", "scans_per_s", "time", events=("start",)))])
+    return Job(
+        "demo",
+        ["-c", DEMO_SCRIPT, str(out), str(settings), only],
+        out,
+        out / LOCK_NAME,
+        [
+            Volatile("cache/*/stage.json", "the stage's wall and CPU time and the clock time it ended", stage_times),
+            Volatile(
+                "demo.json",
+                "wall times, the command line, and which stages this run computed or "
+                "reused (a resumed run reuses those finished before the kill)",
+                json_without("wall_s", "cpu_s", "finished", "status", "argv"),
+            ),
+            Volatile(
+                "report.md",
+                "the time-per-stage table (computed or reused by this run, wall and CPU "
+                "seconds) and the clock time the report was written",
+                lines_without(
+                    r"^\|[^|]*\|\s*(ran|reused)?\s*\|\s*\d+\s*\|\s*\d+\s*\||"
+                    r"^Written \d{4}-\d\d-\d\d"
+                ),
+            ),
+            Volatile("report.json", "the stages' records as in demo.json", stage_times),
+            Volatile("figures/stage_times.png", "a bar chart of the stages' wall times"),
+            Volatile(
+                "cache/*/round.json",
+                "the self-training round's wall time and the clock time it ended",
+                json_without("seconds", "time"),
+            ),
+            Volatile(
+                "cache/*log.jsonl",
+                TRAIN_LOG.reason + "; self-training: a record per round with its wall time and clock time",
+                jsonl_without("seconds", "scans_per_s", "time", events=("start",)),
+            ),
+        ],
+    )
 
 
 # --------------------------------------------------------------------------- the kill matrix
@@ -212,8 +311,9 @@ def in_process(job: Job):
         return lambda: _check(main(job.argv[2:]) == 0, job)
     assert job.argv[:2] == ["-c", DEMO_SCRIPT]
     out, settings, only = job.argv[2:]
-    return lambda: run_demo(out, json.loads(Path(settings).read_text()), only=only.split(",") if only else None,
-                            progress=False)
+    return lambda: run_demo(
+        out, json.loads(Path(settings).read_text()), only=only.split(",") if only else None, progress=False
+    )
 
 
 def _check(ok, job):
@@ -224,8 +324,16 @@ def kill_trials(job: Job, ref: dict, figures: Figures, tmp_path, concurrent: boo
     """The kills (the short profile's one lands in the middle half of a run:
     a later one often misses a run that goes faster than the reference)."""
     rng = np.random.default_rng([SEED, zlib.crc32(job.name.encode())])
-    trials(job, ref, kills=KILLS, rng=rng, figures=figures, logs=tmp_path / "logs", concurrent=concurrent or LONG,
-           window=(0.02, 1.0) if LONG else (0.1, 0.5))
+    trials(
+        job,
+        ref,
+        kills=KILLS,
+        rng=rng,
+        figures=figures,
+        logs=tmp_path / "logs",
+        concurrent=concurrent or LONG,
+        window=(0.02, 1.0) if LONG else (0.1, 0.5),
+    )
     figures.wall_s, figures.cpu_s = time.perf_counter() - timing[0], cpu_seconds() - timing[1]
     record(figures)
     assert figures.kills == KILLS and figures.differences == 0 and figures.partial == 0
@@ -264,7 +372,7 @@ def test_ppscore(base, world, mode, tmp_path):
 
 def test_refine(base, scored, tmp_path):
     from rote.data import KittiDataset
-    from rote.io import save_detections
+    from rote.data.detections import save_detections
     from rote.sim.noisy_detector import NoisyDetector
 
     dets = save_detections(NoisyDetector(seed=0).detect_all(KittiDataset(scored)), base / "result.pkl")
@@ -297,7 +405,7 @@ def test_demo(base, tmp_path):
 
 HOLD = textwrap.dedent("""
     import sys, time
-    from rote.lockfile import folder_lock
+    from rote.utils.lockfile import folder_lock
     with folder_lock(sys.argv[1]):
         print("held", flush=True)
         time.sleep(120)
@@ -309,8 +417,11 @@ def test_second_live_process_is_refused(tmp_path, capsys):
     holder = subprocess.Popen([sys.executable, "-c", HOLD, str(folder)], stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "held"
-        with pytest.raises(FolderInUse, match=rf"{folder} is in use by another rote run: pid {holder.pid} on host "
-                                              rf"{socket.gethostname()}"):
+        with pytest.raises(
+            FolderInUse,
+            match=rf"{folder} is in use by another rote run: pid {holder.pid} on host "
+            rf"{socket.gethostname()}",
+        ):
             with folder_lock(folder):
                 pass
         # A job refuses it too, and writes nothing (test_simulate refuses a second `rote simulate`).
@@ -354,8 +465,7 @@ def test_reused_pid_and_other_hosts(tmp_path, monkeypatch):
     folder = tmp_path / "out"
     folder.mkdir()
     # A live pid that started at another time is not the holder: the lock is stale.
-    (folder / LOCK_NAME).write_text(json.dumps({"pid": os.getppid(), "host": socket.gethostname(),
-                                                "started": "-1"}))
+    (folder / LOCK_NAME).write_text(json.dumps({"pid": os.getppid(), "host": socket.gethostname(), "started": "-1"}))
     with folder_lock(folder):
         pass
     # A holder on another host cannot be checked: refused, with the file to delete if it is gone.
@@ -364,7 +474,7 @@ def test_reused_pid_and_other_hosts(tmp_path, monkeypatch):
         with folder_lock(folder):
             pass
     # A live holder: refused, except in the other ranks of a torchrun launch (they work under rank 0's lock).
-    from rote.lockfile import _start_time
+    from rote.utils.lockfile import _start_time
 
     parent = {"pid": os.getppid(), "host": socket.gethostname(), "started": _start_time(os.getppid())}
     (folder / LOCK_NAME).write_text(json.dumps(parent))
@@ -397,8 +507,12 @@ def test_a_resumed_training_log_keeps_the_finished_epochs_only(tmp_path):
     from rote.training.trainer import keep_log_of_finished_epochs, read_log
 
     log = tmp_path / "log.jsonl"
-    records = [{"event": "start", "epoch": 0}, {"event": "iter", "epoch": 1, "step": 0},
-               {"event": "epoch", "epoch": 1}, {"event": "iter", "epoch": 2, "step": 1}]
+    records = [
+        {"event": "start", "epoch": 0},
+        {"event": "iter", "epoch": 1, "step": 0},
+        {"event": "epoch", "epoch": 1},
+        {"event": "iter", "epoch": 2, "step": 1},
+    ]
     log.write_text("".join(json.dumps(r) + "\n" for r in records) + '{"event": "iter", "ep')  # cut by a kill
     keep_log_of_finished_epochs(log, 1)  # the checkpoint holds epoch 1
     assert read_log(log) == records[:3]

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from rote.data import KittiDataset
-from rote.jobs import ppscore as job
+from rote.method import ppscore_job as job
 from rote.sim import get_preset, simulate
 
 
@@ -58,10 +58,19 @@ def test_a_loaded_pickle_leaves_no_cycle_behind():
     import gc
     import pickle
 
-    from rote.safe_pickle import loads
+    from rote.utils.safe_pickle import loads
 
-    data = pickle.dumps([{"frame_id": f"{i:06d}", "name": np.array(["Car"] * 5), "score": np.ones(5, np.float32),
-                          "boxes_lidar": np.ones((5, 7), np.float32)} for i in range(30)])
+    data = pickle.dumps(
+        [
+            {
+                "frame_id": f"{i:06d}",
+                "name": np.array(["Car"] * 5),
+                "score": np.ones(5, np.float32),
+                "boxes_lidar": np.ones((5, 7), np.float32),
+            }
+            for i in range(30)
+        ]
+    )
     gc.disable()
     try:
         gc.collect()

@@ -1,4 +1,4 @@
-"""rote.metrics.auroc against the direct pairwise definition:
+"""rote.eval.auroc.auroc against the direct pairwise definition:
 P(score of a positive > score of a negative) + 1/2 P(equal)."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from rote.metrics import auroc
+from rote.eval.auroc import auroc
 
 
 def ref_auroc(scores, labels) -> float:

@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 import torch
+from _scenes import toy_scene
 
 from rote.models import PointRCNN, load_config
 from rote.models.box_coding import PointResidualCoder, RoIResidualCoder, box_corners, to_canonical
 from rote.models.pointnet2 import FeaturePropagation, SetAbstraction, gather_points
-from _scenes import toy_scene
 
 
 def tiny_config():
@@ -29,8 +29,10 @@ def tiny_config():
     m["proposal"]["test"].update(nms_pre=256, nms_post=16)
     rh = m["roi_head"]
     rh.update(num_points=32, xyz_up=[16])
-    rh["sa"] = [{"npoint": 8, "radius": 0.6, "nsample": 8, "mlp": [16, 32]},
-                {"npoint": None, "radius": 100.0, "nsample": 8, "mlp": [32, 64]}]
+    rh["sa"] = [
+        {"npoint": 8, "radius": 0.6, "nsample": 8, "mlp": [16, 32]},
+        {"npoint": None, "radius": 100.0, "nsample": 8, "mlp": [32, 64]},
+    ]
     rh["cls_fc"] = [32]
     rh["reg_fc"] = [32]
     rh["sampler"]["roi_per_image"] = 16
@@ -40,8 +42,18 @@ def tiny_config():
 
 def scene(batch=2, n=512, seed=0):
     """Random ground clutter plus two cars and a pedestrian made of points."""
-    return toy_scene([[12.0, 2.0, -0.9, 3.9, 1.6, 1.5, 0.4, 1], [25.0, -6.0, -0.9, 4.2, 1.7, 1.6, -1.2, 1],
-                      [8.0, -3.0, -0.8, 0.8, 0.6, 1.7, 0.0, 2]], [40.0, 30.0, 0.2], [0.0, -15.0, -1.7], batch, n, seed)
+    return toy_scene(
+        [
+            [12.0, 2.0, -0.9, 3.9, 1.6, 1.5, 0.4, 1],
+            [25.0, -6.0, -0.9, 4.2, 1.7, 1.6, -1.2, 1],
+            [8.0, -3.0, -0.8, 0.8, 0.6, 1.7, 0.0, 2],
+        ],
+        [40.0, 30.0, 0.2],
+        [0.0, -15.0, -1.7],
+        batch,
+        n,
+        seed,
+    )
 
 
 # --------------------------------------------------------------------------- configs
@@ -121,9 +133,17 @@ def test_config_file_round_trip(tmp_path):
 
 def random_boxes(n, seed=0):
     rng = np.random.default_rng(seed)
-    b = np.column_stack([rng.uniform(0, 60, n), rng.uniform(-20, 20, n), rng.uniform(-2, 0, n),
-                         rng.uniform(0.5, 5, n), rng.uniform(0.5, 2, n), rng.uniform(1, 2, n),
-                         rng.uniform(-math.pi, math.pi, n)])
+    b = np.column_stack(
+        [
+            rng.uniform(0, 60, n),
+            rng.uniform(-20, 20, n),
+            rng.uniform(-2, 0, n),
+            rng.uniform(0.5, 5, n),
+            rng.uniform(0.5, 2, n),
+            rng.uniform(1, 2, n),
+            rng.uniform(-math.pi, math.pi, n),
+        ]
+    )
     return torch.tensor(b, dtype=torch.float32)
 
 
@@ -198,7 +218,7 @@ def test_roi_head_size_anchor(anchor):
 
 
 def test_box_corners_match_rote_boxes():
-    from rote.boxes import points_in_boxes
+    from rote.geometry.boxes import points_in_boxes
 
     boxes = random_boxes(10, 3)
     corners = box_corners(boxes)
@@ -225,7 +245,7 @@ def test_roi_head_in_chunks_gives_the_numbers_of_one_pass():
     scores = torch.rand(xyz.shape[:2])
     n = 2 * rh_mod.EVAL_CHUNK_ON_CPU + 5  # two full chunks and a partial one
     rois = random_boxes(n, 7)
-    rois[:n // 2, :3] = xyz[0, :n // 2]  # some RoIs around points, some empty
+    rois[: n // 2, :3] = xyz[0, : n // 2]  # some RoIs around points, some empty
     index = torch.arange(n) % 2
     with torch.no_grad():
         cls, codes = head(xyz, feats, scores, rois, index)
@@ -274,9 +294,20 @@ def test_set_abstraction_equals_the_mlp_on_explicitly_grouped_points(with_featur
     outs = []
     for radius, k, mlp in zip(sa.radii, sa.nsamples, sa.mlps):
         idx, found = ball_query(xyz, new_xyz, radius, k)
-        grouped = torch.stack([torch.stack([torch.cat([xyz[b, idx[b, m]] - new_xyz[b, m]]
-                                                      + ([feats[b, idx[b, m]]] if with_features else []), dim=1)
-                                            for m in range(20)]) for b in range(2)])
+        grouped = torch.stack(
+            [
+                torch.stack(
+                    [
+                        torch.cat(
+                            [xyz[b, idx[b, m]] - new_xyz[b, m]] + ([feats[b, idx[b, m]]] if with_features else []),
+                            dim=1,
+                        )
+                        for m in range(20)
+                    ]
+                )
+                for b in range(2)
+            ]
+        )
         outs.append(mlp(grouped).amax(dim=2) * found[..., None])
     assert torch.allclose(new_f, torch.cat(outs, dim=2), rtol=1e-9, atol=1e-9)
 
@@ -346,7 +377,7 @@ def test_point_targets_and_ignored_boxes():
     batch = scene(batch=1)
     xyz = batch["points"][..., :3]
     labels, targets = model.point_head.assign_targets(xyz, batch["gt_boxes"])
-    from rote.boxes import points_in_boxes
+    from rote.geometry.boxes import points_in_boxes
 
     inside = points_in_boxes(xyz[0].numpy(), batch["gt_boxes"][0, :, :7].double().numpy())
     cls = batch["gt_boxes"][0, :, 7].long().numpy()
@@ -363,7 +394,7 @@ def test_point_targets_and_ignored_boxes():
 
 
 def test_fbs_targets_reach_the_point_loss():
-    from rote.supervision import fbs_targets
+    from rote.method.fbs import fbs_targets
 
     model = PointRCNN(tiny_config())
     batch = scene(batch=1)
@@ -377,10 +408,14 @@ def test_fbs_targets_reach_the_point_loss():
     t_bg, _ = model.point_head.cls_targets(labels, torch.ones_like(pp))
     assert t_bg.sum() == 0
     model.train()
-    plain = model.point_head.loss(*model.point_head(model.backbone(xyz, None)), *model.point_head.assign_targets(
-        xyz, batch["gt_boxes"]))
-    fbs = model.point_head.loss(*model.point_head(model.backbone(xyz, None)), *model.point_head.assign_targets(
-        xyz, batch["gt_boxes"]), ppscore=torch.zeros_like(pp))
+    plain = model.point_head.loss(
+        *model.point_head(model.backbone(xyz, None)), *model.point_head.assign_targets(xyz, batch["gt_boxes"])
+    )
+    fbs = model.point_head.loss(
+        *model.point_head(model.backbone(xyz, None)),
+        *model.point_head.assign_targets(xyz, batch["gt_boxes"]),
+        ppscore=torch.zeros_like(pp),
+    )
     # tau = 0 everywhere turns every background point into an all-ones target: a different loss.
     assert not torch.isclose(plain["point_cls"], fbs["point_cls"])
     assert torch.isclose(plain["point_box"], fbs["point_box"])

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _references import ref_knn, ref_lists, ref_sq_dists, ref_within  # the brute-force reference
 
 import rote
-from _references import ref_knn, ref_lists, ref_sq_dists, ref_within  # the brute-force reference
 
 # ----------------------------------------------------------------- helpers
 
@@ -96,8 +96,13 @@ def cloud_float32_ties_03():
 def cloud_duplicates():
     rng = _rng(4)
     c = np.array([1.0, 1.0, 1.0], dtype=np.float32)
-    p = np.concatenate([np.repeat(c[None], 300, axis=0), rng.uniform(0.5, 1.5, (100, 3)),
-                        np.repeat(np.float32([[1.25, 1.0, 1.0]]), 50, axis=0)]).astype(np.float32)
+    p = np.concatenate(
+        [
+            np.repeat(c[None], 300, axis=0),
+            rng.uniform(0.5, 1.5, (100, 3)),
+            np.repeat(np.float32([[1.25, 1.0, 1.0]]), 50, axis=0),
+        ]
+    ).astype(np.float32)
     q = np.float32([[1, 1, 1], [1.25, 1, 1], [1.5, 1, 1], [1, 1, 1.2], [0.75, 1, 1], [1.125, 1, 1]])
     q = np.concatenate([q, p[::7]]).astype(np.float32)
     return p, q, 0.25
@@ -173,8 +178,14 @@ CLOUDS = {
     "bbox_faces": cloud_bbox_faces,
 }
 
-TIE_CLOUDS = ["lattice_axis_ties", "lattice_diagonal_ties_offset_1e4", "lattice_pythagorean_ties", "quarter_ties",
-              "duplicates", "single_point"]
+TIE_CLOUDS = [
+    "lattice_axis_ties",
+    "lattice_diagonal_ties_offset_1e4",
+    "lattice_pythagorean_ties",
+    "quarter_ties",
+    "duplicates",
+    "single_point",
+]
 
 
 @pytest.fixture(params=sorted(CLOUDS), scope="module")
@@ -290,8 +301,18 @@ def test_radius_grid_empty_cloud():
 
 def test_radius_grid_queries_far_outside():
     p, _, r = cloud_random()
-    q = np.float32([[1e6, 0, 0], [-1e6, -1e6, -1e6], [1.5, 1.5, 1e5], [1e30, 1e30, 1e30], [-1e30, 0, 0],
-                    [3.0e38, -3.0e38, 3.0e38], [-50, -50, -50], [1.5, 1.5, 1.5]])
+    q = np.float32(
+        [
+            [1e6, 0, 0],
+            [-1e6, -1e6, -1e6],
+            [1.5, 1.5, 1e5],
+            [1e30, 1e30, 1e30],
+            [-1e30, 0, 0],
+            [3.0e38, -3.0e38, 3.0e38],
+            [-50, -50, -50],
+            [1.5, 1.5, 1.5],
+        ]
+    )
     grid = rote.RadiusGrid(p, r)
     want = ref_within(p, q, r).sum(axis=1)
     assert want[:-1].sum() == 0 and want[-1] > 0
@@ -486,9 +507,15 @@ def test_num_threads_results_identical(name):
     for nt in (1, 2, None):
         grid = rote.RadiusGrid(p, r, num_threads=nt)
         tree = rote.KDTree(p, num_threads=nt)
-        results.append((grid.count(q, num_threads=nt), grid.search(q, num_threads=nt, flat=True),
-                        tree.count_radius(q, r, num_threads=nt), tree.search_radius(q, r, num_threads=nt, flat=True),
-                        tree.knn(q, 3, num_threads=nt)))
+        results.append(
+            (
+                grid.count(q, num_threads=nt),
+                grid.search(q, num_threads=nt, flat=True),
+                tree.count_radius(q, r, num_threads=nt),
+                tree.search_radius(q, r, num_threads=nt, flat=True),
+                tree.knn(q, 3, num_threads=nt),
+            )
+        )
     want_count = ref_within(p, q, r).sum(axis=1)
     for res in results:
         np.testing.assert_array_equal(res[0], want_count)
@@ -512,8 +539,19 @@ BAD_CLOUDS = [
     (np.float64([[0, 0, -np.inf]]), "non-finite"),
     (np.float64([[0, 0, 1e39]]), "float32 range"),
 ]
-BAD_IDS = ["n_by_2", "1d", "3d", "strings", "object", "complex", "ragged", "nan", "inf", "minus_inf_f64",
-           "beyond_float32"]
+BAD_IDS = [
+    "n_by_2",
+    "1d",
+    "3d",
+    "strings",
+    "object",
+    "complex",
+    "ragged",
+    "nan",
+    "inf",
+    "minus_inf_f64",
+    "beyond_float32",
+]
 
 
 @pytest.mark.parametrize("bad,phrase", BAD_CLOUDS, ids=BAD_IDS)
@@ -528,8 +566,13 @@ def test_bad_points_raise(bad, phrase):
 def test_bad_queries_raise(bad, phrase):
     p, _, _ = cloud_random()
     grid, tree = rote.RadiusGrid(p, 0.3), rote.KDTree(p)
-    for call in (grid.count, grid.search, lambda x: tree.count_radius(x, 0.3), lambda x: tree.search_radius(x, 0.3),
-                 lambda x: tree.knn(x, 2)):
+    for call in (
+        grid.count,
+        grid.search,
+        lambda x: tree.count_radius(x, 0.3),
+        lambda x: tree.search_radius(x, 0.3),
+        lambda x: tree.knn(x, 2),
+    ):
         with pytest.raises(ValueError, match=phrase):
             call(bad)
 
@@ -598,9 +641,13 @@ def test_bad_num_threads(nt):
     with pytest.raises(ValueError, match="num_threads"):
         rote.KDTree(p, num_threads=nt)
     grid, tree = rote.RadiusGrid(p, 0.3), rote.KDTree(p)
-    for call in (lambda: grid.count(q, num_threads=nt), lambda: grid.search(q, num_threads=nt),
-                 lambda: tree.count_radius(q, 0.3, num_threads=nt), lambda: tree.knn(q, 1, num_threads=nt),
-                 lambda: tree.search_radius(q, 0.3, num_threads=nt)):
+    for call in (
+        lambda: grid.count(q, num_threads=nt),
+        lambda: grid.search(q, num_threads=nt),
+        lambda: tree.count_radius(q, 0.3, num_threads=nt),
+        lambda: tree.knn(q, 1, num_threads=nt),
+        lambda: tree.search_radius(q, 0.3, num_threads=nt),
+    ):
         with pytest.raises(ValueError, match="num_threads"):
             call()
 

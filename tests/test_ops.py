@@ -1,4 +1,4 @@
-"""rote.ops against naive float64 references on random and adversarial inputs."""
+"""rote.geometry.ops against naive float64 references on random and adversarial inputs."""
 
 from __future__ import annotations
 
@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 import torch
-
-from rote import boxes as rote_boxes
-from rote import ops
 from _references import ref_ball_query, ref_fps, ref_inside, ref_roi_pool, ref_three_nn  # naive references
+
+from rote.geometry import boxes as rote_boxes
+from rote.geometry import ops
 
 # ----------------------------------------------------------------- helpers
 
@@ -232,15 +232,17 @@ def test_roi_pool_faces_and_enlargement():
     # Axis-aligned box centred at (1, 0, 0), size (2, 2, 2); with enlarge 0.5
     # its faces are at x = -0.5, 2.5, y = +-1.5, z = +-1.5.
     box = torch.tensor([[1.0, 0.0, 0.0, 2.0, 2.0, 2.0, 0.0]])
-    pts = torch.tensor([
-        [2.5, 0.0, 0.0],    # 0: on the +x face of the enlarged box: out (strict)
-        [1.0, -1.5, 0.0],   # 1: on the -y face: out
-        [1.0, 0.0, 1.5],    # 2: on the top face: in (inclusive)
-        [1.0, 0.0, -1.5],   # 3: on the bottom face: in
-        [2.4, 1.4, 1.4],    # 4: in the enlarged box only
-        [1.0, 0.0, 0.0],    # 5: centre
-        [1.0, 0.0, 1.5001],  # 6: above
-    ])
+    pts = torch.tensor(
+        [
+            [2.5, 0.0, 0.0],  # 0: on the +x face of the enlarged box: out (strict)
+            [1.0, -1.5, 0.0],  # 1: on the -y face: out
+            [1.0, 0.0, 1.5],  # 2: on the top face: in (inclusive)
+            [1.0, 0.0, -1.5],  # 3: on the bottom face: in
+            [2.4, 1.4, 1.4],  # 4: in the enlarged box only
+            [1.0, 0.0, 0.0],  # 5: centre
+            [1.0, 0.0, 1.5001],  # 6: above
+        ]
+    )
     idx, empty = ops.roi_pool_indices(pts, box, 6, enlarge=0.5)
     assert idx.tolist() == [[2, 3, 4, 5, 2, 3]] and empty.tolist() == [False]
     idx, _ = ops.roi_pool_indices(pts, box, 3, enlarge=0.0)
@@ -313,8 +315,9 @@ def test_nms_delegates_to_rote_boxes():
     want = rote_boxes.nms(boxes.astype(np.float32).astype(np.float64), scores, 0.3, mode="bev")
     np.testing.assert_array_equal(kept.numpy(), want)
     assert 0 < len(kept) < 200
-    np.testing.assert_array_equal(ops.nms(torch.from_numpy(boxes).float(), torch.from_numpy(scores), 0.3,
-                                          max_keep=5).numpy(), want[:5])
+    np.testing.assert_array_equal(
+        ops.nms(torch.from_numpy(boxes).float(), torch.from_numpy(scores), 0.3, max_keep=5).numpy(), want[:5]
+    )
     assert ops.nms(torch.zeros(0, 7), torch.zeros(0), 0.5).shape == (0,)
     with pytest.raises(ValueError, match="scores"):
         ops.nms(torch.zeros(3, 7), torch.zeros(2), 0.5)

@@ -13,9 +13,9 @@ import math
 
 import numpy as np
 import pytest
+from _references import ref_counts, ref_entropy  # the brute-force reference
 
 import rote
-from _references import ref_counts, ref_entropy  # the brute-force reference
 
 # ----------------------------------------------------------------- helpers
 
@@ -66,8 +66,11 @@ def scene_lattice_ties(offset=0.0):
     exact ties on (3, 0, 0) and (2, 2, 1) steps."""
     g = np.arange(7) * 0.125
     xyz = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
-    travs = [(xyz + offset).astype(np.float32), (xyz[::2] + offset + 0.125).astype(np.float32),
-             (xyz[::3] + offset - 0.25).astype(np.float32)]
+    travs = [
+        (xyz + offset).astype(np.float32),
+        (xyz[::2] + offset + 0.125).astype(np.float32),
+        (xyz[::3] + offset - 0.25).astype(np.float32),
+    ]
     q = (xyz[::4] + offset).astype(np.float32)
     return q, travs, 0.375
 
@@ -89,8 +92,11 @@ def scene_float32_ties_03():
 
 def scene_duplicates():
     c = np.float32([[1, 1, 1]])
-    travs = [np.repeat(c, 200, axis=0), np.repeat(c, 3, axis=0),
-             np.concatenate([np.repeat(c, 50, axis=0), np.repeat(np.float32([[1.25, 1, 1]]), 50, axis=0)])]
+    travs = [
+        np.repeat(c, 200, axis=0),
+        np.repeat(c, 3, axis=0),
+        np.concatenate([np.repeat(c, 50, axis=0), np.repeat(np.float32([[1.25, 1, 1]]), 50, axis=0)]),
+    ]
     q = np.float32([[1, 1, 1], [1.25, 1, 1], [1.125, 1, 1], [1, 1.2, 1], [1.5, 1, 1], [0, 0, 0]])
     return q, travs, 0.25
 
@@ -182,9 +188,11 @@ def test_street_scene_scores_separate_car_from_background():
 
 def test_known_values():
     # Counts built by hand: equal everywhere -> 1; one traversal only -> 0; none -> 0.
-    travs = [np.float32([[0, 0, 0], [10, 0, 0], [20, 0, 0]]),
-             np.float32([[0, 0, 0], [20, 0, 0], [20, 0.1, 0], [20, 0, 0.1]]),
-             np.float32([[0, 0, 0], [30, 0, 0]])]
+    travs = [
+        np.float32([[0, 0, 0], [10, 0, 0], [20, 0, 0]]),
+        np.float32([[0, 0, 0], [20, 0, 0], [20, 0.1, 0], [20, 0, 0.1]]),
+        np.float32([[0, 0, 0], [30, 0, 0]]),
+    ]
     q = np.float32([[0, 0, 0], [10, 0, 0], [20, 0, 0], [40, 0, 0]])
     index = rote.TraversalIndex(travs, 0.3)
     np.testing.assert_array_equal(index.counts(q), [[1, 1, 1], [1, 0, 0], [1, 3, 0], [0, 0, 0]])
@@ -355,9 +363,11 @@ def test_entropy_score_equals_ppscore_of_counts():
     np.testing.assert_allclose(rote.entropy_score(index.counts(q)), index.ppscore(q), rtol=0, atol=1e-7)
 
 
-@pytest.mark.parametrize("counts", [[[2**31, 2**31], [3 * 10**9, 10**9], [2**31 + 5, 0]],
-                                    [[1.7, 1.2], [0.5, 0.5], [2.5, 0.0]]],
-                         ids=["beyond_int32", "fractional"])
+@pytest.mark.parametrize(
+    "counts",
+    [[[2**31, 2**31], [3 * 10**9, 10**9], [2**31 + 5, 0]], [[1.7, 1.2], [0.5, 0.5], [2.5, 0.0]]],
+    ids=["beyond_int32", "fractional"],
+)
 def test_entropy_score_never_silently_wrong(counts):
     """Counts it cannot represent exactly must be rejected (ValueError) or scored correctly."""
     c = np.asarray(counts)
@@ -368,8 +378,11 @@ def test_entropy_score_never_silently_wrong(counts):
     np.testing.assert_allclose(got, ref_entropy(c), rtol=0, atol=1e-6)
 
 
-@pytest.mark.parametrize("bad", [np.zeros((3, 1), int), np.zeros(4, int), np.zeros((2, 2, 2), int),
-                                 np.array([[1, -1]])], ids=["T1", "1d", "3d", "negative"])
+@pytest.mark.parametrize(
+    "bad",
+    [np.zeros((3, 1), int), np.zeros(4, int), np.zeros((2, 2, 2), int), np.array([[1, -1]])],
+    ids=["T1", "1d", "3d", "negative"],
+)
 def test_entropy_score_bad_counts(bad):
     with pytest.raises(ValueError, match="counts"):
         rote.entropy_score(bad)
@@ -391,8 +404,9 @@ def test_fewer_than_two_traversals(travs):
         rote.compute_ppscore(q, travs, 0.3)
 
 
-@pytest.mark.parametrize("travs", [np.zeros((3, 10, 3), np.float32), np.zeros((10, 3), np.float32)],
-                         ids=["3d_array", "2d_array"])
+@pytest.mark.parametrize(
+    "travs", [np.zeros((3, 10, 3), np.float32), np.zeros((10, 3), np.float32)], ids=["3d_array", "2d_array"]
+)
 def test_traversals_as_single_ndarray(travs):
     q, _, _ = _ok()
     with pytest.raises(ValueError, match="sequence"):

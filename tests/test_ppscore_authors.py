@@ -7,15 +7,15 @@ import json
 
 import numpy as np
 import pytest
+from _import_layouts import ITHACA_DATES, rz, world, write_lyft_kitti, write_tables
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from _import_layouts import ITHACA_DATES, rz, world, write_lyft_kitti, write_tables
-from rote.cli import main
+from rote.apps.cli import main
 from rote.data import KittiDataset
 from rote.data.importers import import_dataset, write_neighbours
-from rote.jobs import run_ppscore_job
-from rote.jobs.authors import ITHACA_IGNORED, ego_tracks, ithaca_selection, ithaca_tables, lyft_selection
+from rote.method.authors_format import ITHACA_IGNORED, ithaca_selection, ithaca_tables, lyft_selection
+from rote.method.ppscore_job import run_ppscore_job
 
 R = 0.3
 
@@ -122,8 +122,9 @@ def authors_lyft_scores(train, tracks, frames, r=R):
         if len(valid) < 2:
             continue
         fixed = tracks[valid[0][0]][valid[0][1][0]]
-        clouds = [np.concatenate([transform(rel(tracks[s][j], fixed), pts(tracks[s][j])) for j in idx])
-                  for s, idx in valid]
+        clouds = [
+            np.concatenate([transform(rel(tracks[s][j], fixed), pts(tracks[s][j])) for j in idx]) for s, idx in valid
+        ]
         scan = transform(rel(fid, fixed), pts(fid)).astype(np.float32)
         counts = np.column_stack([cKDTree(c).query_ball_point(scan, r, return_length=True) for c in clouds])
         out[fid] = authors_entropy(counts).astype(np.float32)
@@ -164,7 +165,7 @@ def test_idx_info_import(lyft_set, tmp_path):
     """The authors' idx-info pickle (numpy int64 positions) -> neighbours.json -> the same scores as the rule."""
     import pickle
 
-    pytest.importorskip("rote.safe_pickle")
+    pytest.importorskip("rote.utils.safe_pickle")
     root, tracks, out = lyft_set
     train = root / "training"
     xy, heads = {}, {}
@@ -187,8 +188,15 @@ def test_idx_info_import(lyft_set, tmp_path):
     assert any("idx-info" in n for n in res.notes)
     frames = [f"{f:06d}" for f in info]
     a = run_ppscore_job(dst, mode="authors", frames=frames, output="pp_rule", progress=False, report=False)
-    b = run_ppscore_job(dst, mode="authors", frames=frames, output="pp_idx", neighbours=dst / "neighbours.json",
-                        progress=False, report=False)
+    b = run_ppscore_job(
+        dst,
+        mode="authors",
+        frames=frames,
+        output="pp_idx",
+        neighbours=dst / "neighbours.json",
+        progress=False,
+        report=False,
+    )
     assert sorted(a.scored) == sorted(b.scored) == sorted(frames)
     for f in frames:
         assert np.array_equal(np.load(a.output / f"{f}.npy"), np.load(b.output / f"{f}.npy"))
@@ -199,21 +207,37 @@ def test_neighbours_file_and_export(lyft_set, tmp_path):
     fid = f"{tracks[0][2]:06d}"
     ds = KittiDataset(out)
     # A neighbours file (as from --idx-info) with the rule's own frames gives the same scores.
-    from rote.jobs.authors import authors_plans
-    from rote.jobs.ppscore import _Context
+    from rote.method.authors_format import authors_plans
+    from rote.method.ppscore_job import _Context
 
     ctx = _Context(ds, 3.0)
     plan = authors_plans(ctx, [fid], rule="lyft")[fid]
     nb = {fid: [[ds.traversals[u].name, [ds.traversals[u].frames[j] for j in idx]] for u, idx in plan]}
     write_neighbours(tmp_path / "nb.json", nb, source="test", rule="authors-lyft")
     a = run_ppscore_job(out, mode="authors", frames=[fid], output="pp_a", progress=False, report=False)
-    b = run_ppscore_job(out, mode="authors", frames=[fid], output="pp_nb", neighbours=tmp_path / "nb.json",
-                        progress=False, report=False)
+    b = run_ppscore_job(
+        out, mode="authors", frames=[fid], output="pp_nb", neighbours=tmp_path / "nb.json", progress=False, report=False
+    )
     assert np.array_equal(np.load(a.output / f"{fid}.npy"), np.load(b.output / f"{fid}.npy"))
     # --export authors: NNNNNN.npy, float32, one per point of the raw scan.
     exp = tmp_path / "exp"
-    assert main(["ppscore", str(out), "--mode", "authors", "--output", "pp_a", "--export", "authors", str(exp),
-                 "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "ppscore",
+                str(out),
+                "--mode",
+                "authors",
+                "--output",
+                "pp_a",
+                "--export",
+                "authors",
+                str(exp),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     tau = np.load(exp / f"{fid}.npy")
     raw = np.fromfile(root / "training" / "velodyne" / f"{fid}.bin", "<f4").reshape(-1, 4)
     assert tau.dtype == np.float32 and tau.shape == (len(raw),)
@@ -274,16 +298,14 @@ def devkit_scores(root, queries, num_histories=20, r=R):
                 if np.linalg.norm(cur_e[:3, 3] - e_h[:3, 3]) < target:
                     continue
                 # first into the location scan's LiDAR frame, with its calibration
-                parts.append(transform(np.linalg.inv(c_h) @ np.linalg.inv(e_h) @ cur_e @ c_h,
-                                       no_ego(scan(cur))[:, :3]))
+                parts.append(transform(np.linalg.inv(c_h) @ np.linalg.inv(e_h) @ cur_e @ c_h, no_ego(scan(cur))[:, :3]))
                 target += 5.0
             parts[0] = parts[0][:, :3]
             dense = np.concatenate(parts)
             clouds.append(transform(np.linalg.inv(c_q) @ np.linalg.inv(e_q) @ e_h @ c_q, dense).astype(np.float32))
         if len(clouds) < 2:
             continue
-        counts = np.column_stack([cKDTree(c).query_ball_point(scan(q)[:, :3], r, return_length=True)
-                                  for c in clouds])
+        counts = np.column_stack([cKDTree(c).query_ball_point(scan(q)[:, :3], r, return_length=True) for c in clouds])
         out[q] = authors_entropy(counts).astype(np.float32)
     return out
 
@@ -313,8 +335,23 @@ def test_authors_mode_reproduces_the_ithaca365_devkit(ithaca_set):
     assert np.mean(np.abs(got - ref) <= 1e-3) >= 0.999
     # Export by sample token.
     exp = out.parent / "exp"
-    assert main(["ppscore", str(out), "--mode", "authors", "--output", "pp_ith", "--export", "authors", str(exp),
-                 "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "ppscore",
+                str(out),
+                "--mode",
+                "authors",
+                "--output",
+                "pp_ith",
+                "--export",
+                "authors",
+                str(exp),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     f = res.scored[0]
     assert np.array_equal(np.load(exp / f"{info[f]['sample_token']}.npy"), np.load(res.output / f"{f}.npy"))
 

@@ -7,10 +7,17 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from rote.cli import main
-from rote.data import (KittiDataset, Traversal, write_calib, write_point_labels, write_pose, write_traversals,
-                       write_velodyne)
-from rote.jobs import reference_frames, run_ppscore_job
+from rote.apps.cli import main
+from rote.data import (
+    KittiDataset,
+    Traversal,
+    write_calib,
+    write_point_labels,
+    write_pose,
+    write_traversals,
+    write_velodyne,
+)
+from rote.method.ppscore_job import reference_frames, run_ppscore_job
 from rote.sim import calibration, get_preset, simulate
 
 R = 0.3
@@ -18,10 +25,16 @@ R = 0.3
 
 def slow_tau(query, clouds, radius=R):
     """docs/method.md §2 the obvious way: cKDTree counts (strictly inside r), entropy / log T."""
-    counts = np.column_stack([
-        cKDTree(c.astype(np.float64)).query_ball_point(query.astype(np.float64), radius * (1 - 1e-9),
-                                                       return_length=True) if len(c) else np.zeros(len(query))
-        for c in clouds]).astype(float)
+    counts = np.column_stack(
+        [
+            cKDTree(c.astype(np.float64)).query_ball_point(
+                query.astype(np.float64), radius * (1 - 1e-9), return_length=True
+            )
+            if len(c)
+            else np.zeros(len(query))
+            for c in clouds
+        ]
+    ).astype(float)
     total = counts.sum(axis=1, keepdims=True)
     with np.errstate(divide="ignore", invalid="ignore"):
         p = np.where(total > 0, counts / total, 0)
@@ -72,8 +85,10 @@ def test_map_mode_matches_a_slow_reference(world, map_run):
     assert sorted(map_run.scored + map_run.dropped) == sorted(ds.traversals.frames)
     for fid in map_run.scored[:: max(1, len(map_run.scored) // 3)]:
         others = _plan(ds, fid)
-        clouds = [np.concatenate([transform(ds.points(f), ds.pose(f)) for f in ds.traversals[u].frames])
-                  .astype(np.float32) for u in sorted(others)]
+        clouds = [
+            np.concatenate([transform(ds.points(f), ds.pose(f)) for f in ds.traversals[u].frames]).astype(np.float32)
+            for u in sorted(others)
+        ]
         q = transform(ds.points(fid), ds.pose(fid)).astype(np.float32)
         want = slow_tau(q, clouds)
         got = ds.ppscore(fid)
@@ -200,11 +215,13 @@ def make_street(root, *, far=False, drop_pose=False):
                 parts.append(road + [0.1 - x, 0.1, 0])  # denser road in the scan's own traversal
                 parts.append(car - [x, 0, 0])
             pts = np.concatenate(parts)
-            labels = np.concatenate([np.full(len(road), 1)] + ([np.full(len(road), 1), np.full(300, 10)]
-                                                               if t == 0 else []))
+            labels = np.concatenate(
+                [np.full(len(road), 1)] + ([np.full(len(road), 1), np.full(300, 10)] if t == 0 else [])
+            )
             inst = np.where(labels == 10, 5, 0)
-            write_velodyne(root / "velodyne" / f"{fid}.bin",
-                           np.column_stack([pts, np.zeros(len(pts))]).astype(np.float32))
+            write_velodyne(
+                root / "velodyne" / f"{fid}.bin", np.column_stack([pts, np.zeros(len(pts))]).astype(np.float32)
+            )
             write_calib(root / "calib" / f"{fid}.txt", calib)
             if not (drop_pose and n == 4):
                 write_pose(root / "poses" / f"{fid}.txt", pose)

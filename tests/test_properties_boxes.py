@@ -1,5 +1,5 @@
-"""Property-based tests (hypothesis) of rote.boxes and the box ops of
-rote.ops against the references of tests/_references.py: shapely polygons
+"""Property-based tests (hypothesis) of rote.geometry.boxes and the box ops of
+rote.geometry.ops against the references of tests/_references.py: shapely polygons
 for rotated IoU (BEV and 3D), the point-in-box rule written out in numpy,
 and a plain greedy NMS loop.
 
@@ -21,14 +21,21 @@ import pytest
 hypothesis = pytest.importorskip("hypothesis")
 pytest.importorskip("shapely")
 import torch  # noqa: E402
+from _references import (  # noqa: E402
+    ref_box_iou,
+    ref_inside,  # noqa: E402
+    ref_matrix,
+    ref_nms,
+    ref_points_in_boxes,
+    ref_rect_iou,
+    ref_roi_pool,
+)
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 from hypothesis.extra import numpy as hnp  # noqa: E402
 
-from rote import boxes as B  # noqa: E402
-from rote import ops  # noqa: E402
-from _references import ref_box_iou, ref_matrix, ref_nms, ref_points_in_boxes, ref_rect_iou, ref_roi_pool  # noqa: E402
-from _references import ref_inside  # noqa: E402
+from rote.geometry import boxes as B  # noqa: E402
+from rote.geometry import ops  # noqa: E402
 
 
 def examples(share: float):
@@ -51,8 +58,17 @@ def box_sets(draw, min_size=0, max_size=12, spread_far=False):
     n = draw(st.integers(min_size, max_size))
     rows = []
     for _ in range(n):
-        rows.append([draw(centres), draw(centres), draw(st.sampled_from([0.0, 0.5]) | st.floats(-1, 1)),
-                     draw(sizes), draw(sizes), draw(sizes), draw(headings)])
+        rows.append(
+            [
+                draw(centres),
+                draw(centres),
+                draw(st.sampled_from([0.0, 0.5]) | st.floats(-1, 1)),
+                draw(sizes),
+                draw(sizes),
+                draw(sizes),
+                draw(headings),
+            ]
+        )
     b = np.array(rows, dtype=np.float64).reshape(-1, 7)
     if n >= 2 and draw(st.booleans()):
         i, j = draw(st.integers(0, n - 1)), draw(st.integers(0, n - 1))
@@ -120,14 +136,23 @@ def points_and_boxes(draw):
     boxes = draw(box_sets(max_size=8))
     offset = np.array([draw(st.sampled_from([0.0, 1e4, -1e6])), draw(st.sampled_from([0.0, 1e4, 1e6])), 0.0])
     n = draw(st.integers(0, 60))
-    pts = draw(hnp.arrays(np.float64, (n, 3), elements=st.sampled_from([0.0, 0.5, 1.0, -1.0, 2.0, -2.0])
-                          | st.floats(-8.0, 8.0)))
+    pts = draw(
+        hnp.arrays(
+            np.float64, (n, 3), elements=st.sampled_from([0.0, 0.5, 1.0, -1.0, 2.0, -2.0]) | st.floats(-8.0, 8.0)
+        )
+    )
     # Points on the faces (and corners) of the boxes, in the boxes' own axes.
     face = []
     for x, y, z, dx, dy, dz, h in boxes:
         c, s = math.cos(h), math.sin(h)
-        for lx, ly, lz in ((dx / 2, 0, 0), (0, -dy / 2, 0), (0, 0, dz / 2), (0, 0, -dz / 2), (dx / 2, dy / 2, 0),
-                           (draw(st.floats(-1, 1)) * dx / 2, draw(st.floats(-1, 1)) * dy / 2, 0.0)):
+        for lx, ly, lz in (
+            (dx / 2, 0, 0),
+            (0, -dy / 2, 0),
+            (0, 0, dz / 2),
+            (0, 0, -dz / 2),
+            (dx / 2, dy / 2, 0),
+            (draw(st.floats(-1, 1)) * dx / 2, draw(st.floats(-1, 1)) * dy / 2, 0.0),
+        ):
             face.append([x + c * lx - s * ly, y + s * lx + c * ly, z + lz])
     pts = np.concatenate([pts, np.array(face).reshape(-1, 3)])
     boxes = boxes.copy()
@@ -157,7 +182,7 @@ def test_points_in_boxes_and_box_point_indices(setup):
 @given(points_and_boxes(), st.integers(1, 9), st.sampled_from([0.0, 0.5, 1.0]) | st.floats(0.0, 2.0))
 def test_roi_pool_indices_matches_reference(setup, num_sampled, enlarge):
     pts, boxes = setup
-    if len(pts) == 0:  # rote.ops refuses empty clouds, by name
+    if len(pts) == 0:  # rote.geometry.ops refuses empty clouds, by name
         with pytest.raises(ValueError, match="points is empty"):
             ops.roi_pool_indices(torch.from_numpy(pts), torch.from_numpy(boxes), num_sampled)
         return
@@ -166,8 +191,9 @@ def test_roi_pool_indices_matches_reference(setup, num_sampled, enlarge):
     np.testing.assert_array_equal(idx.numpy(), want_idx)
     np.testing.assert_array_equal(empty.numpy(), want_empty)
     # With a seed: a sorted subset of the points inside, of the right size.
-    ridx, rempty = ops.roi_pool_indices(torch.from_numpy(pts), torch.from_numpy(boxes), num_sampled,
-                                        enlarge=enlarge, seed=7)
+    ridx, rempty = ops.roi_pool_indices(
+        torch.from_numpy(pts), torch.from_numpy(boxes), num_sampled, enlarge=enlarge, seed=7
+    )
     np.testing.assert_array_equal(rempty.numpy(), want_empty)
     for k, box in enumerate(boxes):
         inside = np.flatnonzero(ref_inside(pts, box, enlarge))
@@ -217,7 +243,7 @@ def test_nms_matches_greedy_loop(boxes, data, mode):
     # which the contract does not fix) and the boxes are near the origin.
     if (np.abs(boxes[:, :2]) < 100).all() and not (np.abs(iou - thr) < 1e-9).any():
         assert got.tolist() == ref_nms(boxes, scores, thr, mode == "3d")
-    # rote.ops.nms: the same on tensors (float32 boxes, BEV).
+    # rote.geometry.ops.nms: the same on tensors (float32 boxes, BEV).
     if mode == "bev":
         b32 = torch.from_numpy(boxes).float()
         want32 = B.nms(b32.double().numpy(), scores, thr, mode="bev")
@@ -244,11 +270,15 @@ def test_non_finite_inputs_are_refused(setup, bad, data):
     bad_scores = scores.copy()
     bad_scores[data.draw(st.integers(0, len(boxes) - 1))] = bad
     calls = [
-        lambda: B.points_in_boxes(pts, broken), lambda: B.points_in_boxes(bad_pts, boxes),
-        lambda: B.box_point_indices(pts, broken), lambda: B.box_point_indices(bad_pts, boxes),
-        lambda: B.iou_bev(broken, boxes), lambda: B.iou_3d(boxes, broken),
+        lambda: B.points_in_boxes(pts, broken),
+        lambda: B.points_in_boxes(bad_pts, boxes),
+        lambda: B.box_point_indices(pts, broken),
+        lambda: B.box_point_indices(bad_pts, boxes),
+        lambda: B.iou_bev(broken, boxes),
+        lambda: B.iou_3d(boxes, broken),
         lambda: B.rotated_iou_2d(rects_of(broken), rects_of(boxes)),
-        lambda: B.nms(broken, scores, 0.5), lambda: B.nms(boxes, bad_scores, 0.5),
+        lambda: B.nms(broken, scores, 0.5),
+        lambda: B.nms(boxes, bad_scores, 0.5),
         lambda: ops.nms(torch.from_numpy(broken), torch.from_numpy(scores), 0.5),
         lambda: ops.roi_pool_indices(torch.from_numpy(bad_pts), torch.from_numpy(boxes), 4),
         lambda: ops.roi_pool_indices(torch.from_numpy(pts), torch.from_numpy(broken), 4),

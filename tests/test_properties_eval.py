@@ -22,11 +22,11 @@ import pytest
 
 hypothesis = pytest.importorskip("hypothesis")
 pytest.importorskip("shapely")
+from _references import Reference, ref_ap, to_anno  # noqa: E402
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from rote.eval import distance, kitti  # noqa: E402
-from _references import Reference, ref_ap, to_anno  # noqa: E402
 
 
 def examples(share: float):
@@ -36,8 +36,13 @@ def examples(share: float):
 
 # ------------------------------------------------------------------ KITTI
 
-SIZES = {"Car": (4.0, 1.6, 1.8), "Van": (5.0, 2.2, 2.0), "Pedestrian": (0.8, 1.8, 0.6),
-         "Person_sitting": (0.8, 1.2, 0.6), "Cyclist": (1.8, 1.7, 0.6)}
+SIZES = {
+    "Car": (4.0, 1.6, 1.8),
+    "Van": (5.0, 2.2, 2.0),
+    "Pedestrian": (0.8, 1.8, 0.6),
+    "Person_sitting": (0.8, 1.2, 0.6),
+    "Cyclist": (1.8, 1.7, 0.6),
+}
 GT_NAMES = ["Car", "Car", "Pedestrian", "Cyclist", "Van", "Person_sitting", "DontCare"]
 STRICT = {"car": 0.7, "pedestrian": 0.5, "cyclist": 0.5}
 LOOSE_3D = {"car": 0.5, "pedestrian": 0.25, "cyclist": 0.25}
@@ -49,17 +54,30 @@ def kitti_object(draw):
     name = draw(st.sampled_from(GT_NAMES))
     x1, y1 = draw(st.floats(0, 1100)), draw(st.floats(100, 250))
     if name == "DontCare":
-        return dict(name=name, trunc=-1.0, occ=-1.0, alpha=-10.0,
-                    bbox=[x1, y1, x1 + draw(st.floats(10, 120)), y1 + draw(st.floats(10, 80))],
-                    dims=[-1.0, -1.0, -1.0], loc=[-1000.0, -1000.0, -1000.0], ry=-10.0)
+        return dict(
+            name=name,
+            trunc=-1.0,
+            occ=-1.0,
+            alpha=-10.0,
+            bbox=[x1, y1, x1 + draw(st.floats(10, 120)), y1 + draw(st.floats(10, 80))],
+            dims=[-1.0, -1.0, -1.0],
+            loc=[-1000.0, -1000.0, -1000.0],
+            ry=-10.0,
+        )
     scale = draw(st.sampled_from([1.0]) | st.floats(0.85, 1.15))
     l, h, w = (v * scale for v in SIZES[name])
     z = draw(st.sampled_from([30.0, 50.0, 80.0]) | st.floats(2.0, 85.0))
     bh = draw(st.sampled_from([25.0, 40.0]) | st.floats(8.0, 150.0))
-    return dict(name=name, trunc=draw(st.sampled_from([0.0, 0.15, 0.3, 0.5, 0.7])), occ=float(draw(st.integers(0, 3))),
-                alpha=draw(st.floats(-math.pi, math.pi)), bbox=[x1, y1, x1 + bh * draw(st.floats(0.5, 2.0)), y1 + bh],
-                dims=[l, h, w], loc=[draw(st.floats(-0.6, 0.6)) * z, draw(st.floats(1.2, 2.0)), z],
-                ry=draw(st.sampled_from([0.0, math.pi / 2]) | st.floats(-math.pi, math.pi)))
+    return dict(
+        name=name,
+        trunc=draw(st.sampled_from([0.0, 0.15, 0.3, 0.5, 0.7])),
+        occ=float(draw(st.integers(0, 3))),
+        alpha=draw(st.floats(-math.pi, math.pi)),
+        bbox=[x1, y1, x1 + bh * draw(st.floats(0.5, 2.0)), y1 + bh],
+        dims=[l, h, w],
+        loc=[draw(st.floats(-0.6, 0.6)) * z, draw(st.floats(1.2, 2.0)), z],
+        ry=draw(st.sampled_from([0.0, math.pi / 2]) | st.floats(-math.pi, math.pi)),
+    )
 
 
 @st.composite
@@ -68,9 +86,15 @@ def kitti_detection(draw, gt):
     name = gt["name"] if draw(st.integers(0, 5)) else draw(st.sampled_from(["Car", "Pedestrian", "Cyclist"]))
     loc = [v + jitter * draw(st.floats(-1, 1)) for v in gt["loc"]]
     bbox = [v + 10 * jitter * draw(st.floats(-1, 1)) for v in gt["bbox"]]
-    return dict(name=name, alpha=gt["alpha"] + jitter * draw(st.floats(-1, 1)), bbox=bbox,
-                dims=[v * (1 + jitter * draw(st.floats(-0.2, 0.2))) for v in gt["dims"]], loc=loc,
-                ry=gt["ry"] + jitter * draw(st.floats(-1, 1)), score=draw(kitti_scores))
+    return dict(
+        name=name,
+        alpha=gt["alpha"] + jitter * draw(st.floats(-1, 1)),
+        bbox=bbox,
+        dims=[v * (1 + jitter * draw(st.floats(-0.2, 0.2))) for v in gt["dims"]],
+        loc=loc,
+        ry=gt["ry"] + jitter * draw(st.floats(-1, 1)),
+        score=draw(kitti_scores),
+    )
 
 
 @st.composite
@@ -88,8 +112,9 @@ def kitti_scenes(draw, max_scans=4, max_objects=5):
                     det.append(dict(det[-1], score=draw(kitti_scores)))  # a duplicate detection
         for fp in draw(st.lists(kitti_object(), max_size=2)):  # false positives
             if fp["name"] != "DontCare":
-                det.append(dict(fp, name=draw(st.sampled_from(["Car", "Pedestrian", "Cyclist"])),
-                                score=draw(kitti_scores)))
+                det.append(
+                    dict(fp, name=draw(st.sampled_from(["Car", "Pedestrian", "Cyclist"])), score=draw(kitti_scores))
+                )
         gts.append(to_anno(rows, False))
         dts.append(to_anno(det, True))
     return gts, dts
@@ -146,8 +171,12 @@ def test_kitti_range_ap_matches_reference(scenes, cls, convention):
 
 
 @examples(0.1)
-@given(kitti_scenes(max_scans=2), st.sampled_from(["location", "dimensions", "rotation_y", "bbox", "score"]),
-       st.sampled_from([np.nan, np.inf, -np.inf]), st.data())
+@given(
+    kitti_scenes(max_scans=2),
+    st.sampled_from(["location", "dimensions", "rotation_y", "bbox", "score"]),
+    st.sampled_from([np.nan, np.inf, -np.inf]),
+    st.data(),
+)
 def test_kitti_refuses_non_finite_values(scenes, field, bad, data):
     gts, dts = scenes
     k = [i for i, d in enumerate(dts) if len(d["name"])]
@@ -175,15 +204,23 @@ def distance_scenes(draw, max_scans=4, max_boxes=6):
     for _ in range(draw(st.integers(1, max_scans))):
         n = draw(st.integers(0, max_boxes))
         names = [draw(st.sampled_from(DIST_CLASSES + ["Truck"])) for _ in range(n)]
-        xy = [draw(st.sampled_from(ON_BOUNDARIES) | st.tuples(half_metres, half_metres)
-                   | st.tuples(st.floats(-70, 70), st.floats(-70, 70))) for _ in range(n)]
+        xy = [
+            draw(
+                st.sampled_from(ON_BOUNDARIES)
+                | st.tuples(half_metres, half_metres)
+                | st.tuples(st.floats(-70, 70), st.floats(-70, 70))
+            )
+            for _ in range(n)
+        ]
         boxes = np.array([[x, y, 0.0, 4.0, 2.0, 1.5, 0.0] for x, y in xy]).reshape(-1, 7)
         gt.append({"name": np.array(names, dtype="<U16"), "boxes_lidar": boxes})
         dnames, dboxes, scores = [], [], []
         for i in range(n):
             if draw(st.integers(0, 4)):
-                step = draw(st.sampled_from([(0.0, 0.0), (0.5, 0.0), (1.0, 0.0), (0.0, 2.0), (4.0, 0.0), (1.5, 2.0)])
-                            | st.tuples(st.floats(-3, 3), st.floats(-3, 3)))
+                step = draw(
+                    st.sampled_from([(0.0, 0.0), (0.5, 0.0), (1.0, 0.0), (0.0, 2.0), (4.0, 0.0), (1.5, 2.0)])
+                    | st.tuples(st.floats(-3, 3), st.floats(-3, 3))
+                )
                 dnames.append(names[i] if draw(st.integers(0, 5)) else draw(st.sampled_from(DIST_CLASSES)))
                 dboxes.append([xy[i][0] + step[0], xy[i][1] + step[1], 0.0, 4.0, 2.0, 1.5, 0.0])
                 scores.append(draw(st.sampled_from([0.5, 0.8, 0.1]) | st.floats(0, 1)))
@@ -192,8 +229,13 @@ def distance_scenes(draw, max_scans=4, max_boxes=6):
             dnames.append(draw(st.sampled_from(DIST_CLASSES)))
             dboxes.append([x, y, 0.0, 1.0, 1.0, 1.0, 0.0])
             scores.append(draw(st.sampled_from([0.5, 0.8]) | st.floats(0, 1)))
-        dt.append({"name": np.array(dnames, dtype="<U16"), "boxes_lidar": np.array(dboxes).reshape(-1, 7),
-                   "score": np.array(scores, dtype=float)})
+        dt.append(
+            {
+                "name": np.array(dnames, dtype="<U16"),
+                "boxes_lidar": np.array(dboxes).reshape(-1, 7),
+                "score": np.array(scores, dtype=float),
+            }
+        )
     return gt, dt
 
 

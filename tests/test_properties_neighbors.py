@@ -20,16 +20,25 @@ import numpy as np
 import pytest
 
 hypothesis = pytest.importorskip("hypothesis")
+import torch  # noqa: E402
+from _references import (  # noqa: E402  # noqa: E402
+    ref_ball_query,
+    ref_counts,
+    ref_entropy,
+    ref_fps,
+    ref_knn,
+    ref_lists,
+    ref_three_nn,
+    ref_transform,
+    ref_voxel,
+    ref_within,
+)
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 from hypothesis.extra import numpy as hnp  # noqa: E402
 
-import torch  # noqa: E402
-
 import rote  # noqa: E402
-from rote import ops  # noqa: E402
-from _references import ref_counts, ref_entropy, ref_knn, ref_lists, ref_transform, ref_voxel, ref_within  # noqa: E402
-from _references import ref_ball_query, ref_fps, ref_three_nn  # noqa: E402
+from rote.geometry import ops  # noqa: E402
 
 
 def examples(share: float):
@@ -173,7 +182,8 @@ def test_ppscore_counts_and_scores(setup):
 
 
 count_matrices = st.tuples(st.integers(0, 30), st.integers(2, 6)).flatmap(
-    lambda shape: hnp.arrays(np.int64, shape, elements=st.sampled_from([0, 1, 2, 7]) | st.integers(0, 2**31 - 1)))
+    lambda shape: hnp.arrays(np.int64, shape, elements=st.sampled_from([0, 1, 2, 7]) | st.integers(0, 2**31 - 1))
+)
 
 
 @examples(0.3)
@@ -197,7 +207,7 @@ def test_ppscore_needs_two_traversals(setup):
             rote.compute_ppscore(q, travs, r)
 
 
-# ------------------------------------------------------------------ rote.ops point ops
+# ------------------------------------------------------------------ rote.geometry.ops point ops
 
 
 @examples(0.3)
@@ -240,19 +250,31 @@ def test_non_finite_coordinates_are_refused(setup, bad, where, data):
     if data.draw(st.booleans()):
         target = target.astype(np.float64)
     if where == "points":
-        calls = [lambda: rote.RadiusGrid(target, r), lambda: rote.KDTree(target),
-                 lambda: rote.TraversalIndex([target, q], r), lambda: rote.compute_ppscore(q, [q, target], r),
-                 lambda: ops.furthest_point_sample(torch.from_numpy(target), 1),
-                 lambda: ops.ball_query(torch.from_numpy(target), torch.zeros(1, 3), r, 2),
-                 lambda: ops.three_nn(torch.zeros(1, 3), torch.from_numpy(target))]
+        calls = [
+            lambda: rote.RadiusGrid(target, r),
+            lambda: rote.KDTree(target),
+            lambda: rote.TraversalIndex([target, q], r),
+            lambda: rote.compute_ppscore(q, [q, target], r),
+            lambda: ops.furthest_point_sample(torch.from_numpy(target), 1),
+            lambda: ops.ball_query(torch.from_numpy(target), torch.zeros(1, 3), r, 2),
+            lambda: ops.three_nn(torch.zeros(1, 3), torch.from_numpy(target)),
+        ]
     else:
         grid, tree, index = rote.RadiusGrid(p, r), rote.KDTree(p), rote.TraversalIndex([p, p], r)
-        calls = [lambda: grid.count(target), lambda: grid.search(target), lambda: tree.count_radius(target, r),
-                 lambda: tree.knn(target, 2), lambda: index.counts(target), lambda: index.ppscore(target),
-                 lambda: rote.compute_ppscore(target, [p, p], r)]
+        calls = [
+            lambda: grid.count(target),
+            lambda: grid.search(target),
+            lambda: tree.count_radius(target, r),
+            lambda: tree.knn(target, 2),
+            lambda: index.counts(target),
+            lambda: index.ppscore(target),
+            lambda: rote.compute_ppscore(target, [p, p], r),
+        ]
         if len(p):
-            calls += [lambda: ops.ball_query(torch.from_numpy(p), torch.from_numpy(target), r, 2),
-                      lambda: ops.three_nn(torch.from_numpy(target), torch.from_numpy(p))]
+            calls += [
+                lambda: ops.ball_query(torch.from_numpy(p), torch.from_numpy(target), r, 2),
+                lambda: ops.three_nn(torch.from_numpy(target), torch.from_numpy(p)),
+            ]
     for call in calls:
         with pytest.raises(ValueError, match="non-finite"):
             call()
@@ -317,8 +339,9 @@ def test_aggregate_traversal_matches_reference(setup, voxel):
     assert got.dtype == np.float32 and got.shape == want.shape
     np.testing.assert_allclose(got, want, rtol=0, atol=ATOL)
     if voxel is not None:
-        vox = rote.aggregate_traversal(frames, poses, ref, max_range=max_range, ego_box=ego_box, voxel_size=voxel,
-                                       num_threads=1)
+        vox = rote.aggregate_traversal(
+            frames, poses, ref, max_range=max_range, ego_box=ego_box, voxel_size=voxel, num_threads=1
+        )
         cent, _, vid = ref_voxel(got, voxel)
         # The voxel of a point within rounding distance of a voxel face is
         # not defined by the contract either: compare only when none is.

@@ -25,10 +25,10 @@ import torch  # noqa: E402
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 from hypothesis.extra import numpy as hnp  # noqa: E402
-
-from rote import sparse  # noqa: E402
-from rote.sparse import SparseConv3d, SparseTensor, SubMConv3d  # noqa: E402
 from test_sparse import DT, check_inverse, check_strided, check_subm, check_voxelize  # noqa: E402
+
+from rote.geometry import sparse  # noqa: E402
+from rote.geometry.sparse import SparseConv3d, SparseTensor, SubMConv3d  # noqa: E402
 
 
 def examples(share: float):
@@ -90,8 +90,9 @@ def site_sets(draw, max_side=5):
     elif how == "empty":
         flat = np.zeros(0, np.int64)
     else:
-        flat = draw(hnp.arrays(np.int64, st.integers(1, min(cells, 40)), elements=st.integers(0, cells - 1),
-                               unique=True))
+        flat = draw(
+            hnp.arrays(np.int64, st.integers(1, min(cells, 40)), elements=st.integers(0, cells - 1), unique=True)
+        )
     b, rest = np.divmod(flat, math.prod(shape))
     z, rest = np.divmod(rest, shape[1] * shape[2])
     y, x = np.divmod(rest, shape[2])
@@ -135,15 +136,20 @@ def test_strided_and_inverse_rule_books_match_dense_conv(sites, kernel, stride, 
         return
     if len(idx) == 0:
         y = SparseConv3d(2, 2, kernel, stride, padding).to(DT)(
-            SparseTensor(torch.zeros((0, 2), dtype=DT), idx, shape, batch))
+            SparseTensor(torch.zeros((0, 2), dtype=DT), idx, shape, batch)
+        )
         assert y.features.shape == (0, 2) and y.indices.shape == (0, 4)
         return
     y = SparseConv3d(2, 2, kernel, stride, padding).to(DT)(
-        SparseTensor(torch.ones((len(idx), 2), dtype=DT), idx, shape, batch))
+        SparseTensor(torch.ones((len(idx), 2), dtype=DT), idx, shape, batch)
+    )
     if len(y.indices) == 0:  # no input reaches an output cell (stride skips them): dense conv is 0 too
         dense = torch.nn.functional.conv3d(
             SparseTensor(torch.ones((len(idx), 1), dtype=DT), idx, shape, batch).to_dense(),
-            torch.ones((1, 1, *kernel), dtype=DT), stride=stride, padding=padding)
+            torch.ones((1, 1, *kernel), dtype=DT),
+            stride=stride,
+            padding=padding,
+        )
         assert torch.count_nonzero(dense) == 0
         return
     check_strided(idx, shape, batch, kernel, stride, padding, cin=2, cout=2, seed=seed)

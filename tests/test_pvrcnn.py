@@ -8,13 +8,13 @@ import math
 import numpy as np
 import pytest
 import torch
+from _scenes import toy_scene
 
-from rote.boxes import iou_bev
+from rote.geometry.boxes import iou_bev
 from rote.models import PVRCNN, load_pvrcnn_config
 from rote.models.pvrcnn import LOSS_KEYS
 from rote.models.pvrcnn_anchor import ResidualCoder, assign_class, make_anchors
 from rote.models.pvrcnn_parts import bev_interpolate, roi_grid_points, voxel_centres
-from _scenes import toy_scene
 
 
 def tiny_config():
@@ -41,8 +41,18 @@ def tiny_config():
 
 def scene(batch=2, n=720, seed=0):
     """Ground clutter plus two cars and a pedestrian made of points (B, n, 3)."""
-    return toy_scene([[10.0, 2.0, -0.9, 3.9, 1.6, 1.5, 0.4, 1], [18.0, -6.0, -0.9, 4.2, 1.7, 1.6, -1.2, 1],
-                      [6.0, -3.0, -0.8, 0.8, 0.6, 1.7, 0.0, 2]], [25.0, 25.0, 0.2], [0.0, -12.5, -1.7], batch, n, seed)
+    return toy_scene(
+        [
+            [10.0, 2.0, -0.9, 3.9, 1.6, 1.5, 0.4, 1],
+            [18.0, -6.0, -0.9, 4.2, 1.7, 1.6, -1.2, 1],
+            [6.0, -3.0, -0.8, 0.8, 0.6, 1.7, 0.0, 2],
+        ],
+        [25.0, 25.0, 0.2],
+        [0.0, -12.5, -1.7],
+        batch,
+        n,
+        seed,
+    )
 
 
 # --------------------------------------------------------------------------- configs
@@ -113,7 +123,7 @@ def slow_assign(anchors, gt, matched, unmatched):
     n, g = len(anchors), len(gt)
     if g == 0:
         return np.zeros(n, np.int64), np.full(n, -1, np.int64)
-    iou = np.array([[iou_bev(anchors[i:i + 1], gt[j:j + 1])[0, 0] for j in range(g)] for i in range(n)])
+    iou = np.array([[iou_bev(anchors[i : i + 1], gt[j : j + 1])[0, 0] for j in range(g)] for i in range(n)])
     labels, index = np.full(n, -1, np.int64), np.full(n, -1, np.int64)
     for i in range(n):
         best = int(np.argmax(iou[i]))
@@ -127,13 +137,27 @@ def slow_assign(anchors, gt, matched, unmatched):
 
 def test_anchor_assignment_matches_direct_implementation():
     rng = np.random.default_rng(3)
-    anchors = make_anchors([{"size": [3.9, 1.6, 1.56], "bottom": -1.78}], [0.0, 1.57],
-                           [0.0, -8.0, -3.0, 16.0, 8.0, 1.0], 9, 9).reshape(-1, 7).double().numpy()
+    anchors = (
+        make_anchors(
+            [{"size": [3.9, 1.6, 1.56], "bottom": -1.78}], [0.0, 1.57], [0.0, -8.0, -3.0, 16.0, 8.0, 1.0], 9, 9
+        )
+        .reshape(-1, 7)
+        .double()
+        .numpy()
+    )
     for trial in range(6):
         g = trial % 4
-        gt = np.column_stack([rng.uniform(0, 16, g), rng.uniform(-8, 8, g), rng.uniform(-1.5, -0.5, g),
-                              rng.uniform(1.5, 5, g), rng.uniform(1, 2.5, g), rng.uniform(1, 2, g),
-                              rng.uniform(-np.pi, np.pi, g)])
+        gt = np.column_stack(
+            [
+                rng.uniform(0, 16, g),
+                rng.uniform(-8, 8, g),
+                rng.uniform(-1.5, -0.5, g),
+                rng.uniform(1.5, 5, g),
+                rng.uniform(1, 2.5, g),
+                rng.uniform(1, 2, g),
+                rng.uniform(-np.pi, np.pi, g),
+            ]
+        )
         if trial == 5:  # a box far from every anchor forces none
             gt = np.vstack([gt, [100.0, 100.0, 0.0, 1.0, 1.0, 1.0, 0.0]])
         fast = assign_class(anchors, gt, 0.6, 0.45)
@@ -148,9 +172,18 @@ def test_head_targets_per_class_match_direct_implementation():
     head = PVRCNN(tiny_config()).anchor_head
     rng = np.random.default_rng(5)
     k = 6
-    gt = np.column_stack([rng.uniform(0, 25, k), rng.uniform(-12, 12, k), rng.uniform(-1.5, -0.5, k),
-                          rng.uniform(0.6, 4.5, k), rng.uniform(0.5, 2.0, k), rng.uniform(1, 2, k),
-                          rng.uniform(-np.pi, np.pi, k), [1, 1, 2, 3, 3, 0]])  # the last row is padding
+    gt = np.column_stack(
+        [
+            rng.uniform(0, 25, k),
+            rng.uniform(-12, 12, k),
+            rng.uniform(-1.5, -0.5, k),
+            rng.uniform(0.6, 4.5, k),
+            rng.uniform(0.5, 2.0, k),
+            rng.uniform(1, 2, k),
+            rng.uniform(-np.pi, np.pi, k),
+            [1, 1, 2, 3, 3, 0],
+        ]
+    )  # the last row is padding
     labels, targets, matched = head.assign_targets(torch.tensor(gt[None], dtype=torch.float32))
     anchors = head.anchors.reshape(-1, 7)
     cls_of = head.anchor_class().numpy()
@@ -169,10 +202,14 @@ def test_head_targets_per_class_match_direct_implementation():
 
 def test_residual_coder_round_trip_and_direction():
     rng = np.random.default_rng(0)
-    anchors = torch.tensor(np.column_stack([rng.uniform(0, 10, (20, 3)), rng.uniform(0.5, 4, (20, 3)),
-                                            rng.choice([0.0, 1.57], 20)]), dtype=torch.float32)
-    boxes = torch.tensor(np.column_stack([rng.uniform(0, 10, (20, 3)), rng.uniform(0.5, 4, (20, 3)),
-                                          rng.uniform(-3, 3, 20)]), dtype=torch.float32)
+    anchors = torch.tensor(
+        np.column_stack([rng.uniform(0, 10, (20, 3)), rng.uniform(0.5, 4, (20, 3)), rng.choice([0.0, 1.57], 20)]),
+        dtype=torch.float32,
+    )
+    boxes = torch.tensor(
+        np.column_stack([rng.uniform(0, 10, (20, 3)), rng.uniform(0.5, 4, (20, 3)), rng.uniform(-3, 3, 20)]),
+        dtype=torch.float32,
+    )
     back = ResidualCoder.decode(ResidualCoder.encode(boxes, anchors), anchors)
     torch.testing.assert_close(back, boxes, atol=1e-4, rtol=1e-4)
     # The direction bin picks the heading among theta and theta + pi.
@@ -207,8 +244,7 @@ def test_bev_interpolation_voxel_centres_and_grid_points():
     out = bev_interpolate(bev, centres, 4, size, rng)
     torch.testing.assert_close(out, torch.tensor([[0.0, 0.0], [1.0, 2.0], [1.5, 2.5], [3.0, 3.0]]))
     idx = torch.tensor([[0, 0, 0, 0], [0, 3, 2, 1]], dtype=torch.int32)  # (batch, z, y, x)
-    torch.testing.assert_close(voxel_centres(idx, 2, size, rng),
-                               torch.tensor([[0.5, -3.5, -2.75], [1.5, -1.5, -1.25]]))
+    torch.testing.assert_close(voxel_centres(idx, 2, size, rng), torch.tensor([[0.5, -3.5, -2.75], [1.5, -1.5, -1.25]]))
     roi = torch.tensor([[5.0, 1.0, 0.0, 4.0, 2.0, 1.0, math.pi / 2]])
     grid = roi_grid_points(roi, 2)[0]
     assert grid.shape == (8, 3)

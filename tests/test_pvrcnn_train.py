@@ -14,10 +14,10 @@ import yaml
 from test_pvrcnn import scene
 from test_pvrcnn import tiny_config as tiny_pvrcnn_config
 
-from rote.cli import main
+from rote.apps.cli import main
 from rote.data import KittiDataset
-from rote.io import load_detections
-from rote.jobs.ppscore import run_ppscore_job
+from rote.data.detections import load_detections
+from rote.method.ppscore_job import run_ppscore_job
 from rote.models import PVRCNN, PointRCNN, get_detector, load_checkpoint, load_model, load_pvrcnn_config
 from rote.models.detectors import resolve_detector
 from rote.sim import get_preset, simulate
@@ -41,8 +41,14 @@ def world(tmp_path_factory):
     scans: sparse convolutions are PV-RCNN's slow part on a CPU), with three
     traversals and PP-scores: the source and the target of the adaptation test."""
     p = get_preset("kitti-like")
-    p = get_preset(p, route_length=60.0, traversals=3, lidar=dataclasses.replace(p.lidar, azimuth_steps=500),
-                   val_fraction=0.3, split_gap=20.0)
+    p = get_preset(
+        p,
+        route_length=60.0,
+        traversals=3,
+        lidar=dataclasses.replace(p.lidar, azimuth_steps=500),
+        val_fraction=0.3,
+        split_gap=20.0,
+    )
     root = tmp_path_factory.mktemp("pvrcnn") / "kitti"
     simulate(root, p, seed=0, workers=1, progress=False)
     run_ppscore_job(root, mode="map", progress=False, report=False)
@@ -58,8 +64,20 @@ def tiny_yaml(world):
 
 def train_args(config, world, out, *extra, detector="pvrcnn"):
     chosen = ["--detector", detector] if detector else []
-    return ["train", *chosen, "--config", str(config), "--dataset", str(world), "--out", str(out),
-            "--max-scans", "4", "--no-progress", *extra]
+    return [
+        "train",
+        *chosen,
+        "--config",
+        str(config),
+        "--dataset",
+        str(world),
+        "--out",
+        str(out),
+        "--max-scans",
+        "4",
+        "--no-progress",
+        *extra,
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -131,8 +149,15 @@ def test_pipeline_keeps_every_point_and_pads_out_of_range(world):
 
 
 def test_train_writes_pvrcnn_artefacts(trained):
-    for name in ("config.yaml", "log.jsonl", "model.pt", "losses.png", "gt_database.pkl",
-                 "checkpoints/epoch_001.pt", "checkpoints/epoch_002.pt"):
+    for name in (
+        "config.yaml",
+        "log.jsonl",
+        "model.pt",
+        "losses.png",
+        "gt_database.pkl",
+        "checkpoints/epoch_001.pt",
+        "checkpoints/epoch_002.pt",
+    ):
         assert (trained / name).is_file(), name
     assert load_pvrcnn_config(str(trained / "config.yaml")) == tiny_config()
     recs = [json.loads(line) for line in (trained / "log.jsonl").read_text().splitlines()]
@@ -164,8 +189,23 @@ def test_resume_after_a_crash_gives_the_same_model(trained, world, tiny_yaml, tm
 
 def test_predict_writes_openpcdet_results(trained, world, tmp_path, capsys):
     out = tmp_path / "result.pkl"
-    assert main(["predict", "--ckpt", str(trained / "model.pt"), "--dataset", str(world), "--split", "val",
-                 "--out", str(out), "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "predict",
+                "--ckpt",
+                str(trained / "model.pt"),
+                "--dataset",
+                str(world),
+                "--split",
+                "val",
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     dets = load_detections(out)
     assert [d["frame_id"] for d in dets] == KittiDataset(world, "val").frame_ids
     assert sum(len(d["name"]) for d in dets) > 0
@@ -198,8 +238,21 @@ def test_train_errors(world, tiny_yaml, tmp_path, capsys):
 
 
 def adapt_args(ckpt, target, out, *extra):
-    return ["adapt", "--source-ckpt", str(ckpt), "--target", str(target), "--out", str(out), "--max-scans", "4",
-            "--rounds", "1", "--no-progress", *extra]
+    return [
+        "adapt",
+        "--source-ckpt",
+        str(ckpt),
+        "--target",
+        str(target),
+        "--out",
+        str(out),
+        "--max-scans",
+        "4",
+        "--rounds",
+        "1",
+        "--no-progress",
+        *extra,
+    ]
 
 
 def test_adapt_rote_da_is_pof_and_fbf_without_fbs(trained, world, tmp_path):

@@ -1,4 +1,4 @@
-"""rote.refine: FB-F and PO-F against slow direct implementations, edge
+"""rote.method.refine: FB-F and PO-F against slow direct implementations, edge
 cases, and refine() / `rote refine` on a small simulated lyft-like world
 with the simulated noisy detector."""
 
@@ -11,10 +11,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rote.refine import (KITTI_COUNTS, KITTI_SCENES, class_caps, fb_filter, fb_percentiles, po_filter, po_masks,
-                         refine)
-
 import rote
+from rote.method.refine import (
+    KITTI_COUNTS,
+    KITTI_SCENES,
+    class_caps,
+    fb_filter,
+    fb_percentiles,
+    po_filter,
+    po_masks,
+    refine,
+)
 
 # Where the imported rote lives (the installed package in CI): subprocesses
 # must import the same one.
@@ -47,9 +54,16 @@ def _fb_direct(points, tau, boxes, percentile, threshold, assignment):
 
 def _random_scan(rng, n_points=3000, n_boxes=40):
     pts = np.column_stack([rng.uniform(-30, 30, (n_points, 2)), rng.uniform(-2, 1, n_points)]).astype(np.float32)
-    boxes = np.column_stack([rng.uniform(-28, 28, (n_boxes, 2)), rng.uniform(-1.5, 0.5, n_boxes),
-                             rng.uniform(0.5, 6, n_boxes), rng.uniform(0.5, 3, n_boxes), rng.uniform(0.5, 2, n_boxes),
-                             rng.uniform(-np.pi, np.pi, n_boxes)])
+    boxes = np.column_stack(
+        [
+            rng.uniform(-28, 28, (n_boxes, 2)),
+            rng.uniform(-1.5, 0.5, n_boxes),
+            rng.uniform(0.5, 6, n_boxes),
+            rng.uniform(0.5, 3, n_boxes),
+            rng.uniform(0.5, 2, n_boxes),
+            rng.uniform(-np.pi, np.pi, n_boxes),
+        ]
+    )
     # PP-scores with spatial structure so that boxes land on both sides of the threshold.
     tau = (0.5 + 0.5 * np.sin(pts[:, 0] / 4) * np.cos(pts[:, 1] / 5)).astype(np.float32)
     tau = np.clip(tau + rng.normal(0, 0.1, n_points).astype(np.float32), 0, 1)
@@ -106,15 +120,18 @@ def test_fb_filter_edge_cases():
     assert fb_filter(np.zeros((0, 3)), np.zeros(0), box).tolist() == [False]
 
 
-@pytest.mark.parametrize("kwargs, msg", [
-    (dict(ppscore=np.array([0.1, np.nan, 0.2])), "non-finite PP-score"),
-    (dict(ppscore=np.array([0.1, 0.2])), "one PP-score per point"),
-    (dict(percentile=120), "percentile"),
-    (dict(threshold=float("nan")), "threshold"),
-    (dict(assignment="best"), "assignment"),
-    (dict(boxes=[[0, 0, 0, 1, 1]]), "shape"),
-    (dict(points=np.array([[np.inf, 0, 0], [0, 0, 0], [1, 1, 1]])), "non-finite"),
-])
+@pytest.mark.parametrize(
+    "kwargs, msg",
+    [
+        (dict(ppscore=np.array([0.1, np.nan, 0.2])), "non-finite PP-score"),
+        (dict(ppscore=np.array([0.1, 0.2])), "one PP-score per point"),
+        (dict(percentile=120), "percentile"),
+        (dict(threshold=float("nan")), "threshold"),
+        (dict(assignment="best"), "assignment"),
+        (dict(boxes=[[0, 0, 0, 1, 1]]), "shape"),
+        (dict(points=np.array([[np.inf, 0, 0], [0, 0, 0], [1, 1, 1]])), "non-finite"),
+    ],
+)
 def test_fb_filter_bad_input(kwargs, msg):
     args = dict(points=np.zeros((3, 3)), ppscore=np.zeros(3), boxes=[[0, 0, 0, 1, 1, 1, 0]])
     args.update(kwargs)
@@ -132,9 +149,14 @@ def test_class_caps():
     assert caps == {"Car": 15291, "Pedestrian": 2350, "Cyclist": 781}  # 0.333 * 3.8677 * 11873 = 15291.8, ...
     assert class_caps({"Car": 100}, 10, 7, beta=0.5) == {"Car": 35}
     assert class_caps({"Car": 100, "Truck": 0}, 10, 0) == {"Car": 0, "Truck": 0}
-    for bad in (dict(target_scenes=None), dict(target_scenes=-1), dict(target_scenes=5, beta=-0.1),
-                dict(target_scenes=5, source_scenes=0), dict(target_scenes=5, source_counts={"Car": -3}),
-                dict(target_scenes=5, source_counts=[1, 2])):
+    for bad in (
+        dict(target_scenes=None),
+        dict(target_scenes=-1),
+        dict(target_scenes=5, beta=-0.1),
+        dict(target_scenes=5, source_scenes=0),
+        dict(target_scenes=5, source_counts={"Car": -3}),
+        dict(target_scenes=5, source_counts=[1, 2]),
+    ):
         with pytest.raises(ValueError):
             class_caps(**bad)
 
@@ -146,15 +168,25 @@ def _dets(rng, n_scans, max_boxes, classes=("Car", "Pedestrian", "Cyclist", "Van
         s = rng.random(n)
         if quantise:
             s = np.round(s * 5) / 5  # many ties
-        out.append({"frame_id": f"{i:06d}", "name": np.array(classes)[rng.integers(0, len(classes), n)].astype(str),
-                    "score": s, "boxes_lidar": np.tile([0, 0, 0, 1, 1, 1, 0.0], (n, 1)), "extra": rng.random(n)})
+        out.append(
+            {
+                "frame_id": f"{i:06d}",
+                "name": np.array(classes)[rng.integers(0, len(classes), n)].astype(str),
+                "score": s,
+                "boxes_lidar": np.tile([0, 0, 0, 1, 1, 1, 0.0], (n, 1)),
+                "extra": rng.random(n),
+            }
+        )
     return out
 
 
 def _po_direct(dets, caps, rule):
     lower = {k.lower(): v for k, v in caps.items()}
-    flat = [(float(d["score"][j]), i, j, str(d["name"][j]).lower()) for i, d in enumerate(dets)
-            for j in range(len(d["name"]))]
+    flat = [
+        (float(d["score"][j]), i, j, str(d["name"][j]).lower())
+        for i, d in enumerate(dets)
+        for j in range(len(d["name"]))
+    ]
     keep = {(i, j): False for _, i, j, _ in flat}
     for c in {f[3] for f in flat}:
         items = [f for f in flat if f[3] == c]
@@ -195,10 +227,20 @@ def test_po_filter_against_direct(rule, quantise):
 
 
 def test_po_filter_ties_at_the_cap():
-    dets = [{"frame_id": "a", "name": np.array(["Car", "Car"]), "score": np.array([0.5, 0.9]),
-             "boxes_lidar": np.zeros((2, 7))},
-            {"frame_id": "b", "name": np.array(["Car", "Car", "Car"]), "score": np.array([0.5, 0.5, 0.1]),
-             "boxes_lidar": np.zeros((3, 7))}]
+    dets = [
+        {
+            "frame_id": "a",
+            "name": np.array(["Car", "Car"]),
+            "score": np.array([0.5, 0.9]),
+            "boxes_lidar": np.zeros((2, 7)),
+        },
+        {
+            "frame_id": "b",
+            "name": np.array(["Car", "Car", "Car"]),
+            "score": np.array([0.5, 0.5, 0.1]),
+            "boxes_lidar": np.zeros((3, 7)),
+        },
+    ]
     # top-k, k = 2: 0.9 and the first 0.5 in scan order (scan a, box 0).
     m = po_masks(dets, {"Car": 2})
     assert m[0].tolist() == [True, True] and m[1].tolist() == [False, False, False]
@@ -228,15 +270,22 @@ def test_po_filter_edge_cases():
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
-    from rote.jobs.ppscore import run_ppscore_job
+    from rote.data import KittiDataset
+    from rote.method.ppscore_job import run_ppscore_job
     from rote.sim import get_preset, simulate
     from rote.sim.noisy_detector import NoisyDetector
-    from rote.data import KittiDataset
 
     root = tmp_path_factory.mktemp("lyft") / "lyft"
     p = get_preset("lyft-like")
-    simulate(root, p, traversals=3, route_length=120, workers=1, progress=False,
-             lidar=dataclasses.replace(p.lidar, azimuth_steps=900))
+    simulate(
+        root,
+        p,
+        traversals=3,
+        route_length=120,
+        workers=1,
+        progress=False,
+        lidar=dataclasses.replace(p.lidar, azimuth_steps=900),
+    )
     run_ppscore_job(root, progress=False, report=False)
     ds = KittiDataset(root)
     dets = NoisyDetector(seed=0).detect_all(ds)
@@ -352,12 +401,18 @@ def test_refine_options_and_missing_ppscore(world):
     explicit = refine(dets, ds, fbf=False, caps={"Car": 5}, progress=False)
     assert sum(len(d["name"]) for d in explicit) == 5 and all((d["name"] == "Car").all() for d in explicit)
     # No detections at all: a report of zeros, scans without boxes.
-    empty = [{"frame_id": d["frame_id"], "name": np.zeros(0, "<U3"), "score": np.zeros(0),
-              "boxes_lidar": np.zeros((0, 7))} for d in dets]
+    empty = [
+        {"frame_id": d["frame_id"], "name": np.zeros(0, "<U3"), "score": np.zeros(0), "boxes_lidar": np.zeros((0, 7))}
+        for d in dets
+    ]
     res = refine(empty, ds, progress=False)
     assert len(res) == drop.report.scans_out and all(len(d["name"]) == 0 for d in res)
-    for bad, msg in ((dict(order="x"), "order"), (dict(beta=-1), "beta"), (dict(chunk_size=0), "chunk_size"),
-                     (dict(ppscore_dir="../x"), "ppscore_dir")):
+    for bad, msg in (
+        (dict(order="x"), "order"),
+        (dict(beta=-1), "beta"),
+        (dict(chunk_size=0), "chunk_size"),
+        (dict(ppscore_dir="../x"), "ppscore_dir"),
+    ):
         with pytest.raises(ValueError, match=msg):
             refine(dets, ds, progress=False, **bad)
     with pytest.raises(FileNotFoundError, match="PP-scores"):
@@ -399,14 +454,30 @@ def test_refine_bad_ppscore_file_and_resume(world, tmp_path):
 
 
 def test_cli_refine(world, tmp_path):
-    from rote.io import load_detections, save_detections
+    from rote.data.detections import load_detections, save_detections
 
     ds, dets = world
     det_path = save_detections(dets, tmp_path / "result.pkl")
     out = tmp_path / "pseudo.pkl"
-    cmd = [sys.executable, "-m", "rote", "refine", "--detections", str(det_path), "--dataset", str(ds.root),
-           "--out", str(out), "--workers", "2", "--chunk-size", "20", "--no-progress",
-           "--report-json", str(tmp_path / "rep.json")]
+    cmd = [
+        sys.executable,
+        "-m",
+        "rote",
+        "refine",
+        "--detections",
+        str(det_path),
+        "--dataset",
+        str(ds.root),
+        "--out",
+        str(out),
+        "--workers",
+        "2",
+        "--chunk-size",
+        "20",
+        "--no-progress",
+        "--report-json",
+        str(tmp_path / "rep.json"),
+    ]
     env = {"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}
     r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=240)
     assert r.returncode == 0, r.stderr
@@ -422,7 +493,7 @@ def test_cli_refine(world, tmp_path):
 
 
 def test_source_statistics_count_the_labels(world):
-    from rote.refine import source_statistics
+    from rote.method.refine import source_statistics
 
     ds = world[0] if isinstance(world, tuple) else world
     counts, scenes = source_statistics(ds)

@@ -10,10 +10,10 @@ import torch
 from test_models import tiny_config
 from test_train import tiny_world
 
-from rote.boxes import box_corners, points_in_boxes
-from rote.cli import main
+from rote.apps.cli import main
+from rote.apps.diagnose import _stretched, collect_sizes, format_size_table, summarize_sizes
 from rote.data import KittiDataset
-from rote.diagnose import _stretched, collect_sizes, format_size_table, summarize_sizes
+from rote.geometry.boxes import box_corners, points_in_boxes
 from rote.models import PointRCNN, load_config
 from rote.models.roi_head import canonical_targets, extent_histogram, random_axis_scales
 from rote.training import DetectionDataset
@@ -220,8 +220,14 @@ def test_summary_statistics_against_numpy():
     pred = true + rng.normal(0, 0.1, (n, 3))
     det = pred.copy()
     det[::4] = np.nan  # unmatched
-    rows = {"cls": np.array(["Car"] * n), "depth": rng.uniform(0, 79, n), "true": true, "gt_roi": pred,
-            "detection": det, "stretched": pred * [1.1, 1, 1]}
+    rows = {
+        "cls": np.array(["Car"] * n),
+        "depth": rng.uniform(0, 79, n),
+        "true": true,
+        "gt_roi": pred,
+        "detection": det,
+        "stretched": pred * [1.1, 1, 1],
+    }
     s = summarize_sizes(rows, ["Car", "Cyclist"])
     cell = s["Car"]["0-80"]
     assert cell["n"] == n and s["Cyclist"]["0-80"]["n"] == 0
@@ -243,7 +249,6 @@ def test_diagnose_size_command(world, tmp_path, capsys):
     assert len(rows["cls"]) == len(rows["true"]) == len(rows["stretched"]) > 0
     assert np.isfinite(rows["gt_roi"]).all()
     out = tmp_path / "size.json"
-    assert main(["diagnose", "size", str(ckpt), str(world), "--split", "val", "--json", str(out),
-                 "--no-progress"]) == 0
+    assert main(["diagnose", "size", str(ckpt), str(world), "--split", "val", "--json", str(out), "--no-progress"]) == 0
     assert "stretch" in capsys.readouterr().out and out.is_file()
     assert main(["diagnose", "size", str(tmp_path / "missing.pt"), str(world)]) == 2

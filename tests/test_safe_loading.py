@@ -1,5 +1,5 @@
 """No code from data files (issue #20): every pickle rote reads goes through
-rote.safe_pickle, which admits plain data and numpy arrays only, and
+rote.utils.safe_pickle, which admits plain data and numpy arrays only, and
 checkpoints load with torch.load(weights_only=True) unless trusted."""
 
 import os
@@ -12,15 +12,15 @@ import pytest
 import torch
 from test_models import tiny_config
 
-from rote import safe_pickle
-from rote.cli import main
-from rote.eval import io as eval_io
-from rote.io import check_detections, load_detections, save_detections
+from rote.apps.cli import main
+from rote.data.detections import check_detections, load_detections, save_detections
+from rote.eval import annotations as eval_io
 from rote.models import PointRCNN, load_checkpoint, load_model
 from rote.models.pointrcnn import read_checkpoint
-from rote.safe_pickle import UnsafeCheckpointError, UnsafePickleError, load_checkpoint_file, load_pickle, loads
 from rote.training import GTDatabase
 from rote.training.trainer import save_checkpoint
+from rote.utils import safe_pickle
+from rote.utils.safe_pickle import UnsafeCheckpointError, UnsafePickleError, load_checkpoint_file, load_pickle, loads
 
 SYSTEM = f"{os.system.__module__}.system"  # posix.system on Linux
 
@@ -51,11 +51,20 @@ class _Custom:
 
 
 def _scan(fid, n, rng, **extra):
-    return {"frame_id": fid, "name": np.array(["Car", "Pedestrian", "Cyclist"])[rng.integers(0, 3, n)],
-            "score": rng.random(n).astype(np.float32), "boxes_lidar": rng.random((n, 7)),
-            "truncated": np.zeros(n), "occluded": np.zeros(n, np.int64), "alpha": rng.random(n),
-            "bbox": rng.random((n, 4)), "dimensions": rng.random((n, 3)) + 1, "location": rng.random((n, 3)),
-            "rotation_y": rng.random(n), **extra}
+    return {
+        "frame_id": fid,
+        "name": np.array(["Car", "Pedestrian", "Cyclist"])[rng.integers(0, 3, n)],
+        "score": rng.random(n).astype(np.float32),
+        "boxes_lidar": rng.random((n, 7)),
+        "truncated": np.zeros(n),
+        "occluded": np.zeros(n, np.int64),
+        "alpha": rng.random(n),
+        "bbox": rng.random((n, 4)),
+        "dimensions": rng.random((n, 3)) + 1,
+        "location": rng.random((n, 3)),
+        "rotation_y": rng.random(n),
+        **extra,
+    }
 
 
 def _same(a, b):
@@ -145,8 +154,13 @@ def test_rote_eval_refuses_an_evil_result_pkl(evil, tmp_path, capsys):
     # The command line in a fresh process, too: the rote the tests import
     # (the installed package, or PYTHONPATH's), not the source folder, which
     # has no compiled core in a fresh clone.
-    run = subprocess.run([sys.executable, "-m", "rote", "eval", "--gt", str(tmp_path / "label_2"), "--det",
-                          str(path)], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    run = subprocess.run(
+        [sys.executable, "-m", "rote", "eval", "--gt", str(tmp_path / "label_2"), "--det", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
     assert run.returncode == 2 and str(path) in run.stderr and SYSTEM in run.stderr, run.stderr
     assert not marker.exists()
 
@@ -156,11 +170,26 @@ def test_rote_eval_refuses_an_evil_result_pkl(evil, tmp_path, capsys):
 
 def test_detection_pickles_load_as_before(tmp_path):
     rng = np.random.default_rng(1)
-    dets = [_scan("000003", 3, rng, metadata={"k": np.int32(2), "t": (1, 2.5, None), "s": {"a", "b"},
-                                              "c": 1 + 2j, "b": b"raw", "u": np.str_("x"), "f": np.float64(0.5),
-                                              "ok": np.bool_(True), "nan": float("nan")}),
-            _scan(7, 0, rng), _scan(12, 2, rng, pred_labels=np.array([1, 2], np.int64),
-                                    image_shape=np.array([375, 1242], np.int32))]
+    dets = [
+        _scan(
+            "000003",
+            3,
+            rng,
+            metadata={
+                "k": np.int32(2),
+                "t": (1, 2.5, None),
+                "s": {"a", "b"},
+                "c": 1 + 2j,
+                "b": b"raw",
+                "u": np.str_("x"),
+                "f": np.float64(0.5),
+                "ok": np.bool_(True),
+                "nan": float("nan"),
+            },
+        ),
+        _scan(7, 0, rng),
+        _scan(12, 2, rng, pred_labels=np.array([1, 2], np.int64), image_shape=np.array([375, 1242], np.int32)),
+    ]
     for proto in range(0, 6):
         path = tmp_path / f"dets{proto}.pkl"
         path.write_bytes(pickle.dumps(dets, protocol=proto))
@@ -177,12 +206,31 @@ def test_detection_pickles_load_as_before(tmp_path):
 
 @pytest.mark.parametrize("proto", range(0, 6))
 def test_numpy_values_round_trip(proto):
-    values = [np.arange(3.0), np.asfortranarray(np.ones((2, 3))), np.arange(6.0)[::2], np.array(["Car", "Van"]),
-              np.array([b"ab", b"c"]), np.float32(1.5), np.int64(-3), np.uint8(7), np.str_("ab"), np.bool_(False),
-              np.complex64(1 - 1j), np.array([{"a": 1}, None, np.zeros(2)], dtype=object),
-              np.array(["2020-01-01"], dtype="M8[D]"), np.array([5], dtype="m8[s]"), np.zeros((0, 7)),
-              np.arange(4, dtype=">i4"), np.array(3.0), np.dtype("f4"), np.dtype(">i2"), np.float16(2),
-              {"nested": [np.zeros((2, 2), np.float32), (np.int16(1),)]}, frozenset({1, 2}), bytearray(b"xy")]
+    values = [
+        np.arange(3.0),
+        np.asfortranarray(np.ones((2, 3))),
+        np.arange(6.0)[::2],
+        np.array(["Car", "Van"]),
+        np.array([b"ab", b"c"]),
+        np.float32(1.5),
+        np.int64(-3),
+        np.uint8(7),
+        np.str_("ab"),
+        np.bool_(False),
+        np.complex64(1 - 1j),
+        np.array([{"a": 1}, None, np.zeros(2)], dtype=object),
+        np.array(["2020-01-01"], dtype="M8[D]"),
+        np.array([5], dtype="m8[s]"),
+        np.zeros((0, 7)),
+        np.arange(4, dtype=">i4"),
+        np.array(3.0),
+        np.dtype("f4"),
+        np.dtype(">i2"),
+        np.float16(2),
+        {"nested": [np.zeros((2, 2), np.float32), (np.int16(1),)]},
+        frozenset({1, 2}),
+        bytearray(b"xy"),
+    ]
     for v in values:
         data = pickle.dumps(v, protocol=proto)
         _same(loads(data), pickle.loads(data))
@@ -190,10 +238,22 @@ def test_numpy_values_round_trip(proto):
 
 def test_gt_database_round_trip(tmp_path):
     rng = np.random.default_rng(2)
-    entries = [{"name": "Car", "box": rng.random(7), "points": rng.random((5, 4)).astype(np.float32),
-                "ppscore": rng.random(5).astype(np.float32), "frame_id": "000001"},
-               {"name": "Cyclist", "box": rng.random(7), "points": rng.random((2, 4)).astype(np.float32),
-                "ppscore": None, "frame_id": "000002"}]
+    entries = [
+        {
+            "name": "Car",
+            "box": rng.random(7),
+            "points": rng.random((5, 4)).astype(np.float32),
+            "ppscore": rng.random(5).astype(np.float32),
+            "frame_id": "000001",
+        },
+        {
+            "name": "Cyclist",
+            "box": rng.random(7),
+            "points": rng.random((2, 4)).astype(np.float32),
+            "ppscore": None,
+            "frame_id": "000002",
+        },
+    ]
     path = GTDatabase(entries, True).save(tmp_path / "gt_database.pkl")
     db = GTDatabase.load(path)
     assert db.with_ppscore is True and db.by_class == {"Car": [0], "Cyclist": [1]}
@@ -207,8 +267,9 @@ def _op_pickle(*parts) -> bytes:
     """A protocol-2 pickle from opcodes (strings are short BINUNICODE)."""
     out = [pickle.PROTO + b"\x02"]
     for p in parts:
-        out.append(p if isinstance(p, bytes) else pickle.BINUNICODE + len(p.encode()).to_bytes(4, "little")
-                   + p.encode())
+        out.append(
+            p if isinstance(p, bytes) else pickle.BINUNICODE + len(p.encode()).to_bytes(4, "little") + p.encode()
+        )
     return b"".join(out + [pickle.STOP])
 
 
@@ -245,24 +306,67 @@ def test_numpy_is_admitted_through_checks_only():
     mod = "numpy._core" if np.__version__ >= "2" else "numpy.core"
     bad = {
         # numpy.ndarray called directly builds an object array over raw bytes (a crash, or worse)
-        "a call of numpy.ndarray": _op_pickle(G("numpy", "ndarray"), MARK, MARK, INT(1), TUPLE, *DTYPE("O")[:-1],
-                                              BYTES(b"\x41" * 8), TUPLE, REDUCE),
+        "a call of numpy.ndarray": _op_pickle(
+            G("numpy", "ndarray"), MARK, MARK, INT(1), TUPLE, *DTYPE("O")[:-1], BYTES(b"\x41" * 8), TUPLE, REDUCE
+        ),
         # a dtype whose state gives an object field and an int field the same bytes
         "structured numpy dtype": _op_pickle(
-            *DTYPE("V8"), MARK, INT(3), "|", NONE, MARK, "a", "b", TUPLE, pickle.EMPTY_DICT,
-            "a", MARK, *DTYPE("O")[:-1], INT(0), TUPLE, pickle.SETITEM,
-            "b", MARK, *DTYPE("i8")[:-1], INT(0), TUPLE, pickle.SETITEM,
-            INT(8), INT(1), INT(27), TUPLE, BUILD),
+            *DTYPE("V8"),
+            MARK,
+            INT(3),
+            "|",
+            NONE,
+            MARK,
+            "a",
+            "b",
+            TUPLE,
+            pickle.EMPTY_DICT,
+            "a",
+            MARK,
+            *DTYPE("O")[:-1],
+            INT(0),
+            TUPLE,
+            pickle.SETITEM,
+            "b",
+            MARK,
+            *DTYPE("i8")[:-1],
+            INT(0),
+            TUPLE,
+            pickle.SETITEM,
+            INT(8),
+            INT(1),
+            INT(27),
+            TUPLE,
+            BUILD,
+        ),
         # a dtype used by an array before its state is set (so that BUILD would change a dtype in use)
         "used before its state was set": _op_pickle(
-            *DTYPE("f8"), G(f"{mod}.numeric", "_frombuffer"),
-            MARK, BYTES(b"\0" * 8), GET(0), MARK, INT(1), TUPLE, "C", TUPLE, REDUCE),
+            *DTYPE("f8"),
+            G(f"{mod}.numeric", "_frombuffer"),
+            MARK,
+            BYTES(b"\0" * 8),
+            GET(0),
+            MARK,
+            INT(1),
+            TUPLE,
+            "C",
+            TUPLE,
+            REDUCE,
+        ),
         # BUILD on something that is not a fresh numpy array or dtype
         "a state for a dict": _op_pickle(pickle.EMPTY_DICT, pickle.EMPTY_DICT, BUILD),
         "_codecs.encode with 'rot13'": _op_pickle(G("_codecs", "encode"), MARK, "abc", "rot13", TUPLE, REDUCE),
         "_reconstruct of anything but a plain ndarray": _op_pickle(
-            G(f"{mod}.multiarray", "_reconstruct"), MARK, G("builtins", "dict"), MARK, INT(0), TUPLE, BYTES(b"b"),
-            TUPLE, REDUCE),
+            G(f"{mod}.multiarray", "_reconstruct"),
+            MARK,
+            G("builtins", "dict"),
+            MARK,
+            INT(0),
+            TUPLE,
+            BYTES(b"b"),
+            TUPLE,
+            REDUCE,
+        ),
         "the pickle global builtins.getattr": _op_pickle(G("builtins", "getattr"), MARK, "x", "y", TUPLE, REDUCE),
         "the pickle global numpy.load": _op_pickle(G("numpy", "load"), MARK, "x", TUPLE, REDUCE),
         "the pickle global copyreg._reconstructor": _op_pickle(G("copyreg", "_reconstructor")),
@@ -295,14 +399,28 @@ def test_numpy_is_admitted_through_checks_only():
 def _trainer_state(model):
     """What `rote train` writes after each epoch (rote/training/trainer.py)."""
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3, betas=(0.95, 0.99), weight_decay=0.01)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=1e-3, total_steps=4, pct_start=0.4, div_factor=10,
-                                                base_momentum=0.85, max_momentum=0.95, cycle_momentum=True)
+    sched = torch.optim.lr_scheduler.OneCycleLR(
+        opt,
+        max_lr=1e-3,
+        total_steps=4,
+        pct_start=0.4,
+        div_factor=10,
+        base_momentum=0.85,
+        max_momentum=0.95,
+        cycle_momentum=True,
+    )
     for p in model.parameters():
         p.grad = torch.ones_like(p)
     opt.step()
     sched.step()
-    return {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-            "epoch": 1, "config": model.config, "format": model.checkpoint_format}
+    return {
+        "model": model.state_dict(),
+        "optimizer": opt.state_dict(),
+        "scheduler": sched.state_dict(),
+        "epoch": 1,
+        "config": model.config,
+        "format": model.checkpoint_format,
+    }
 
 
 def test_rote_checkpoints_load_weights_only(tmp_path):
@@ -347,10 +465,19 @@ def test_cli_trust_checkpoint(tmp_path, capsys):
     model = PointRCNN(tiny_config())
     path = save_checkpoint(tmp_path / "foreign.pt", {**model.checkpoint(), "extra": _Custom()})
     none = str(tmp_path / "no-dataset")
-    commands = {"predict": ["predict", "--ckpt", str(path), "--dataset", none, "--out", str(tmp_path / "r.pkl"),
-                            "--no-progress"],
-                "adapt": ["adapt", "--source-ckpt", str(path), "--target", none, "--out", str(tmp_path / "a"),
-                          "--no-progress"]}
+    commands = {
+        "predict": [
+            "predict",
+            "--ckpt",
+            str(path),
+            "--dataset",
+            none,
+            "--out",
+            str(tmp_path / "r.pkl"),
+            "--no-progress",
+        ],
+        "adapt": ["adapt", "--source-ckpt", str(path), "--target", none, "--out", str(tmp_path / "a"), "--no-progress"],
+    }
     for argv in commands.values():
         assert main(argv) == 2
         err = capsys.readouterr().err

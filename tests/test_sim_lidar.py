@@ -10,8 +10,15 @@ from rote.sim import objects as obj
 from rote.sim.lidar import Lidar, make_layer
 from rote.sim.presets import LidarSpec
 
-SPEC = LidarSpec(elevations_deg=(5.0, 0.0, -5.0, -10.0, -20.0), azimuth_steps=720, max_range=100.0, min_range=1.0,
-                 range_noise=0.0, dropout=0.0, height=1.8)
+SPEC = LidarSpec(
+    elevations_deg=(5.0, 0.0, -5.0, -10.0, -20.0),
+    azimuth_steps=720,
+    max_range=100.0,
+    min_range=1.0,
+    range_noise=0.0,
+    dropout=0.0,
+    height=1.8,
+)
 
 
 def ground_layer(z=0.0, half=500.0):
@@ -80,8 +87,13 @@ def test_each_return_knows_what_it_hit():
     dirs = lidar.directions(0.0)
     mesh, size = obj.car_mesh((4.0, 1.8, 1.5), np.random.default_rng(2))
     car = obj.transform(mesh, 12.0, 0.0, 0.3)
-    layer = make_layer(car.vertices, car.triangles, np.full(car.num_triangles, 10), np.full(car.num_triangles, 7),
-                       np.full(car.num_triangles, 0.5))
+    layer = make_layer(
+        car.vertices,
+        car.triangles,
+        np.full(car.num_triangles, 10),
+        np.full(car.num_triangles, 7),
+        np.full(car.num_triangles, 0.5),
+    )
     pose = sensor_pose()
     hits = lidar.cast([ground_layer(), layer], pose, dirs)
     scan = lidar.measure(hits, dirs, np.random.default_rng(0))
@@ -123,14 +135,18 @@ def _label_case(sim, placements, walls=()):
 
 
 def test_labels_occlusion_truncation_and_field_of_view(sim):
-    where, labels = _label_case(sim, [
-        (1, 10.0, 0.0, 0.0),     # in plain view
-        (2, 30.0, -8.0, 0.0),    # behind the wall: hidden
-        (3, 30.0, -4.6, 0.0),    # half behind the wall
-        (4, 12.0, 11.0, 0.0),    # at the left edge of the image
-        (5, -15.0, 0.0, 0.0),    # behind the sensor
-        (6, 30.0, 4.0, 1.0),     # in view, turned
-    ], walls=[(20.0, 20.5, -12.0, -3.0, 3.0)])
+    where, labels = _label_case(
+        sim,
+        [
+            (1, 10.0, 0.0, 0.0),  # in plain view
+            (2, 30.0, -8.0, 0.0),  # behind the wall: hidden
+            (3, 30.0, -4.6, 0.0),  # half behind the wall
+            (4, 12.0, 11.0, 0.0),  # at the left edge of the image
+            (5, -15.0, 0.0, 0.0),  # behind the sensor
+            (6, 30.0, 4.0, 1.0),  # in view, turned
+        ],
+        walls=[(20.0, 20.5, -12.0, -3.0, 3.0)],
+    )
     assert 2 not in where and 5 not in where
     assert {1, 3, 4, 6} <= set(where)
     assert labels.occluded[where[1]] == 0 and labels.occluded[where[6]] == 0

@@ -8,7 +8,7 @@ from shapely.geometry import Polygon
 
 from rote.sim import PRESETS, World, get_preset
 from rote.sim import objects as obj
-from rote.sim.world import EGO_SIZE, STATIC, WRAP, _corners, _overlap
+from rote.sim.world import EGO_SIZE, STATIC, WRAP, _footprint, _overlap
 
 
 def tiny(name="lyft-like", **kw):
@@ -117,8 +117,8 @@ def test_road_users_move_and_never_overlap():
     moved = 0
     for k in range(0, len(plan) - 1, 4):
         s0, s1 = plan.objects_at(k, 80.0), plan.objects_at(k + 1, 80.0)
-        polys = [Polygon(_corners(xy, h, m.size[i, :2])) for i, xy, h in zip(s0.index, s0.xy, s0.heading)]
-        ego = Polygon(_corners(plan.xy[k], plan.heading[k], np.array(EGO_SIZE)))
+        polys = [Polygon(_footprint(xy, h, m.size[i, :2])) for i, xy, h in zip(s0.index, s0.xy, s0.heading)]
+        ego = Polygon(_footprint(plan.xy[k], plan.heading[k], np.array(EGO_SIZE)))
         for a in range(len(polys)):
             assert polys[a].intersection(ego).area < 1e-9
             for b in range(a + 1, len(polys)):
@@ -139,8 +139,8 @@ def test_road_users_move_and_never_overlap():
 def test_separating_axis_matches_shapely():
     rng = np.random.default_rng(0)
     for _ in range(300):
-        a = _corners(rng.uniform(-3, 3, 2), rng.uniform(-np.pi, np.pi), rng.uniform(0.3, 5, 2))
-        b = _corners(rng.uniform(-3, 3, 2), rng.uniform(-np.pi, np.pi), rng.uniform(0.3, 5, 2))
+        a = _footprint(rng.uniform(-3, 3, 2), rng.uniform(-np.pi, np.pi), rng.uniform(0.3, 5, 2))
+        b = _footprint(rng.uniform(-3, 3, 2), rng.uniform(-np.pi, np.pi), rng.uniform(0.3, 5, 2))
         inter = Polygon(a).intersection(Polygon(b)).area
         if inter > 1e-6 or inter == 0:
             assert _overlap(a, b) == (inter > 0)

@@ -6,7 +6,7 @@ import hashlib
 import numpy as np
 import pytest
 
-from rote.cli import main
+from rote.apps.cli import main
 from rote.data import KittiDataset, read_calib, read_labels, read_traversals
 from rote.sim import get_preset, simulate
 from rote.sim.writer import FILES
@@ -15,8 +15,15 @@ from rote.sim.writer import FILES
 def tiny_preset(**kw):
     p = get_preset("lyft-like")
     lidar = dataclasses.replace(p.lidar, azimuth_steps=kw.pop("azimuth_steps", 400))
-    return get_preset(p, route_length=kw.pop("route_length", 90.0), traversals=kw.pop("traversals", 3),
-                      lidar=lidar, val_fraction=0.3, split_gap=20.0, **kw)
+    return get_preset(
+        p,
+        route_length=kw.pop("route_length", 90.0),
+        traversals=kw.pop("traversals", 3),
+        lidar=lidar,
+        val_fraction=0.3,
+        split_gap=20.0,
+        **kw,
+    )
 
 
 def digest(root):
@@ -78,8 +85,11 @@ def test_label_boxes_hold_their_objects_points(dataset):
             c, s = np.cos(b[6]), np.sin(b[6])
             dx, dy = pts[:, 0] - b[0], pts[:, 1] - b[1]
             lx, ly = c * dx + s * dy, -s * dx + c * dy
-            inside.append((np.abs(lx) <= b[3] / 2 + 0.05) & (np.abs(ly) <= b[4] / 2 + 0.05)
-                          & (np.abs(pts[:, 2] - b[2]) <= b[5] / 2 + 0.05))
+            inside.append(
+                (np.abs(lx) <= b[3] / 2 + 0.05)
+                & (np.abs(ly) <= b[4] / 2 + 0.05)
+                & (np.abs(pts[:, 2] - b[2]) <= b[5] / 2 + 0.05)
+            )
         inside = np.array(inside).reshape(len(fr.boxes), len(pts))
         for b, box_in in zip(fr.boxes, inside):
             obj = box_in & (cls >= 10)
@@ -151,8 +161,7 @@ def test_other_seed_differs_and_settings_are_checked(dataset, tmp_path):
         simulate(tmp_path / "s", tiny_preset(), seed=-1, progress=False)
     with pytest.raises(ValueError, match="unknown preset"):
         simulate(tmp_path / "s", "waymo-like", progress=False)
-    res = simulate(tmp_path / "seed4", tiny_preset(traversals=1, route_length=30.0), seed=4, workers=1,
-                   progress=False)
+    res = simulate(tmp_path / "seed4", tiny_preset(traversals=1, route_length=30.0), seed=4, workers=1, progress=False)
     a = (root / "velodyne" / "000000.bin").read_bytes()
     b = (res.root / "velodyne" / "000000.bin").read_bytes()
     assert a != b
@@ -160,13 +169,45 @@ def test_other_seed_differs_and_settings_are_checked(dataset, tmp_path):
 
 def test_cli_simulate(tmp_path, capsys):
     out = tmp_path / "cli"
-    assert main(["simulate", "--preset", "kitti-like", "--traversals", "1", "--route-length", "25", "--out",
-                 str(out), "--no-progress", "--workers", "1"]) == 0
+    assert (
+        main(
+            [
+                "simulate",
+                "--preset",
+                "kitti-like",
+                "--traversals",
+                "1",
+                "--route-length",
+                "25",
+                "--out",
+                str(out),
+                "--no-progress",
+                "--workers",
+                "1",
+            ]
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     assert "simulate kitti-like:" in text and "64 beams" in text and "sensor 1.73 m" in text
     assert KittiDataset(out, "trainval").frame_ids
-    assert main(["simulate", "--preset", "kitti-like", "--traversals", "2", "--route-length", "25", "--out",
-                 str(out), "--no-progress"]) == 2
+    assert (
+        main(
+            [
+                "simulate",
+                "--preset",
+                "kitti-like",
+                "--traversals",
+                "2",
+                "--route-length",
+                "25",
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 2
+    )
     assert "other settings" in capsys.readouterr().err
 
 

@@ -1,4 +1,4 @@
-"""rote.sparse: sparse convolutions against dense torch convolutions (values and
+"""rote.geometry.sparse: sparse convolutions against dense torch convolutions (values and
 gradients, float64), rule-book caching, and voxelization against a slow numpy
 reference."""
 
@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-
-from rote import sparse
-from rote.sparse import SparseConv3d, SparseInverseConv3d, SparseTensor, SubMConv3d
 from _references import at_sites, dense_weight, reference_voxelize
+
+from rote.geometry import sparse
+from rote.geometry.sparse import SparseConv3d, SparseInverseConv3d, SparseTensor, SubMConv3d
 
 DT = torch.float64
 TOL = dict(rtol=1e-10, atol=1e-10)
@@ -152,9 +152,7 @@ def check_inverse(idx, shape, batch, kernel, stride, padding, seed=0):
     up = layer(SparseInverseConv3d, 2, 5, kernel, indice_key="down", seed=seed + 1)
     z = up(y)
     assert torch.equal(z.indices, x.indices) and z.spatial_shape == x.spatial_shape
-    out_pad = tuple(
-        shape[a] - ((y.spatial_shape[a] - 1) * stride[a] - 2 * padding[a] + kernel[a]) for a in range(3)
-    )
+    out_pad = tuple(shape[a] - ((y.spatial_shape[a] - 1) * stride[a] - 2 * padding[a] + kernel[a]) for a in range(3))
     w = up.weight.reshape(*kernel, 2, 5).permute(3, 4, 0, 1, 2)  # conv_transpose3d: (Cin, Cout, k...)
     dense = F.conv_transpose3d(y.to_dense(), w, up.bias, stride=stride, padding=padding, output_padding=out_pad)
     assert tuple(dense.shape[2:]) == shape
@@ -334,8 +332,12 @@ def test_voxelize_rejects_bad_input():
         sparse.voxelize(good, (1.0, 1.0, 1.0), (0, 0, 0, 0.4, 1, 1), **ok)
     with pytest.raises(ValueError, match="2\\^20"):
         sparse.voxelize(good, (1e-7, 1, 1), (0, 0, 0, 1, 1, 1), **ok)
-    for bad in [dict(max_points_per_voxel=0, max_voxels=10), dict(max_points_per_voxel=4, max_voxels=0),
-                dict(max_points_per_voxel=True, max_voxels=10), dict(max_points_per_voxel=4, max_voxels=2.5)]:
+    for bad in [
+        dict(max_points_per_voxel=0, max_voxels=10),
+        dict(max_points_per_voxel=4, max_voxels=0),
+        dict(max_points_per_voxel=True, max_voxels=10),
+        dict(max_points_per_voxel=4, max_voxels=2.5),
+    ]:
         with pytest.raises(ValueError, match="max_"):
             sparse.voxelize(good, *spec, **bad)
     with pytest.raises(ValueError, match="shape"):

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from rote.supervision import fbs_targets, sigmoid_focal_loss
+from rote.method.fbs import fbs_targets
+from rote.models.losses import sigmoid_focal_loss
 
 torch = pytest.importorskip("torch")
 
@@ -13,12 +14,17 @@ def test_paper_preset_hand_worked():
     labels = np.array([0, 1, 2, 0, -1, 1])
     tau = np.array([0.1, 0.9, 0.5, 0.5, 0.95, 0.1])
     t, w = fbs_targets(labels, tau, 3)
-    want = np.array([[1, 1, 1],   # non-persistent background -> all ones
-                     [0, 0, 0],   # persistent car point -> background
-                     [0, 1, 0],   # uncertain: unchanged
-                     [0, 0, 0],   # uncertain background: unchanged
-                     [0, 0, 0],   # ignored
-                     [1, 0, 0]], np.float32)
+    want = np.array(
+        [
+            [1, 1, 1],  # non-persistent background -> all ones
+            [0, 0, 0],  # persistent car point -> background
+            [0, 1, 0],  # uncertain: unchanged
+            [0, 0, 0],  # uncertain background: unchanged
+            [0, 0, 0],  # ignored
+            [1, 0, 0],
+        ],
+        np.float32,
+    )
     np.testing.assert_array_equal(t, want)
     # Positives after the change: points 0, 2, 5 -> normaliser 3; ignored weight 0.
     np.testing.assert_allclose(w, np.array([1, 1, 1, 1, 0, 1]) / 3, rtol=1e-6)
@@ -81,16 +87,19 @@ def test_against_direct_formula(preset):
         np.testing.assert_allclose(w, wr, rtol=1e-6)
 
 
-@pytest.mark.parametrize("kwargs, msg", [
-    (dict(ppscore=np.array([0.1, np.nan])), "non-finite"),
-    (dict(ppscore=np.array([0.1, 1.5])), r"in \[0, 1\]"),
-    (dict(ppscore=np.array([0.1])), "shape"),
-    (dict(point_labels=np.array([0, 4])), "in -1..3"),
-    (dict(point_labels=np.array([0.5, 1.0])), "integers"),
-    (dict(tau_l=0.9, tau_u=0.1), "must not exceed"),
-    (dict(preset="other"), "preset"),
-    (dict(num_classes=0), "num_classes"),
-])
+@pytest.mark.parametrize(
+    "kwargs, msg",
+    [
+        (dict(ppscore=np.array([0.1, np.nan])), "non-finite"),
+        (dict(ppscore=np.array([0.1, 1.5])), r"in \[0, 1\]"),
+        (dict(ppscore=np.array([0.1])), "shape"),
+        (dict(point_labels=np.array([0, 4])), "in -1..3"),
+        (dict(point_labels=np.array([0.5, 1.0])), "integers"),
+        (dict(tau_l=0.9, tau_u=0.1), "must not exceed"),
+        (dict(preset="other"), "preset"),
+        (dict(num_classes=0), "num_classes"),
+    ],
+)
 def test_bad_input(kwargs, msg):
     args = dict(point_labels=np.array([0, 1]), ppscore=np.array([0.1, 0.5]), num_classes=3)
     args.update(kwargs)
@@ -131,8 +140,9 @@ def test_focal_loss_stable_and_gradients():
     assert torch.autograd.gradcheck(lambda a: sigmoid_focal_loss(a, ys, ws), (xs,))
     # The gradient pushes logits towards the targets.
     xs2 = torch.zeros(4, 1, dtype=torch.float64, requires_grad=True)
-    sigmoid_focal_loss(xs2, torch.tensor([[1.0], [1.0], [0.0], [0.0]], dtype=torch.float64),
-                       torch.ones(4, dtype=torch.float64)).backward()
+    sigmoid_focal_loss(
+        xs2, torch.tensor([[1.0], [1.0], [0.0], [0.0]], dtype=torch.float64), torch.ones(4, dtype=torch.float64)
+    ).backward()
     assert (xs2.grad[:2] < 0).all() and (xs2.grad[2:] > 0).all()
 
 
@@ -141,8 +151,9 @@ def test_fbs_with_focal_loss_end_to_end():
     tau = np.array([0.05, 0.1, 0.95, 0.5])
     t, w = fbs_targets(labels, tau, 2, preset="reference")
     loss = sigmoid_focal_loss(torch.zeros(4, 2), torch.from_numpy(t), torch.from_numpy(w))
-    assert loss.item() == pytest.approx(_focal_direct(np.zeros((4, 2)), t.astype(float), w.astype(float),
-                                                      0.25, 2.0).sum(), rel=1e-6)
+    assert loss.item() == pytest.approx(
+        _focal_direct(np.zeros((4, 2)), t.astype(float), w.astype(float), 0.25, 2.0).sum(), rel=1e-6
+    )
 
 
 def test_focal_loss_bad_input():

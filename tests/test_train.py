@@ -12,10 +12,10 @@ import torch
 import yaml
 from test_models import tiny_config
 
-from rote.boxes import iou_bev, points_in_boxes
-from rote.cli import main
+from rote.apps.cli import main
 from rote.data import KittiDataset
-from rote.io import load_detections
+from rote.data.detections import load_detections
+from rote.geometry.boxes import iou_bev, points_in_boxes
 from rote.sim import get_preset, simulate
 from rote.training import DetectionDataset, GTDatabase, augment, collate
 from rote.training.data import front_view_mask, scale_objects
@@ -23,8 +23,14 @@ from rote.training.data import front_view_mask, scale_objects
 
 def tiny_world(root, preset="kitti-like", seed=0, traversals=2):
     p = get_preset(preset)
-    p = get_preset(p, route_length=100.0, traversals=traversals, lidar=dataclasses.replace(p.lidar, azimuth_steps=500),
-                   val_fraction=0.3, split_gap=20.0)
+    p = get_preset(
+        p,
+        route_length=100.0,
+        traversals=traversals,
+        lidar=dataclasses.replace(p.lidar, azimuth_steps=500),
+        val_fraction=0.3,
+        split_gap=20.0,
+    )
     simulate(root, p, seed=seed, workers=1, progress=False)
     return root
 
@@ -47,8 +53,23 @@ def tiny_yaml(tmp_path_factory):
 @pytest.fixture(scope="module")
 def trained(world, tiny_yaml, tmp_path_factory):
     out = tmp_path_factory.mktemp("run") / "run"
-    assert main(["train", "--config", str(tiny_yaml), "--dataset", str(world), "--out", str(out),
-                 "--max-scans", "6", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--config",
+                str(tiny_yaml),
+                "--dataset",
+                str(world),
+                "--out",
+                str(out),
+                "--max-scans",
+                "6",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     return out
 
 
@@ -57,7 +78,6 @@ def test_samples_are_cropped_sampled_and_deterministic(world):
     ds = DetectionDataset(world, cfg, split="train", train=True)
     s = ds[0]
     assert s["points"].shape == (512, 3) and s["points"].dtype == np.float32
-    kd = KittiDataset(world, "train")
     lo, hi = np.array(cfg["data"]["point_range"][:3]), np.array(cfg["data"]["point_range"][3:])
     assert ((s["points"] >= lo) & (s["points"] <= hi)).all()
     assert set(np.unique(s["gt_boxes"][:, 7])) <= {1.0, 2.0, 3.0}
@@ -101,8 +121,9 @@ def test_augment_moves_points_and_boxes_together():
     for seed in range(5):
         p2, b2 = augment(pts, boxes, cfg, np.random.default_rng(seed))
         assert np.array_equal(points_in_boxes(p2, b2), before)
-        assert np.allclose(np.linalg.norm(b2[:, :2], axis=1) / np.linalg.norm(boxes[:, :2], axis=1),
-                           b2[0, 3] / boxes[0, 3])
+        assert np.allclose(
+            np.linalg.norm(b2[:, :2], axis=1) / np.linalg.norm(boxes[:, :2], axis=1), b2[0, 3] / boxes[0, 3]
+        )
 
 
 def _scaled_reference(points, boxes, f):
@@ -122,9 +143,14 @@ def _scaled_reference(points, boxes, f):
 
 def test_object_scaling_matches_a_per_point_reference():
     rng = np.random.default_rng(1)
-    boxes = np.array([[10.0, 3.0, -1.0, 4.0, 1.7, 1.5, 0.3], [20.0, -5.0, -1.0, 0.8, 0.6, 1.7, -2.0],
-                      [14.2, 3.0, -1.0, 4.0, 1.7, 1.5, 0.0],  # 4 cm behind box 0
-                      [30.0, 8.0, -1.2, 4.2, 1.8, 1.6, 2.5]])
+    boxes = np.array(
+        [
+            [10.0, 3.0, -1.0, 4.0, 1.7, 1.5, 0.3],
+            [20.0, -5.0, -1.0, 0.8, 0.6, 1.7, -2.0],
+            [14.2, 3.0, -1.0, 4.0, 1.7, 1.5, 0.0],  # 4 cm behind box 0
+            [30.0, 8.0, -1.2, 4.2, 1.8, 1.6, 2.5],
+        ]
+    )
     pts = rng.uniform([0, -10, -2.5], [35, 12, 0.5], (6000, 3)).astype(np.float32)
     pts = np.concatenate([pts, boxes[:, :3].astype(np.float32)])  # a point exactly at each centre
     before = points_in_boxes(pts, boxes)
@@ -170,8 +196,13 @@ def test_gt_sampling_adds_objects_without_overlap(world):
 
 
 def test_collate_pads_boxes():
-    s1 = {"frame_id": "a", "points": np.zeros((4, 3), np.float32), "gt_boxes": np.ones((2, 8), np.float32),
-          "ppscore": np.zeros(4, np.float32), "point_labels": None}
+    s1 = {
+        "frame_id": "a",
+        "points": np.zeros((4, 3), np.float32),
+        "gt_boxes": np.ones((2, 8), np.float32),
+        "ppscore": np.zeros(4, np.float32),
+        "point_labels": None,
+    }
     s2 = dict(s1, frame_id="b", gt_boxes=np.zeros((0, 8), np.float32))
     b = collate([s1, s2])
     assert b["gt_boxes"].shape == (2, 2, 8) and (b["gt_boxes"][1] == 0).all()
@@ -179,8 +210,15 @@ def test_collate_pads_boxes():
 
 
 def test_train_writes_artefacts(trained):
-    for name in ("config.yaml", "log.jsonl", "model.pt", "losses.png", "gt_database.pkl",
-                 "checkpoints/epoch_001.pt", "checkpoints/epoch_002.pt"):
+    for name in (
+        "config.yaml",
+        "log.jsonl",
+        "model.pt",
+        "losses.png",
+        "gt_database.pkl",
+        "checkpoints/epoch_001.pt",
+        "checkpoints/epoch_002.pt",
+    ):
         assert (trained / name).is_file(), name
     recs = [json.loads(line) for line in (trained / "log.jsonl").read_text().splitlines()]
     epochs = [r for r in recs if r["event"] == "epoch"]
@@ -203,10 +241,24 @@ def test_resume_after_a_crash_gives_the_same_model(trained, world, tiny_yaml, tm
     shutil.copytree(trained, crashed)
     (crashed / "model.pt").unlink()
     (crashed / "checkpoints" / "epoch_002.pt").unlink()  # died during epoch 2
-    assert main(["train", "--config", str(tiny_yaml), "--dataset", str(world), "--out", str(crashed),
-                 "--max-scans", "6", "--no-progress"]) == 0
-    starts = [json.loads(line) for line in (crashed / "log.jsonl").read_text().splitlines()
-              if '"start"' in line]
+    assert (
+        main(
+            [
+                "train",
+                "--config",
+                str(tiny_yaml),
+                "--dataset",
+                str(world),
+                "--out",
+                str(crashed),
+                "--max-scans",
+                "6",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    starts = [json.loads(line) for line in (crashed / "log.jsonl").read_text().splitlines() if '"start"' in line]
     assert starts[-1]["epoch"] == 1
     a = torch.load(trained / "model.pt", weights_only=False)["model"]
     b = torch.load(crashed / "model.pt", weights_only=False)["model"]
@@ -217,8 +269,23 @@ def test_resume_after_a_crash_gives_the_same_model(trained, world, tiny_yaml, tm
 
 def test_predict_writes_openpcdet_results_that_eval_reads(trained, world, tmp_path, capsys):
     out = tmp_path / "result.pkl"
-    assert main(["predict", "--ckpt", str(trained / "model.pt"), "--dataset", str(world), "--split", "val",
-                 "--out", str(out), "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "predict",
+                "--ckpt",
+                str(trained / "model.pt"),
+                "--dataset",
+                str(world),
+                "--split",
+                "val",
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     dets = load_detections(out)
     ids = KittiDataset(world, "val").frame_ids
     assert [d["frame_id"] for d in dets] == ids
@@ -242,5 +309,7 @@ def test_cli_errors(world, tmp_path, capsys):
     assert main(["train", "--config", "huge", "--dataset", str(world), "--out", str(tmp_path / "o")]) == 2
     assert main(["train", "--dataset", str(world), "--out", str(tmp_path / "o2"), "--fbs", "--no-progress"]) == 2
     assert "PP-scores" in capsys.readouterr().err
-    assert main(["predict", "--ckpt", str(tmp_path / "no.pt"), "--dataset", str(world), "--out",
-                 str(tmp_path / "r.pkl")]) == 2
+    assert (
+        main(["predict", "--ckpt", str(tmp_path / "no.pt"), "--dataset", str(world), "--out", str(tmp_path / "r.pkl")])
+        == 2
+    )

@@ -32,24 +32,49 @@ def _wanted(detector: str) -> bool:
 def test_small_is_a_competent_car_detector(tmp_path, detector):
     if not _wanted(detector):
         pytest.skip(f"ROTE_DETECTORS leaves out {detector}")
-    from rote.cli import main
+    from rote.apps.cli import main
     from rote.data import KittiDataset
-    from rote.eval import io as eval_io
+    from rote.data.detections import load_detections
+    from rote.eval import annotations as eval_io
     from rote.eval.kitti import evaluate_by_range
-    from rote.io import load_detections
 
     base = Path(os.environ.get("ROTE_COMPETENCE_DIR", tmp_path))
     world, run = base / "kitti", base / RUNS[detector]
     result = base / ("val_result.pkl" if detector == "pointrcnn" else f"val_result_{detector}.pkl")
     if not (world / "traversals.json").is_file():
         assert main(["simulate", "--preset", "kitti-like", "--seed", "0", "--out", str(world), "--no-progress"]) == 0
-    train = ["train", "--detector", detector, "--config", "small", "--dataset", str(world), "--out", str(run),
-             "--no-progress"]
+    train = [
+        "train",
+        "--detector",
+        detector,
+        "--config",
+        "small",
+        "--dataset",
+        str(world),
+        "--out",
+        str(run),
+        "--no-progress",
+    ]
     if os.environ.get("ROTE_EPOCHS"):
         train += ["--epochs", os.environ["ROTE_EPOCHS"]]
     assert main(train) == 0
-    assert main(["predict", "--ckpt", str(run / "model.pt"), "--dataset", str(world), "--split", "val",
-                 "--out", str(result), "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "predict",
+                "--ckpt",
+                str(run / "model.pt"),
+                "--dataset",
+                str(world),
+                "--split",
+                "val",
+                "--out",
+                str(result),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
 
     dets = load_detections(result)
     ds = KittiDataset(world, "val")

@@ -1,8 +1,9 @@
 #include "rote/aggregate.hpp"
 
+#include <omp.h>
+
 #include <cmath>
 #include <limits>
-#include <omp.h>
 
 #include "rote/radius_grid.hpp"
 
@@ -12,8 +13,7 @@ std::array<double, 16> invert_rigid(const double* m) {
   for (int k = 0; k < 16; ++k) {
     if (!std::isfinite(m[k])) throw InvalidArgument("pose contains non-finite values");
   }
-  if (std::abs(m[12]) > 1e-9 || std::abs(m[13]) > 1e-9 || std::abs(m[14]) > 1e-9 ||
-      std::abs(m[15] - 1.0) > 1e-9) {
+  if (std::abs(m[12]) > 1e-9 || std::abs(m[13]) > 1e-9 || std::abs(m[14]) > 1e-9 || std::abs(m[15] - 1.0) > 1e-9) {
     throw InvalidArgument("pose must be a 4x4 rigid transform with last row [0, 0, 0, 1]");
   }
   for (int i = 0; i < 3; ++i) {
@@ -25,8 +25,8 @@ std::array<double, 16> invert_rigid(const double* m) {
       }
     }
   }
-  const double det = m[0] * (m[5] * m[10] - m[6] * m[9]) - m[1] * (m[4] * m[10] - m[6] * m[8]) +
-                     m[2] * (m[4] * m[9] - m[5] * m[8]);
+  const double det =
+      m[0] * (m[5] * m[10] - m[6] * m[9]) - m[1] * (m[4] * m[10] - m[6] * m[8]) + m[2] * (m[4] * m[9] - m[5] * m[8]);
   if (det < 0.0) throw InvalidArgument("pose rotation is a reflection (determinant -1), not a rigid motion");
   std::array<double, 16> inv{};
   for (int i = 0; i < 3; ++i) {
@@ -52,8 +52,7 @@ std::array<double, 16> multiply(const std::array<double, 16>& a, const double* b
 }  // namespace
 
 std::vector<float> aggregate_traversal(const std::vector<PointView>& frames, const double* poses,
-                                       const double* reference_pose, const AggregateOptions& options,
-                                       int num_threads) {
+                                       const double* reference_pose, const AggregateOptions& options, int num_threads) {
   const std::array<double, 16> world_to_ref = invert_rigid(reference_pose);
   const std::int64_t F = static_cast<std::int64_t>(frames.size());
   std::vector<std::array<double, 16>> to_ref(F);

@@ -1,11 +1,12 @@
 #include "rote/boxes.hpp"
-#include "rote/kdtree.hpp"
+
+#include <omp.h>
 
 #include <algorithm>
 #include <cmath>
 #include <numeric>
 
-#include <omp.h>
+#include "rote/kdtree.hpp"
 
 namespace rote {
 
@@ -150,8 +151,7 @@ void check_boxes(const double* boxes, std::int64_t n, int cols, int first_extent
   }
 }
 
-void rect_iou_matrix(const double* a, std::int64_t na, const double* b, std::int64_t nb, double* out,
-                     int num_threads) {
+void rect_iou_matrix(const double* a, std::int64_t na, const double* b, std::int64_t nb, double* out, int num_threads) {
 #pragma omp parallel for schedule(dynamic, 16) num_threads(threads_for(20.0 * na * nb, num_threads))
   for (std::int64_t i = 0; i < na; ++i) {
     const double* p = a + 5 * i;
@@ -317,8 +317,7 @@ std::vector<std::int32_t> points_in_boxes(const PointView& points, const double*
   return out;
 }
 
-NeighborLists box_point_indices(const PointView& points, const double* boxes, std::int64_t num_boxes,
-                                int num_threads) {
+NeighborLists box_point_indices(const PointView& points, const double* boxes, std::int64_t num_boxes, int num_threads) {
   if (num_boxes > std::int64_t(INT32_MAX)) throw InvalidArgument("too many boxes (more than 2^31 - 1)");
   const std::vector<PreparedBox> prepared = prepare_all(boxes, num_boxes);
   const BoxGrid grid(prepared);

@@ -1,14 +1,13 @@
 #include "rote/common.hpp"
 
+#include <omp.h>
+
 #include <algorithm>
 #include <cmath>
-#include <omp.h>
 
 namespace rote {
 
-int resolve_threads(int requested) {
-  return requested > 0 ? requested : omp_get_max_threads();
-}
+int resolve_threads(int requested) { return requested > 0 ? requested : omp_get_max_threads(); }
 
 int threads_for(double work, int requested) { return work < 2.0e5 ? 1 : resolve_threads(requested); }
 

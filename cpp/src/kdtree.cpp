@@ -1,10 +1,11 @@
 #include "rote/kdtree.hpp"
 
+#include <omp.h>
+
 #include <algorithm>
 #include <cmath>
 #include <limits>
 #include <numeric>
-#include <omp.h>
 #include <queue>
 #include <utility>
 
@@ -122,7 +123,8 @@ double KDTree::min_dist2(const Node& n, const float* q) const {
 double KDTree::max_dist2(const Node& n, const float* q) const {
   double d2 = 0.0;
   for (int a = 0; a < 3; ++a) {
-    const double d = std::max(std::abs(static_cast<double>(n.lo[a]) - q[a]), std::abs(static_cast<double>(n.hi[a]) - q[a]));
+    const double d =
+        std::max(std::abs(static_cast<double>(n.lo[a]) - q[a]), std::abs(static_cast<double>(n.hi[a]) - q[a]));
     d2 += d * d;
   }
   return d2;
@@ -190,8 +192,7 @@ NeighborLists KDTree::search_radius(const PointView& queries, const double* radi
   return flatten(std::move(found), num_threads);
 }
 
-void KDTree::knn(const PointView& queries, int k, std::int64_t* indices, double* distances,
-                 int num_threads) const {
+void KDTree::knn(const PointView& queries, int k, std::int64_t* indices, double* distances, int num_threads) const {
   if (k < 1) throw InvalidArgument("k must be at least 1");
   using Entry = std::pair<double, std::int32_t>;  // (squared distance, original index)
 #pragma omp parallel for schedule(dynamic, 256) num_threads(resolve_threads(num_threads))

@@ -1,12 +1,12 @@
 #include "rote/kitti_eval.hpp"
 
+#include <omp.h>
+
 #include <algorithm>
 #include <cmath>
 #include <functional>
 #include <limits>
 #include <numeric>
-
-#include <omp.h>
 
 #include "rote/boxes.hpp"
 
@@ -138,7 +138,7 @@ namespace {
 // One scan's considered boxes and, per considered ground truth, its
 // candidate detections (considered, overlap > min_overlap), ascending.
 struct ScanCandidates {
-  std::vector<std::int64_t> gts;      // considered ground truths, in order
+  std::vector<std::int64_t> gts;       // considered ground truths, in order
   std::vector<std::int64_t> cand_off;  // gts.size() + 1
   std::vector<std::int64_t> cand_det;
   std::vector<double> cand_ov;

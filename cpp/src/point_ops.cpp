@@ -1,9 +1,10 @@
 #include "rote/point_ops.hpp"
 
+#include <omp.h>
+
 #include <algorithm>
 #include <cmath>
 #include <limits>
-#include <omp.h>
 #include <string>
 #include <vector>
 
@@ -28,7 +29,6 @@ void check_cloud_sizes(std::int64_t batch, std::int64_t n, const char* what) {
 }
 
 PointView cloud(const float* data, std::int64_t b, std::int64_t n) { return PointView{data + b * n * 3, n, 3}; }
-
 
 // Throws naming the first [cloud, point] whose coordinates are NaN or inf.
 void require_finite(const float* xyz, std::int64_t batch, std::int64_t n, const char* what, int threads) {
@@ -173,8 +173,8 @@ class SplitMix64 {
 };
 
 // Writes num_sampled of the count indices src[0..count) into dst.
-void sample_box(const std::int64_t* src, std::int64_t count, std::int64_t num_sampled, bool random,
-                std::uint64_t seed, std::int64_t* dst) {
+void sample_box(const std::int64_t* src, std::int64_t count, std::int64_t num_sampled, bool random, std::uint64_t seed,
+                std::int64_t* dst) {
   if (count < num_sampled) {
     for (std::int64_t j = 0; j < num_sampled; ++j) dst[j] = src[j % count];
   } else if (!random || count == num_sampled) {
@@ -195,8 +195,8 @@ void sample_box(const std::int64_t* src, std::int64_t count, std::int64_t num_sa
 
 }  // namespace
 
-void furthest_point_sample(const float* xyz, std::int64_t batch, std::int64_t n, std::int64_t npoint,
-                           std::int64_t* out, int num_threads) {
+void furthest_point_sample(const float* xyz, std::int64_t batch, std::int64_t n, std::int64_t npoint, std::int64_t* out,
+                           int num_threads) {
   check_cloud_sizes(batch, n, "xyz");
   require(npoint >= 1 && npoint <= n,
           "npoint must be in [1, N] = [1, " + std::to_string(n) + "], got " + std::to_string(npoint));
@@ -215,7 +215,8 @@ void ball_query(const float* xyz, std::int64_t batch, std::int64_t n, const floa
                 double radius, std::int64_t nsample, std::int64_t* idx, std::uint8_t* found, int num_threads) {
   check_cloud_sizes(batch, n, "xyz");
   check_cloud_sizes(batch, m, "new_xyz");
-  require(radius > 0.0 && std::isfinite(radius), "radius must be a positive finite number, got " + std::to_string(radius));
+  require(radius > 0.0 && std::isfinite(radius),
+          "radius must be a positive finite number, got " + std::to_string(radius));
   require(nsample >= 1, "nsample must be at least 1, got " + std::to_string(nsample));
   const int all = resolve_threads(num_threads);
   require_finite(xyz, batch, n, "xyz", all);
@@ -244,8 +245,8 @@ void ball_query(const float* xyz, std::int64_t batch, std::int64_t n, const floa
   }
 }
 
-void three_nn(const float* unknown, std::int64_t batch, std::int64_t n, const float* known, std::int64_t m,
-              float* dist, std::int64_t* idx, int num_threads) {
+void three_nn(const float* unknown, std::int64_t batch, std::int64_t n, const float* known, std::int64_t m, float* dist,
+              std::int64_t* idx, int num_threads) {
   check_cloud_sizes(batch, n, "unknown");
   check_cloud_sizes(batch, m, "known");
   const int all = resolve_threads(num_threads);

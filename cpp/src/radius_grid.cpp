@@ -1,12 +1,13 @@
 #include "rote/radius_grid.hpp"
 
+#include <omp.h>
+#include <stdlib.h>
+
 #include <algorithm>
 #include <limits>
 #include <memory>
-#include <numeric>
 #include <new>
-#include <omp.h>
-#include <stdlib.h>
+#include <numeric>
 #if defined(__linux__)
 #include <sys/mman.h>
 #endif
@@ -62,8 +63,8 @@ void GridFrame::check_span() const {
   }
 }
 
-void GridFrame::bounds(const std::vector<PointView>& clouds, std::array<double, 3>& lo,
-                       std::array<double, 3>& hi, int num_threads) {
+void GridFrame::bounds(const std::vector<PointView>& clouds, std::array<double, 3>& lo, std::array<double, 3>& hi,
+                       int num_threads) {
   float l[3] = {std::numeric_limits<float>::infinity(), std::numeric_limits<float>::infinity(),
                 std::numeric_limits<float>::infinity()};
   float h[3] = {-l[0], -l[1], -l[2]};
@@ -71,7 +72,8 @@ void GridFrame::bounds(const std::vector<PointView>& clouds, std::array<double, 
   for (const PointView& points : clouds) {
     if (points.n == 0) continue;
     any = true;
-#pragma omp parallel for reduction(min : l[:3]) reduction(max : h[:3]) schedule(static) num_threads(resolve_threads(num_threads)) if (points.n > 65536)
+#pragma omp parallel for reduction(min : l[ : 3]) reduction(max : h[ : 3]) schedule(static) \
+    num_threads(resolve_threads(num_threads)) if (points.n > 65536)
     for (std::int64_t i = 0; i < points.n; ++i) {
       const float* p = points[i];
       for (int a = 0; a < 3; ++a) {
@@ -152,7 +154,8 @@ std::uint64_t spread_bits(std::uint64_t v) {
   return v;
 }
 std::uint64_t morton_code(const Cell& c) {
-  return spread_bits(std::uint64_t(c[0])) << 2 | spread_bits(std::uint64_t(c[1])) << 1 | spread_bits(std::uint64_t(c[2]));
+  return spread_bits(std::uint64_t(c[0])) << 2 | spread_bits(std::uint64_t(c[1])) << 1 |
+         spread_bits(std::uint64_t(c[2]));
 }
 }  // namespace
 
@@ -246,7 +249,9 @@ class TileMap {
     dense_ = dims_[0] * dims_[1] * dims_[2] <= kMaxDense;
   }
   bool dense() const { return dense_; }
-  std::int64_t size() const { return dense_ ? dims_[0] * dims_[1] * dims_[2] : static_cast<std::int64_t>(keys_.size()); }
+  std::int64_t size() const {
+    return dense_ ? dims_[0] * dims_[1] * dims_[2] : static_cast<std::int64_t>(keys_.size());
+  }
   // Sparse mode: registers every tile (call for each point, then finish()).
   void add(const Cell& tile) {
     const std::uint64_t key = GridFrame::pack(tile);
@@ -467,13 +472,14 @@ RadiusGrid::RadiusGrid(const PointView& points, double radius, bool keep_indices
 
 void RadiusGrid::count(const PointView& queries, std::int32_t* out, int num_threads) const {
   std::fill(out, out + queries.n, 0);
-  index_.for_each_query(queries, num_threads, [&](std::int64_t row, const float* q, const std::vector<FoundCell>& cells) {
-    std::int32_t n = 0;
-    for (const FoundCell& c : cells) {
-      if (index_.may_reach(q, c.cell)) n += index_.count_in(q, c.id, 0);
-    }
-    out[row] = n;
-  });
+  index_.for_each_query(queries, num_threads,
+                        [&](std::int64_t row, const float* q, const std::vector<FoundCell>& cells) {
+                          std::int32_t n = 0;
+                          for (const FoundCell& c : cells) {
+                            if (index_.may_reach(q, c.cell)) n += index_.count_in(q, c.id, 0);
+                          }
+                          out[row] = n;
+                        });
 }
 
 NeighborLists RadiusGrid::search(const PointView& queries, int num_threads) const {
@@ -481,13 +487,14 @@ NeighborLists RadiusGrid::search(const PointView& queries, int num_threads) cons
     throw InvalidArgument("this RadiusGrid was built without indices; rebuild with keep_indices=true");
   }
   std::vector<std::vector<std::int64_t>> found(static_cast<std::size_t>(queries.n));
-  index_.for_each_query(queries, num_threads, [&](std::int64_t row, const float* q, const std::vector<FoundCell>& cells) {
-    std::vector<std::int64_t>& list = found[row];
-    for (const FoundCell& c : cells) {
-      if (index_.may_reach(q, c.cell)) index_.collect_in(q, c.id, 0, list);
-    }
-    std::sort(list.begin(), list.end());
-  });
+  index_.for_each_query(queries, num_threads,
+                        [&](std::int64_t row, const float* q, const std::vector<FoundCell>& cells) {
+                          std::vector<std::int64_t>& list = found[row];
+                          for (const FoundCell& c : cells) {
+                            if (index_.may_reach(q, c.cell)) index_.collect_in(q, c.id, 0, list);
+                          }
+                          std::sort(list.begin(), list.end());
+                        });
   return flatten(std::move(found), num_threads);
 }
 

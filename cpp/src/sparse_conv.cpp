@@ -75,8 +75,7 @@ CellTable index_sites(const SparseSites& sites, const Lattice& lat) {
     }
     const std::int32_t id = table.insert(static_cast<std::uint64_t>(lat.key(s[0], s[1], s[2], s[3])));
     if (id != i) {
-      throw InvalidArgument("indices rows " + std::to_string(id) + " and " + std::to_string(i) +
-                            " are the same site");
+      throw InvalidArgument("indices rows " + std::to_string(id) + " and " + std::to_string(i) + " are the same site");
     }
   }
   return table;
@@ -158,8 +157,8 @@ RuleBook submanifold_rules(const SparseSites& sites, const Dims3& kernel, int nu
   return compact(partner, m, volume, /*row_is_output=*/true, threads);
 }
 
-StridedRules strided_rules(const SparseSites& sites, const Dims3& kernel, const Dims3& stride,
-                           const Dims3& padding, int num_threads) {
+StridedRules strided_rules(const SparseSites& sites, const Dims3& kernel, const Dims3& stride, const Dims3& padding,
+                           int num_threads) {
   const Lattice lat = make_lattice(sites.batch_size, sites.shape, "sparse conv");
   const std::int64_t volume = kernel_volume(kernel);
   StridedRules result;

@@ -31,8 +31,8 @@ std::array<std::int64_t, 3> voxel_grid_shape(const VoxelGridSpec& spec) {
   return shape;
 }
 
-Voxels voxelize(const PointView& points, const VoxelGridSpec& spec, std::int64_t max_points,
-                std::int64_t max_voxels, int num_threads) {
+Voxels voxelize(const PointView& points, const VoxelGridSpec& spec, std::int64_t max_points, std::int64_t max_voxels,
+                int num_threads) {
   if (max_points < 1) throw InvalidArgument("max_points_per_voxel must be at least 1");
   if (max_voxels < 1 || max_voxels > std::numeric_limits<std::int32_t>::max()) {
     throw InvalidArgument("max_voxels must be in [1, 2^31 - 1]");

@@ -39,10 +39,10 @@ TEST(RectIou, IdenticalAndSymmetricAtAnyYawAndOffset) {
 TEST(RectIou, TouchingNestedDegenerate) {
   const double yaw = 0.7, c = std::cos(yaw), s = std::sin(yaw);
   const rote::Rect a{0, 0, 4, 2, yaw};
-  EXPECT_NEAR(rote::rect_iou(a, rote::Rect{4 * c, 4 * s, 4, 2, yaw}), 0.0, 1e-12);              // shared edge
+  EXPECT_NEAR(rote::rect_iou(a, rote::Rect{4 * c, 4 * s, 4, 2, yaw}), 0.0, 1e-12);                  // shared edge
   EXPECT_NEAR(rote::rect_iou(a, rote::Rect{4 * c - 2 * s, 4 * s + 2 * c, 4, 2, yaw}), 0.0, 1e-12);  // corner
-  EXPECT_NEAR(rote::rect_iou(a, rote::Rect{c, s, 4, 2, yaw}), 3.0 / 5.0, 1e-12);                // slid along
-  EXPECT_NEAR(rote::rect_iou(a, rote::Rect{0.1, 0.0, 1, 0.5, yaw + 0.3}), 0.5 / 8.0, 1e-12);      // nested
+  EXPECT_NEAR(rote::rect_iou(a, rote::Rect{c, s, 4, 2, yaw}), 3.0 / 5.0, 1e-12);                    // slid along
+  EXPECT_NEAR(rote::rect_iou(a, rote::Rect{0.1, 0.0, 1, 0.5, yaw + 0.3}), 0.5 / 8.0, 1e-12);        // nested
   EXPECT_EQ(rote::rect_iou(a, rote::Rect{0, 0, 0, 2, yaw}), 0.0);
   EXPECT_EQ(rote::rect_iou(rote::Rect{0, 0, 2, 0, 0}, rote::Rect{0, 0, 2, 0, 0}), 0.0);
   EXPECT_EQ(rote::rect_iou(a, rote::Rect{100, 0, 4, 2, yaw}), 0.0);
@@ -137,15 +137,16 @@ TEST(PointsInBoxes, MatchesBruteForce) {
   }
   EXPECT_GT(multi, 0);
   for (int k = 0; k < 60; ++k) {
-    std::vector<std::int64_t> got(lists.indices.begin() + lists.offsets[k], lists.indices.begin() + lists.offsets[k + 1]);
+    std::vector<std::int64_t> got(lists.indices.begin() + lists.offsets[k],
+                                  lists.indices.begin() + lists.offsets[k + 1]);
     EXPECT_EQ(got, expected[k]) << "box " << k;
   }
 }
 
 TEST(Nms, GreedyByScore) {
   // Three overlapping boxes in a row, one far away; ties keep the lower index.
-  const double boxes[4 * 7] = {0, 0, 0, 4, 2, 1.5, 0,   1, 0, 0, 4, 2, 1.5, 0,
-                               2, 0, 0, 4, 2, 1.5, 0,   50, 0, 0, 4, 2, 1.5, 0};
+  const double boxes[4 * 7] = {0, 0, 0, 4, 2, 1.5, 0, 1,  0, 0, 4, 2, 1.5, 0,
+                               2, 0, 0, 4, 2, 1.5, 0, 50, 0, 0, 4, 2, 1.5, 0};
   const double scores[4] = {0.5, 0.9, 0.5, 0.1};
   // IoU(0,1) = IoU(1,2) = 3/5, IoU(0,2) = 2/6.
   EXPECT_EQ(rote::nms(boxes, 4, scores, 0.5, false, 1), (std::vector<std::int64_t>{1, 3}));

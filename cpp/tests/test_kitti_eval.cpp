@@ -41,9 +41,9 @@ struct Scene {
     const std::int64_t g = 3, d = 4;
     layout = rote::eval::make_layout(&g, &d, 1);
     // rows = detections, columns = ground truths
-    overlaps = {0.9, 0.0, 0.0,   // det 0 on the valid gt
-                0.6, 0.8, 0.0,   // det 1 on the ignored gt
-                0.0, 0.0, 0.0,   // det 2 alone (FP unless DontCare)
+    overlaps = {0.9,  0.0, 0.0,   // det 0 on the valid gt
+                0.6,  0.8, 0.0,   // det 1 on the ignored gt
+                0.0,  0.0, 0.0,   // det 2 alone (FP unless DontCare)
                 0.75, 0.0, 0.0};  // det 3: ignored detection on the valid gt
     dontcare = {0, 0, 0, 0, 0, 0, 0, 0, 0.9, 0, 0, 0};
   }
@@ -101,7 +101,7 @@ TEST(ComputeCurve, LargestOverlapWinsAndDontCareAbsorbs) {
   const std::int64_t g = 3, d = 4;
   s.layout = rote::eval::make_layout(&g, &d, 1);
   s.gt_status = {0, 0, -1};
-  s.overlaps = {0.9, 0.0, 0.0,  0.0, 0.8, 0.0,  0.0, 0.0, 0.0,  0.95, 0.0, 0.0};
+  s.overlaps = {0.9, 0.0, 0.0, 0.0, 0.8, 0.0, 0.0, 0.0, 0.0, 0.95, 0.0, 0.0};
   c = rote::eval::compute_curve(s.input(false), 1);
   ASSERT_EQ(c.thresholds.size(), 2u);  // 0.9 (gt 0 <- det 0) and 0.8 (gt 1 <- det 1)
   // At 0.8 det 3 (score 0.5) is dropped: gt 0 <- det 0, gt 1 <- det 1; det 2 is below.

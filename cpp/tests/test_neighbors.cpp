@@ -183,8 +183,7 @@ TEST(Aggregate, TransformsIntoReferenceFrame) {
   Cloud f0 = {1, 0, 0, 0.5f, 0.5f, 0};  // second point is ego (|x|,|y| < 1)
   Cloud f1 = {2, 0, 0};
   std::vector<rote::PointView> frames{view(f0), view(f1)};
-  double poses[32] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1,
-                      1, 0, 0, 10, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
+  double poses[32] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 1, 0, 0, 10, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
   double ref[16] = {1, 0, 0, 10, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
   rote::AggregateOptions opt;
   opt.ego_half = {1.0, 1.0};

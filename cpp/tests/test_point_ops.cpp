@@ -145,7 +145,8 @@ TEST(ThreeNN, MatchesBruteForceAndPadsSmallSets) {
     for (std::int64_t b = 0; b < batch; ++b) {
       for (std::int64_t i = 0; i < n; ++i) {
         std::vector<std::pair<double, std::int64_t>> all;
-        for (std::int64_t j = 0; j < m; ++j) all.emplace_back(dist2(&unknown[3 * (b * n + i)], &known[3 * (b * m + j)]), j);
+        for (std::int64_t j = 0; j < m; ++j)
+          all.emplace_back(dist2(&unknown[3 * (b * n + i)], &known[3 * (b * m + j)]), j);
         std::sort(all.begin(), all.end());
         while (all.size() < 3) all.push_back(all.back());
         for (int t = 0; t < 3; ++t) {
@@ -163,10 +164,10 @@ TEST(RoiPoolIndices, SamplesInsidePointsInEveryMode) {
   for (int i = 0; i < 10; ++i) pts.insert(pts.end(), {0.1f * float(i), 0.0f, 0.0f});
   pts.insert(pts.end(), {2.0f, 0.0f, 0.0f});
   const std::vector<double> boxes{
-      0.5, 0, 0, 3.0, 1, 1, 0,    // face at x = 2: 0..9 inside, 10 outside (strict)
-      0.5, 0, 0, 3.0, 1, 1, 0,    // same box
-      50, 50, 0, 1, 1, 1, 0,      // empty
-      0.0, 0, 0, 0.25, 1, 1, 0,   // points 0, 1 (|x| < 0.125)
+      0.5, 0,  0, 3.0,  1, 1, 0,  // face at x = 2: 0..9 inside, 10 outside (strict)
+      0.5, 0,  0, 3.0,  1, 1, 0,  // same box
+      50,  50, 0, 1,    1, 1, 0,  // empty
+      0.0, 0,  0, 0.25, 1, 1, 0,  // points 0, 1 (|x| < 0.125)
   };
   const std::int64_t k = 4;
   std::vector<std::int64_t> idx(k * 5);
@@ -208,8 +209,9 @@ TEST(RoiPoolIndices, RejectsBadInput) {
   std::vector<std::uint8_t> empty(1);
   EXPECT_THROW(rote::roi_pool_indices(pts.data(), 1, 1, boxes.data(), 1, 0, 0.0, false, 0, idx.data(), empty.data(), 1),
                rote::InvalidArgument);
-  EXPECT_THROW(rote::roi_pool_indices(pts.data(), 1, 1, boxes.data(), 1, 4, -1.0, false, 0, idx.data(), empty.data(), 1),
-               rote::InvalidArgument);
+  EXPECT_THROW(
+      rote::roi_pool_indices(pts.data(), 1, 1, boxes.data(), 1, 4, -1.0, false, 0, idx.data(), empty.data(), 1),
+      rote::InvalidArgument);
   boxes[3] = -1.0;
   EXPECT_THROW(rote::roi_pool_indices(pts.data(), 1, 1, boxes.data(), 1, 4, 0.0, false, 0, idx.data(), empty.data(), 1),
                rote::InvalidArgument);

@@ -35,7 +35,8 @@ std::vector<std::int32_t> random_sites(std::int64_t m, std::int64_t batch, const
 Pairs pairs_of(const rote::RuleBook& book) {
   Pairs p(book.kernel_volume);
   for (std::int64_t k = 0; k < book.kernel_volume; ++k) {
-    for (std::int64_t j = book.offsets[k]; j < book.offsets[k + 1]; ++j) p[k].push_back({book.in_rows[j], book.out_rows[j]});
+    for (std::int64_t j = book.offsets[k]; j < book.offsets[k + 1]; ++j)
+      p[k].push_back({book.in_rows[j], book.out_rows[j]});
   }
   return p;
 }
@@ -102,8 +103,8 @@ void expect_subm(const std::vector<std::int32_t>& idx, std::int64_t batch, const
   EXPECT_EQ(pairs_of(rote::submanifold_rules(sites, kernel, threads)), reference_subm(idx, kernel));
 }
 
-void expect_strided(const std::vector<std::int32_t>& idx, std::int64_t batch, const Dims3& shape,
-                    const Dims3& kernel, const Dims3& stride, const Dims3& pad, int threads) {
+void expect_strided(const std::vector<std::int32_t>& idx, std::int64_t batch, const Dims3& shape, const Dims3& kernel,
+                    const Dims3& stride, const Dims3& pad, int threads) {
   rote::SparseSites sites{idx.data(), std::int64_t(idx.size() / 4), batch, shape};
   const rote::StridedRules r = rote::strided_rules(sites, kernel, stride, pad, threads);
   std::vector<Site> ref_sites;
@@ -140,9 +141,11 @@ TEST(SparseRules, SubmanifoldThreadedPath) {
 TEST(SparseRules, StridedRandom) {
   std::mt19937 rng(3);
   const Dims3 shape{6, 9, 10};
-  const std::vector<std::tuple<Dims3, Dims3, Dims3>> configs = {
-      {{3, 3, 3}, {2, 2, 2}, {1, 1, 1}}, {{2, 2, 2}, {2, 2, 2}, {0, 0, 0}}, {{3, 1, 1}, {2, 1, 1}, {0, 0, 0}},
-      {{3, 3, 3}, {1, 1, 1}, {0, 0, 0}}, {{3, 3, 3}, {3, 2, 1}, {2, 0, 1}}};
+  const std::vector<std::tuple<Dims3, Dims3, Dims3>> configs = {{{3, 3, 3}, {2, 2, 2}, {1, 1, 1}},
+                                                                {{2, 2, 2}, {2, 2, 2}, {0, 0, 0}},
+                                                                {{3, 1, 1}, {2, 1, 1}, {0, 0, 0}},
+                                                                {{3, 3, 3}, {1, 1, 1}, {0, 0, 0}},
+                                                                {{3, 3, 3}, {3, 2, 1}, {2, 0, 1}}};
   for (int threads : {1, 2}) {
     for (const auto& [k, s, p] : configs) expect_strided(random_sites(120, 2, shape, rng), 2, shape, k, s, p, threads);
   }
@@ -187,9 +190,9 @@ TEST(SparseRules, RejectsBadInput) {
   EXPECT_THROW(subm({0, 1, 1, 1}, 0, {3, 3, 3}), rote::InvalidArgument);              // batch size
   std::vector<std::int32_t> one{0, 1, 1, 1};
   rote::SparseSites s{one.data(), 1, 1, shape};
-  EXPECT_THROW(rote::strided_rules(s, {5, 3, 3}, {1, 1, 1}, {0, 0, 0}), rote::InvalidArgument);  // kernel > grid
-  EXPECT_THROW(rote::strided_rules(s, {3, 3, 3}, {0, 1, 1}, {0, 0, 0}), rote::InvalidArgument);  // stride
-  EXPECT_THROW(rote::strided_rules(s, {3, 3, 3}, {1, 1, 1}, {-1, 0, 0}), rote::InvalidArgument); // padding
+  EXPECT_THROW(rote::strided_rules(s, {5, 3, 3}, {1, 1, 1}, {0, 0, 0}), rote::InvalidArgument);   // kernel > grid
+  EXPECT_THROW(rote::strided_rules(s, {3, 3, 3}, {0, 1, 1}, {0, 0, 0}), rote::InvalidArgument);   // stride
+  EXPECT_THROW(rote::strided_rules(s, {3, 3, 3}, {1, 1, 1}, {-1, 0, 0}), rote::InvalidArgument);  // padding
   rote::SparseSites huge{one.data(), 1, 1 << 30, {1 << 30, 1 << 30, 4}};
   EXPECT_THROW(rote::submanifold_rules(huge, {3, 3, 3}), rote::InvalidArgument);  // key overflow
 }

@@ -21,9 +21,17 @@ from pathlib import Path
 
 import numpy as np
 
-from .kitti import (Calibration, Labels, read_calib, read_labels, read_point_labels, read_pose, read_ppscore,
-                    read_velodyne)
-from .traversals import TraversalSet, read_traversals
+from rote.data.kitti import (
+    Calibration,
+    Labels,
+    read_calib,
+    read_labels,
+    read_point_labels,
+    read_pose,
+    read_ppscore,
+    read_velodyne,
+)
+from rote.data.traversals import TraversalSet, read_traversals
 
 
 @dataclass
@@ -63,7 +71,8 @@ class KittiDataset:
             self.data_dir = self.root / ("testing" if split == "test" else "training")
         else:
             raise FileNotFoundError(
-                f"{self.root} is not a KITTI-layout dataset: no velodyne/ folder (nor training/velodyne/)")
+                f"{self.root} is not a KITTI-layout dataset: no velodyne/ folder (nor training/velodyne/)"
+            )
         if split is None:
             self.frame_ids = sorted(p.stem for p in (self.data_dir / "velodyne").glob("*.bin"))
         else:
@@ -71,8 +80,10 @@ class KittiDataset:
             path = sets / f"{split}.txt"
             if not path.is_file():
                 have = sorted(p.stem for p in sets.glob("*.txt")) if sets.is_dir() else []
-                raise FileNotFoundError(f"split {split!r} not found: no {path}"
-                                        + (f" (splits here: {', '.join(have)})" if have else " (no ImageSets/ folder)"))
+                raise FileNotFoundError(
+                    f"split {split!r} not found: no {path}"
+                    + (f" (splits here: {', '.join(have)})" if have else " (no ImageSets/ folder)")
+                )
             self.frame_ids = _read_split(path)
         if not self.frame_ids:
             where = self.data_dir / "velodyne" if split is None else self.root / "ImageSets" / f"{split}.txt"
@@ -82,8 +93,14 @@ class KittiDataset:
 
     # ------------------------------------------------------------------ paths
     def path(self, kind: str, frame_id) -> Path:
-        ext = {"velodyne": ".bin", "point_labels": ".bin", "label_2": ".txt", "calib": ".txt", "poses": ".txt",
-               "image_2": ".png"}.get(kind, ".npy")
+        ext = {
+            "velodyne": ".bin",
+            "point_labels": ".bin",
+            "label_2": ".txt",
+            "calib": ".txt",
+            "poses": ".txt",
+            "image_2": ".png",
+        }.get(kind, ".npy")
         return self.data_dir / kind / f"{self._fid(frame_id)}{ext}"
 
     def _fid(self, frame_id) -> str:
@@ -151,8 +168,9 @@ class KittiDataset:
         cls, inst = read_point_labels(path)
         n = self.num_points(frame_id)
         if n is not None and len(cls) != n:
-            raise ValueError(f"{path} has {len(cls)} labels for a scan of {n} points "
-                             f"({self.path('velodyne', frame_id)})")
+            raise ValueError(
+                f"{path} has {len(cls)} labels for a scan of {n} points ({self.path('velodyne', frame_id)})"
+            )
         return cls, inst
 
     def ppscore(self, frame_id, name: str = "ppscore") -> np.ndarray:

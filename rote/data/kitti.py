@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..batch import atomic_write_bytes, atomic_write_text
+from rote.utils.atomic import atomic_write_bytes, atomic_write_text
 
 # Class ids of point_labels (the low 16 bits). Background classes first,
 # then the three object classes of the KITTI benchmark.
@@ -111,8 +111,10 @@ def read_velodyne(path) -> np.ndarray:
     far = np.abs(pts[:, :3]).max(axis=1, initial=0.0) > MAX_POINT_DISTANCE
     if far.any():
         i = int(np.flatnonzero(far)[0])
-        raise ValueError(f"{path}: point {i} lies {np.abs(pts[i, :3]).max():.3g} m from the sensor, more than "
-                         f"{MAX_POINT_DISTANCE:g} m (a corrupt file, or float64 values read as float32)")
+        raise ValueError(
+            f"{path}: point {i} lies {np.abs(pts[i, :3]).max():.3g} m from the sensor, more than "
+            f"{MAX_POINT_DISTANCE:g} m (a corrupt file, or float64 values read as float32)"
+        )
     return pts
 
 
@@ -255,9 +257,15 @@ def write_calib(path, calib: Calibration) -> Path:
     p = {k: extra.pop(k, calib.P2) for k in ("P0", "P1")}
     p3 = extra.pop("P3", calib.P2)
     imu = extra.pop("Tr_imu_to_velo", np.hstack([np.eye(3), np.zeros((3, 1))]))
-    lines = [f"P0: {_fmt_matrix(p['P0'])}", f"P1: {_fmt_matrix(p['P1'])}", f"P2: {_fmt_matrix(calib.P2)}",
-             f"P3: {_fmt_matrix(p3)}", f"R0_rect: {_fmt_matrix(calib.R0_rect)}",
-             f"Tr_velo_to_cam: {_fmt_matrix(calib.Tr_velo_to_cam)}", f"Tr_imu_to_velo: {_fmt_matrix(imu)}"]
+    lines = [
+        f"P0: {_fmt_matrix(p['P0'])}",
+        f"P1: {_fmt_matrix(p['P1'])}",
+        f"P2: {_fmt_matrix(calib.P2)}",
+        f"P3: {_fmt_matrix(p3)}",
+        f"R0_rect: {_fmt_matrix(calib.R0_rect)}",
+        f"Tr_velo_to_cam: {_fmt_matrix(calib.Tr_velo_to_cam)}",
+        f"Tr_imu_to_velo: {_fmt_matrix(imu)}",
+    ]
     lines += [f"{k}: {_fmt_matrix(v)}" for k, v in extra.items()]
     return atomic_write_text(path, "\n".join(lines) + "\n")
 
@@ -284,14 +292,30 @@ class Labels:
 
     @classmethod
     def empty(cls) -> Labels:
-        return cls(np.zeros(0, dtype="<U16"), np.zeros(0), np.zeros(0, int), np.zeros(0), np.zeros((0, 4)),
-                   np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
+        return cls(
+            np.zeros(0, dtype="<U16"),
+            np.zeros(0),
+            np.zeros(0, int),
+            np.zeros(0),
+            np.zeros((0, 4)),
+            np.zeros((0, 3)),
+            np.zeros((0, 3)),
+            np.zeros(0),
+        )
 
     def select(self, mask) -> Labels:
         m = np.asarray(mask)
-        return Labels(self.names[m], self.truncated[m], self.occluded[m], self.alpha[m], self.bbox[m],
-                      self.dimensions[m], self.location[m], self.rotation_y[m],
-                      None if self.score is None else self.score[m])
+        return Labels(
+            self.names[m],
+            self.truncated[m],
+            self.occluded[m],
+            self.alpha[m],
+            self.bbox[m],
+            self.dimensions[m],
+            self.location[m],
+            self.rotation_y[m],
+            None if self.score is None else self.score[m],
+        )
 
     def boxes_lidar(self, calib: Calibration) -> np.ndarray:
         """(K, 7) LiDAR-frame boxes (x y z dx dy dz heading, z = centre)."""
@@ -323,8 +347,17 @@ def read_labels(path) -> Labels:
         raise ValueError(f"{path}: some lines have a score and some do not")
     names = np.array([n for n, _ in rows])
     v = np.array([r for _, r in rows], dtype=np.float64)
-    return Labels(names, v[:, 0], v[:, 1].astype(int), v[:, 2], v[:, 3:7], v[:, 7:10], v[:, 10:13], v[:, 13],
-                  v[:, 14] if v.shape[1] == 15 else None)
+    return Labels(
+        names,
+        v[:, 0],
+        v[:, 1].astype(int),
+        v[:, 2],
+        v[:, 3:7],
+        v[:, 7:10],
+        v[:, 10:13],
+        v[:, 13],
+        v[:, 14] if v.shape[1] == 15 else None,
+    )
 
 
 def label_line_error(name: str, values) -> str | None:
@@ -402,8 +435,10 @@ def read_point_labels(path) -> tuple[np.ndarray, np.ndarray]:
     unknown = ~np.isin(cls, list(POINT_CLASSES))
     if unknown.any():
         i = int(np.flatnonzero(unknown)[0])
-        raise ValueError(f"{path}: point {i} has class id {int(cls[i])}, not one of rote's point classes "
-                         f"({', '.join(map(str, POINT_CLASSES))})")
+        raise ValueError(
+            f"{path}: point {i} has class id {int(cls[i])}, not one of rote's point classes "
+            f"({', '.join(map(str, POINT_CLASSES))})"
+        )
     return cls, (raw >> 16).astype(np.uint16)
 
 
@@ -429,9 +464,9 @@ def _load_npy(path: Path, raw: bytes) -> np.ndarray:
     version 1 header) without numpy's slow header parser."""
     if raw[:8] == b"\x93NUMPY\x01\x00" and len(raw) >= 10:
         hlen = int.from_bytes(raw[8:10], "little")
-        m = _NPY_F4_HEADER.fullmatch(raw[10:10 + hlen].decode("latin1").strip())
+        m = _NPY_F4_HEADER.fullmatch(raw[10 : 10 + hlen].decode("latin1").strip())
         if m and len(raw) - 10 - hlen == 4 * int(m.group(1)):
-            return np.frombuffer(raw[10 + hlen:], "<f4")
+            return np.frombuffer(raw[10 + hlen :], "<f4")
     try:
         return np.load(io.BytesIO(raw), allow_pickle=False)
     except Exception as exc:
@@ -446,12 +481,15 @@ def read_ppscore(path, num_points: int | None = None) -> np.ndarray:
     if tau.ndim != 1 or tau.dtype.kind != "f":
         raise ValueError(f"{path}: PP-scores are a 1-D float array, got shape {tau.shape} of {tau.dtype}")
     if num_points is not None and len(tau) != num_points:
-        raise ValueError(f"{path} has {len(tau)} PP-scores for a scan of {num_points} points; "
-                         "recompute them with `rote ppscore`")
+        raise ValueError(
+            f"{path} has {len(tau)} PP-scores for a scan of {num_points} points; recompute them with `rote ppscore`"
+        )
     bad = ~np.isfinite(tau)
     if bad.any():
-        raise ValueError(f"{path} has {int(bad.sum())} non-finite PP-score(s) (NaN or inf), first at point "
-                         f"{int(np.flatnonzero(bad)[0])}; recompute them with `rote ppscore`")
+        raise ValueError(
+            f"{path} has {int(bad.sum())} non-finite PP-score(s) (NaN or inf), first at point "
+            f"{int(np.flatnonzero(bad)[0])}; recompute them with `rote ppscore`"
+        )
     out = (tau < 0) | (tau > 1)
     if out.any():
         i = int(np.flatnonzero(out)[0])

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .kitti import POINT_CLASS_IDS
+from rote.data.kitti import POINT_CLASS_IDS
 
 RANGES = ((0.0, 15.0), (15.0, 30.0), (30.0, 50.0), (50.0, 80.0))
 
@@ -66,8 +66,9 @@ def dataset_stats(ds, max_scans: int = 60) -> dict:
         "road_beams_20m": int(np.median(road_beams)) if road_beams else None,
         "labels_per_scan": {k: v / len(pick) for k, v in counts.items()},
         "box_size": {},
-        "car_points_by_range": {f"{lo:g}-{hi:g}": (float(np.median(v)) if v else None) for (lo, hi), v in
-                                car_points.items()},
+        "car_points_by_range": {
+            f"{lo:g}-{hi:g}": (float(np.median(v)) if v else None) for (lo, hi), v in car_points.items()
+        },
     }
     for name, arrs in sizes.items():
         a = np.concatenate(arrs)
@@ -76,18 +77,24 @@ def dataset_stats(ds, max_scans: int = 60) -> dict:
 
 
 def format_stats(s: dict) -> str:
-    lines = [f"  {s['points_per_scan']:,.0f} points per scan, {s['beams']} beams"
-             + (f" ({s['road_beams_20m']} reach the road within 20 m)" if s.get("road_beams_20m") else "")
-             + (f", sensor {s['sensor_height']:.2f} m above the road" if s["sensor_height"] else "")
-             + f" (from {s['sampled_scans']} of {s['scans']} scans)"]
+    lines = [
+        f"  {s['points_per_scan']:,.0f} points per scan, {s['beams']} beams"
+        + (f" ({s['road_beams_20m']} reach the road within 20 m)" if s.get("road_beams_20m") else "")
+        + (f", sensor {s['sensor_height']:.2f} m above the road" if s["sensor_height"] else "")
+        + f" (from {s['sampled_scans']} of {s['scans']} scans)"
+    ]
     for name, b in sorted(s["box_size"].items()):
         m, sd = b["mean"], b["std"]
-        lines.append(f"  {name:<10} {s['labels_per_scan'][name]:5.1f} labels/scan, box l x w x h "
-                     f"{m[0]:.2f} x {m[1]:.2f} x {m[2]:.2f} m (std {sd[0]:.2f} {sd[1]:.2f} {sd[2]:.2f})")
+        lines.append(
+            f"  {name:<10} {s['labels_per_scan'][name]:5.1f} labels/scan, box l x w x h "
+            f"{m[0]:.2f} x {m[1]:.2f} x {m[2]:.2f} m (std {sd[0]:.2f} {sd[1]:.2f} {sd[2]:.2f})"
+        )
     cp = s["car_points_by_range"]
     if any(v is not None for v in cp.values()):
-        lines.append("  points per car (median): " + ", ".join(
-            f"{k} m: {'-' if v is None else f'{v:.0f}'}" for k, v in cp.items()))
+        lines.append(
+            "  points per car (median): "
+            + ", ".join(f"{k} m: {'-' if v is None else f'{v:.0f}'}" for k, v in cp.items())
+        )
     return "\n".join(lines)
 
 
@@ -108,8 +115,12 @@ def size_shift(source_mean, target_sizes, threshold: float = 0.7) -> dict:
     t = np.asarray(target_sizes, float).reshape(-1, 3)
     iou3 = aligned_iou(np.broadcast_to(source_mean, t.shape), t)
     iou2 = aligned_iou(np.broadcast_to(source_mean, t.shape), t, bev=True)
-    return {"mean_iou_3d": float(iou3.mean()), "mean_iou_bev": float(iou2.mean()),
-            "match_3d": float(np.mean(iou3 >= threshold)), "match_bev": float(np.mean(iou2 >= threshold))}
+    return {
+        "mean_iou_3d": float(iou3.mean()),
+        "mean_iou_bev": float(iou2.mean()),
+        "match_3d": float(np.mean(iou3 >= threshold)),
+        "match_bev": float(np.mean(iou2 >= threshold)),
+    }
 
 
 def car_sizes(ds, max_scans: int = 200) -> np.ndarray:
@@ -124,7 +135,7 @@ def compare(roots, names=None, plot=None) -> str:
     """Statistics of several datasets side by side, plus the size shift of
     every pair (the first is the source); optionally a PNG of the car-size
     and points-per-car distributions."""
-    from .dataset import KittiDataset
+    from rote.data.dataset import KittiDataset
 
     dss = [KittiDataset(r) for r in roots]
     names = names or [str(r) for r in roots]
@@ -137,10 +148,12 @@ def compare(roots, names=None, plot=None) -> str:
     for name, sz in zip(names[1:], sizes[1:]):
         sh = size_shift(src, sz)
         back = size_shift(sz.mean(axis=0), sizes[0])
-        lines.append(f"{names[0]} -> {name}: a box of the source's mean car size ({src[0]:.2f} x {src[1]:.2f} x "
-                     f"{src[2]:.2f} m) placed exactly on each target car: mean IoU 3D {sh['mean_iou_3d']:.2f} "
-                     f"(BEV {sh['mean_iou_bev']:.2f}); matches {sh['match_3d']:.0%} of the target cars at 3D IoU 0.7 "
-                     f"(BEV {sh['match_bev']:.0%}); the reverse direction matches {back['match_3d']:.0%}")
+        lines.append(
+            f"{names[0]} -> {name}: a box of the source's mean car size ({src[0]:.2f} x {src[1]:.2f} x "
+            f"{src[2]:.2f} m) placed exactly on each target car: mean IoU 3D {sh['mean_iou_3d']:.2f} "
+            f"(BEV {sh['mean_iou_bev']:.2f}); matches {sh['match_3d']:.0%} of the target cars at 3D IoU 0.7 "
+            f"(BEV {sh['match_bev']:.0%}); the reverse direction matches {back['match_3d']:.0%}"
+        )
     if plot is not None:
         import matplotlib
 
@@ -166,8 +179,9 @@ def compare(roots, names=None, plot=None) -> str:
 def _main(argv=None) -> int:
     import argparse
 
-    ap = argparse.ArgumentParser(prog="python -m rote.data.stats",
-                                 description="Compare KITTI-layout datasets (the first is the source domain).")
+    ap = argparse.ArgumentParser(
+        prog="python -m rote.data.stats", description="Compare KITTI-layout datasets (the first is the source domain)."
+    )
     ap.add_argument("roots", nargs="+")
     ap.add_argument("--plot", default=None, help="PNG of the car-size distributions")
     args = ap.parse_args(argv)

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..batch import atomic_write_text
+from rote.utils.atomic import atomic_write_text
 
 FORMAT = "rote-traversals/1"
 
@@ -44,8 +44,10 @@ class Traversal:
         self.frames = [str(f) for f in self.frames]
         pos = np.asarray(self.positions, dtype=np.float64)
         if pos.shape != (len(self.frames), 3):
-            raise ValueError(f"traversal {self.name!r}: positions must be ({len(self.frames)}, 3), one per frame, "
-                             f"got shape {pos.shape}")
+            raise ValueError(
+                f"traversal {self.name!r}: positions must be ({len(self.frames)}, 3), one per frame, "
+                f"got shape {pos.shape}"
+            )
         if not np.isfinite(pos).all():
             raise ValueError(f"traversal {self.name!r}: positions have non-finite values")
         self.positions = pos
@@ -64,8 +66,10 @@ class TraversalSet:
         for t, trav in enumerate(self.traversals):
             for k, f in enumerate(trav.frames):
                 if f in seen:
-                    raise ValueError(f"frame {f} appears twice in traversals.json "
-                                     f"(traversals {self.traversals[seen[f][0]].name!r} and {trav.name!r})")
+                    raise ValueError(
+                        f"frame {f} appears twice in traversals.json "
+                        f"(traversals {self.traversals[seen[f][0]].name!r} and {trav.name!r})"
+                    )
                 seen[f] = (t, k)
         self._where = seen
 
@@ -129,7 +133,8 @@ def _traversal_of(entry, i: int) -> Traversal:
         raise ValueError(f"traversal {i}: 'frames' must be a list of frame ids (non-empty str)")
     rows_ok = isinstance(positions, list) and all(
         isinstance(p, list) and len(p) == 3 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in p)
-        for p in positions)
+        for p in positions
+    )
     if not rows_ok:
         raise ValueError(f"traversal {i}: 'positions' must be a list of [x, y, z] numbers")
     return Traversal(str(name), frames, np.array(positions, dtype=np.float64).reshape(-1, 3))
@@ -143,8 +148,14 @@ def write_traversals(path, traversals, **extra) -> Path:
         traversals = traversals.traversals
     TraversalSet(list(traversals))  # validates: no frame twice
     # One line per traversal and per extra field: readable, and diffs stay small.
-    lines = [f' "format": {json.dumps(FORMAT)}', ' "traversals": [\n  ' + ",\n  ".join(
-        json.dumps({"name": t.name, "frames": t.frames, "positions": np.round(t.positions, 4).tolist()})
-        for t in traversals) + "\n ]"]
+    lines = [
+        f' "format": {json.dumps(FORMAT)}',
+        ' "traversals": [\n  '
+        + ",\n  ".join(
+            json.dumps({"name": t.name, "frames": t.frames, "positions": np.round(t.positions, 4).tolist()})
+            for t in traversals
+        )
+        + "\n ]",
+    ]
     lines += [f" {json.dumps(str(k))}: {json.dumps(v)}" for k, v in extra.items()]
     return atomic_write_text(path, "{\n" + ",\n".join(lines) + "\n}\n")

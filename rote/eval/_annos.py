@@ -100,5 +100,7 @@ def collect(annos, what: str, fields: Sequence[str]) -> Batch:
         if f in out and (out[f][real] < 0).any():
             row = int(np.flatnonzero(real & (out[f] < 0).any(axis=1))[0])
             scan = int(np.searchsorted(np.cumsum(batch.counts), row, side="right"))
-            raise ValueError(f"{what}[{scan}]['{f}'] has a negative size (row {row - int(np.sum(batch.counts[:scan]))})")
+            raise ValueError(
+                f"{what}[{scan}]['{f}'] has a negative size (row {row - int(np.sum(batch.counts[:scan]))})"
+            )
     return batch

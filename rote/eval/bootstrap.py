@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .io import align
-from .kitti import evaluate_by_range
+from rote.eval.annotations import align
+from rote.eval.kitti import evaluate_by_range
 
 
 def scan_blocks(frame_ids, traversal_of, block: int) -> list[list[int]]:
@@ -37,9 +37,21 @@ def _ap_by_class(gt, dt, classes, metric, overlap, depth, recall_points):
     return np.array([r.ap(metric, c, depth, recall_points=recall_points, overlap=overlap) for c in classes])
 
 
-def paired_bootstrap(gt_annos, dt_a, dt_b, classes, blocks, *, n: int = 1000, level: float = 0.9,
-                     metric: str = "bev", overlap: str = "strict", depth=(0, 80), recall_points: int = 40,
-                     seed: int = 0) -> dict:
+def paired_bootstrap(
+    gt_annos,
+    dt_a,
+    dt_b,
+    classes,
+    blocks,
+    *,
+    n: int = 1000,
+    level: float = 0.9,
+    metric: str = "bev",
+    overlap: str = "strict",
+    depth=(0, 80),
+    recall_points: int = 40,
+    seed: int = 0,
+) -> dict:
     """AP of detections `dt_a` and `dt_b` (per-scan dicts, the same scans as
     `gt_annos`, paired by ``frame_id``) and the bootstrap distribution of
     their difference. `blocks`: lists of indices into the scans of
@@ -73,8 +85,10 @@ def paired_bootstrap(gt_annos, dt_a, dt_b, classes, blocks, *, n: int = 1000, le
         g = [{**x, "frame_id": f"{k}"} for k, x in enumerate(g)]
         a = [{**pairs[0][i], "frame_id": f"{k}"} for k, i in enumerate(idx)]
         b = [{**pairs[1][i], "frame_id": f"{k}"} for k, i in enumerate(idx)]
-        return (_ap_by_class(g, a, classes, metric, overlap, depth, recall_points),
-                _ap_by_class(g, b, classes, metric, overlap, depth, recall_points))
+        return (
+            _ap_by_class(g, a, classes, metric, overlap, depth, recall_points),
+            _ap_by_class(g, b, classes, metric, overlap, depth, recall_points),
+        )
 
     a0, b0 = score(list(range(len(gt))))
     rng = np.random.default_rng(seed)
@@ -85,6 +99,14 @@ def paired_bootstrap(gt_annos, dt_a, dt_b, classes, blocks, *, n: int = 1000, le
         diffs[k] = a - b
     q = (1 - level) / 2
     lo, hi = np.quantile(diffs, [q, 1 - q], axis=0)
-    return {c: {"a": float(a0[j]), "b": float(b0[j]), "diff": float(a0[j] - b0[j]), "low": float(lo[j]),
-                "high": float(hi[j]), "p_a_better": float((diffs[:, j] > 0).mean())}
-            for j, c in enumerate(classes)}
+    return {
+        c: {
+            "a": float(a0[j]),
+            "b": float(b0[j]),
+            "diff": float(a0[j] - b0[j]),
+            "low": float(lo[j]),
+            "high": float(hi[j]),
+            "p_a_better": float((diffs[:, j] > 0).mean()),
+        }
+        for j, c in enumerate(classes)
+    }

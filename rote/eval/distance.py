@@ -24,10 +24,10 @@ import math
 
 import numpy as np
 
-from .. import _core
-from .._validate import as_threads
-from ._annos import check_pair, collect
-from .kitti import _as_ranges, _range_label, _render
+from rote import _core
+from rote.eval._annos import check_pair, collect
+from rote.eval.kitti import as_ranges, range_label, render_table
+from rote.utils.checks import as_threads
 
 __all__ = ["evaluate", "DistanceResult"]
 
@@ -47,7 +47,7 @@ def _ap_from_matches(matched: np.ndarray, scores: np.ndarray, npos: int) -> floa
     prec = tp / (tp + fp)
     rec = tp / float(npos)
     prec_grid = np.interp(_RECALL_GRID, rec, prec, right=0)
-    p = prec_grid[round(100 * _MIN_RECALL) + 1:] - _MIN_PRECISION
+    p = prec_grid[round(100 * _MIN_RECALL) + 1 :] - _MIN_PRECISION
     p[p < 0] = 0
     # mean(0.9) / 0.9 can round to 1 + 4e-16: keep the documented [0, 1].
     return min(1.0, float(np.mean(p)) / (1.0 - _MIN_PRECISION))
@@ -84,7 +84,7 @@ class DistanceResult:
         self.classes = classes
         self.thresholds = thresholds
         self.ranges = ranges
-        self.groups = [_range_label(r) for r in ranges]
+        self.groups = [range_label(r) for r in ranges]
         self._ap = ap  # (class lower, threshold, range label) -> AP
         self._num_gt = num_gt
 
@@ -111,7 +111,7 @@ class DistanceResult:
         else:
             try:
                 lo, hi = rng
-                label = _range_label((float(lo), float(hi)))
+                label = range_label((float(lo), float(hi)))
             except (TypeError, ValueError):
                 raise ValueError(f"range must be a (lo, hi) pair or a label like '0-30', got {rng!r}") from None
         if label not in self.groups:
@@ -137,8 +137,10 @@ class DistanceResult:
             "thresholds": self.thresholds,
             "ranges": self.groups,
             "range_bounds": [list(r) for r in self.ranges],
-            "ap": {c: {f"{t:g}": {g: self._ap[(c.lower(), t, g)] for g in self.groups} for t in self.thresholds}
-                   for c in self.classes},
+            "ap": {
+                c: {f"{t:g}": {g: self._ap[(c.lower(), t, g)] for g in self.groups} for t in self.thresholds}
+                for c in self.classes
+            },
             "map": {g: self.map(g) for g in self.groups},
             "num_gt": {c: {g: self._num_gt[(c.lower(), g)] for g in self.groups} for c in self.classes},
         }
@@ -160,19 +162,26 @@ class DistanceResult:
                 vals[("mean", g)] = float(np.mean([vals[(c.lower(), g)] for c in self.classes]))
             rows.append(("AP mean over thresholds" if t is None else f"AP @{t:g} m", vals))
         title = "Distance-matched AP (%) by range (m); column 'mean' = mAP over classes"
-        return _render(title, cols, self.classes + ["mean"], self.groups, rows, fmt, digits)
+        return render_table(title, cols, self.classes + ["mean"], self.groups, rows, fmt, digits)
 
     def __str__(self) -> str:
         return self.table()
 
 
-def evaluate(gt, dt, classes, thresholds=(0.5, 1, 2, 4), ranges=((0, 30), (30, 50), (50, 80), (0, 80)), *,
-             num_threads: int | None = None) -> DistanceResult:
+def evaluate(
+    gt,
+    dt,
+    classes,
+    thresholds=(0.5, 1, 2, 4),
+    ranges=((0, 30), (30, 50), (50, 80), (0, 80)),
+    *,
+    num_threads: int | None = None,
+) -> DistanceResult:
     """Distance-matched AP of each class at each threshold and range."""
     check_pair(gt, dt)
     names = _as_class_names(classes)
     ths = _as_thresholds(thresholds)
-    rs = _as_ranges(ranges)
+    rs = as_ranges(ranges)
     threads = as_threads(num_threads)
     g = collect(gt, "gt", ["boxes_lidar"])
     d = collect(dt, "dt", ["boxes_lidar", "score"])
@@ -187,7 +196,7 @@ def evaluate(gt, dt, classes, thresholds=(0.5, 1, 2, 4), ranges=((0, 30), (30, 5
     for c in names:
         key = c.lower()
         for lo, hi in rs:
-            label = _range_label((lo, hi))
+            label = range_label((lo, hi))
             gm = (g.names == key) & (g_dist >= lo) & (g_dist < hi)
             dm = (d.names == key) & (d_dist >= lo) & (d_dist < hi)
             npos = int(gm.sum())
@@ -199,7 +208,8 @@ def evaluate(gt, dt, classes, thresholds=(0.5, 1, 2, 4), ranges=((0, 30), (30, 5
                 if npos == 0 or scores.size == 0:
                     ap[(key, t, label)] = 0.0
                     continue
-                matched = _core.eval_distance_match(np.ascontiguousarray(g_xy[gm]), np.ascontiguousarray(d_xy[dm]),
-                                                    gc, dc, scores, t, threads)
+                matched = _core.eval_distance_match(
+                    np.ascontiguousarray(g_xy[gm]), np.ascontiguousarray(d_xy[dm]), gc, dc, scores, t, threads
+                )
                 ap[(key, t, label)] = _ap_from_matches(matched, scores, npos)
     return DistanceResult(names, ths, rs, ap, num_gt)

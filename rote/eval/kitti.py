@@ -26,15 +26,21 @@ import time
 
 import numpy as np
 
-from .. import _core
-from .._validate import as_threads
-from ._annos import Batch, check_pair, collect
+from rote import _core
+from rote.eval._annos import Batch, check_pair, collect
+from rote.utils.checks import as_threads
 
 __all__ = ["evaluate", "evaluate_by_range", "KittiResult", "RangeResult", "OVERLAPS", "DIFFICULTIES", "CLASSES"]
 
 # Canonical spelling of the classes the KITTI evaluators know.
-CLASSES = {"car": "Car", "pedestrian": "Pedestrian", "cyclist": "Cyclist", "van": "Van",
-           "person_sitting": "Person_sitting", "truck": "Truck"}
+CLASSES = {
+    "car": "Car",
+    "pedestrian": "Pedestrian",
+    "cyclist": "Cyclist",
+    "van": "Van",
+    "person_sitting": "Person_sitting",
+    "truck": "Truck",
+}
 # Ground truth of the neighbour class is ignored (neither TP nor FN).
 NEIGHBOURS = {"car": "van", "pedestrian": "person_sitting"}
 # Minimum overlaps per set, metric and class (the devkit's two sets).
@@ -53,6 +59,7 @@ _NUM_SAMPLE_PTS = 41
 
 
 # ------------------------------------------------------------------ helpers
+
 
 def _canon_classes(classes) -> list[str]:
     if isinstance(classes, str):
@@ -107,7 +114,9 @@ def _curve_to_ap(curve: dict) -> dict:
         "recall": rec[:_NUM_SAMPLE_PTS],
         "aos": aos[:_NUM_SAMPLE_PTS],
         "thresholds": curve["thresholds"],
-        "tp": curve["tp"], "fp": curve["fp"], "fn": curve["fn"],
+        "tp": curve["tp"],
+        "fp": curve["fp"],
+        "fn": curve["fn"],
     }
     for name, p in (("ap", prec), ("aos_ap", aos)):
         out[name] = {11: float(p[0:41:4].sum() / 11 * 100), 40: float(p[1:41].sum() / 40 * 100)}
@@ -155,8 +164,17 @@ class _Inputs:
                 kwargs = dict(gt_alpha=self.gt["alpha"], dt_alpha=self.dt["alpha"]) if "alpha" in self.gt.fields else {}
                 kwargs.update(dontcare_overlaps=self.dontcare_overlaps, gt_is_dontcare=self.gt_is_dontcare)
             raw = _core.eval_kitti_curve(
-                self.overlaps[base], self.gt.counts, self.dt.counts, gt_status, dt_status, self.dt["score"],
-                float(min_overlap), num_sample_pts=_NUM_SAMPLE_PTS, num_threads=self.threads, **kwargs)
+                self.overlaps[base],
+                self.gt.counts,
+                self.dt.counts,
+                gt_status,
+                dt_status,
+                self.dt["score"],
+                float(min_overlap),
+                num_sample_pts=_NUM_SAMPLE_PTS,
+                num_threads=self.threads,
+                **kwargs,
+            )
             self._cache[full_key] = _curve_to_ap(raw)
             self.timings["matching"] += time.perf_counter() - t0
         return self._cache[full_key]
@@ -211,7 +229,7 @@ def _fmt(value: float, digits: int) -> str:
     return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
 
 
-def _render(title, classes, names, groups, rows, fmt, digits, label="Metric"):
+def render_table(title, classes, names, groups, rows, fmt, digits, label="Metric"):
     """A classes x groups table; ``classes`` are the keys of the row dicts,
     ``names`` their display names; rows = [(label, {(cls, group): value})]."""
     _check_choice(fmt, ("text", "markdown", "latex"), "fmt")
@@ -226,7 +244,7 @@ def _render(title, classes, names, groups, rows, fmt, digits, label="Metric"):
         sub = label + " & " + " &  & ".join(" & ".join(groups) for _ in classes) + r" \\ \midrule"
         body = []
         for (name, _), row in zip(rows, cells):
-            parts = [" & ".join(row[i * len(groups):(i + 1) * len(groups)]) for i in range(len(classes))]
+            parts = [" & ".join(row[i * len(groups) : (i + 1) * len(groups)]) for i in range(len(classes))]
             body.append(name.replace("_", r"\_") + " & " + " &  & ".join(parts) + r" \\")
         lines = [f"% {title}", rf"\begin{{tabular}}{{{spec}}}", r"\toprule", head, " ".join(rules), sub]
         return "\n".join(lines + body + [r"\bottomrule", r"\end{tabular}"])
@@ -245,11 +263,21 @@ def _render(title, classes, names, groups, rows, fmt, digits, label="Metric"):
     def line(first, parts):
         return first.ljust(lw) + "   " + "   ".join(parts)
 
-    out = [title, line("", [n.center(block) for n in names]),
-           line(label, [" ".join(g.rjust(cw) for g in groups) for _ in classes])]
+    out = [
+        title,
+        line("", [n.center(block) for n in names]),
+        line(label, [" ".join(g.rjust(cw) for g in groups) for _ in classes]),
+    ]
     for (name, _), row in zip(rows, cells):
-        out.append(line(name, [" ".join(x.rjust(cw) for x in row[i * len(groups):(i + 1) * len(groups)])
-                               for i in range(len(classes))]))
+        out.append(
+            line(
+                name,
+                [
+                    " ".join(x.rjust(cw) for x in row[i * len(groups) : (i + 1) * len(groups)])
+                    for i in range(len(classes))
+                ],
+            )
+        )
     return "\n".join(out)
 
 
@@ -310,13 +338,23 @@ class _Result:
                 for m in self.metrics:
                     for c, cname in zip(self._classes, self.classes):
                         for g in self.groups:
-                            ap.setdefault(f"R{rp}", {}).setdefault(ov, {}).setdefault(m, {}).setdefault(cname, {})[g] = \
-                                _json_number(self._ap(m, c, g, rp, ov))
+                            ap.setdefault(f"R{rp}", {}).setdefault(ov, {}).setdefault(m, {}).setdefault(cname, {})[
+                                g
+                            ] = _json_number(self._ap(m, c, g, rp, ov))
         num_gt = {cname: {g: self.num_gt(c, g) for g in self.groups} for c, cname in zip(self._classes, self.classes)}
-        thresholds = {ov: {m: {cname: OVERLAPS[ov][m][c] for c, cname in zip(self._classes, self.classes)}
-                           for m in self.metrics} for ov in ("strict", "loose")}
-        return {"metric": "kitti", self._groups_field: self.groups, "classes": self.classes,
-                "ap": ap, "num_gt": num_gt, "min_overlaps": thresholds, **self._extra_dict()}
+        thresholds = {
+            ov: {m: {cname: OVERLAPS[ov][m][c] for c, cname in zip(self._classes, self.classes)} for m in self.metrics}
+            for ov in ("strict", "loose")
+        }
+        return {
+            "metric": "kitti",
+            self._groups_field: self.groups,
+            "classes": self.classes,
+            "ap": ap,
+            "num_gt": num_gt,
+            "min_overlaps": thresholds,
+            **self._extra_dict(),
+        }
 
     def _extra_dict(self):
         return {}
@@ -344,7 +382,7 @@ class _Result:
                     label = f"{_METRIC_LABELS[m]} R{rp} {ov} @{ious}"
                     vals = {(c, g): self._ap(m, c, g, rp, ov) for c in self._classes for g in self.groups}
                     rows.append((label, vals))
-        return _render(self._title, self._classes, self.classes, self.groups, rows, fmt, digits)
+        return render_table(self._title, self._classes, self.classes, self.groups, rows, fmt, digits)
 
     def __str__(self) -> str:
         return self.table()
@@ -372,7 +410,7 @@ class RangeResult(_Result):
     def __init__(self, classes, ranges, metrics, data, title, convention):
         self.ranges = [tuple(r) for r in ranges]
         self.convention = convention
-        super().__init__(classes, [_range_label(r) for r in ranges], metrics, data, title)
+        super().__init__(classes, [range_label(r) for r in ranges], metrics, data, title)
 
     def _group_key(self, group):
         if isinstance(group, str):
@@ -380,7 +418,7 @@ class RangeResult(_Result):
         else:
             try:
                 lo, hi = group
-                label = _range_label((float(lo), float(hi)))
+                label = range_label((float(lo), float(hi)))
             except (TypeError, ValueError):
                 raise ValueError(f"range must be a (lo, hi) pair or a label like '0-30', got {group!r}") from None
         if label not in self.groups:
@@ -396,12 +434,12 @@ class RangeResult(_Result):
         return {"convention": self.convention, "range_bounds": [list(r) for r in self.ranges]}
 
 
-def _range_label(r) -> str:
+def range_label(r) -> str:
     lo, hi = r
     return f"{lo:g}-{hi:g}"
 
 
-def _as_ranges(ranges):
+def as_ranges(ranges):
     try:
         out = [(float(lo), float(hi)) for lo, hi in ranges]
     except (TypeError, ValueError):
@@ -411,7 +449,7 @@ def _as_ranges(ranges):
     for lo, hi in out:
         if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
             raise ValueError(f"each range needs finite lo < hi, got ({lo:g}, {hi:g})")
-    labels = [_range_label(r) for r in out]
+    labels = [range_label(r) for r in out]
     if len(set(labels)) != len(labels):
         raise ValueError(f"ranges has duplicates: {labels}")
     return out
@@ -428,8 +466,10 @@ def _as_metrics(metrics, allowed):
 
 # --------------------------------------------------------------------- API
 
-def evaluate(gt_annos, dt_annos, classes=("Car", "Pedestrian", "Cyclist"), *, metrics=METRICS,
-             num_threads: int | None = None) -> KittiResult:
+
+def evaluate(
+    gt_annos, dt_annos, classes=("Car", "Pedestrian", "Cyclist"), *, metrics=METRICS, num_threads: int | None = None
+) -> KittiResult:
     """KITTI-metric AP by difficulty (easy, moderate, hard) for both overlap
     sets and 11 / 40 recall points.
 
@@ -462,9 +502,16 @@ def evaluate(gt_annos, dt_annos, classes=("Car", "Pedestrian", "Cyclist"), *, me
     return result
 
 
-def evaluate_by_range(gt_annos, dt_annos, classes=("Car", "Pedestrian", "Cyclist"),
-                      ranges=((0, 30), (30, 50), (50, 80), (0, 80)), convention="remove", *,
-                      metrics=("bev", "3d"), num_threads: int | None = None) -> RangeResult:
+def evaluate_by_range(
+    gt_annos,
+    dt_annos,
+    classes=("Car", "Pedestrian", "Cyclist"),
+    ranges=((0, 30), (30, 50), (50, 80), (0, 80)),
+    convention="remove",
+    *,
+    metrics=("bev", "3d"),
+    num_threads: int | None = None,
+) -> RangeResult:
     """KITTI-metric AP (BEV and 3D) broken down by depth (camera z of the box).
 
     ``convention="remove"`` (the Rote-DA paper's tables): a box belongs to a
@@ -477,7 +524,7 @@ def evaluate_by_range(gt_annos, dt_annos, classes=("Car", "Pedestrian", "Cyclist
     """
     _check_choice(convention, ("remove", "ignore"), "convention")
     cls_keys = _canon_classes(classes)
-    rs = _as_ranges(ranges)
+    rs = as_ranges(ranges)
     ms = _as_metrics(metrics, ("bev", "3d"))
     gt_fields = ["location", "dimensions", "rotation_y"] + (["truncated", "occluded"] if convention == "ignore" else [])
     dt_fields = ["location", "dimensions", "rotation_y", "score"]
@@ -488,7 +535,7 @@ def evaluate_by_range(gt_annos, dt_annos, classes=("Car", "Pedestrian", "Cyclist
             gs, ds = _range_status(inp, c, r[0], r[1], convention)
             for m in ms:
                 for ov in ("strict", "loose"):
-                    data[(m, c, _range_label(r), ov)] = inp.curve(m, gs, ds, OVERLAPS[ov][m][c], ("range", c, r))
+                    data[(m, c, range_label(r), ov)] = inp.curve(m, gs, ds, OVERLAPS[ov][m][c], ("range", c, r))
     title = f"KITTI-metric AP (%) by depth range (m), convention '{convention}'"
     result = RangeResult(cls_keys, rs, ms, data, title, convention)
     result.timings = inp.timings

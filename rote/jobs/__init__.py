@@ -1,5 +1,7 @@
-"""Dataset-level jobs (resumable, parallel batch work over the scans of a dataset)."""
+"""Deprecated: moved to rote.method.ppscore_job; kept for one release."""
 
-from .ppscore import JobResult, format_report, reference_frames, run_ppscore_job, score_report
+from rote.utils.deprecation import warn_moved
 
-__all__ = ["JobResult", "format_report", "reference_frames", "run_ppscore_job", "score_report"]
+warn_moved(__name__, "rote.method.ppscore_job")
+
+from rote.method.ppscore_job import *  # noqa: F401,F403

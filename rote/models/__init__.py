@@ -5,10 +5,21 @@ name (``pointrcnn``, ``pvrcnn``) to its class and config loader and reads any
 rote checkpoint (:func:`load_checkpoint`, :func:`load_model`). The ``paper``
 and ``small`` configs of each ship in ``rote/configs/``."""
 
-from .config import BUILTIN, CONFIG_DIR, load_config
-from .detectors import DETECTORS, Detector, get_detector, load_checkpoint, load_model
-from .pointrcnn import PointRCNN
-from .pvrcnn import PVRCNN, load_pvrcnn_config
+from rote.models.config import BUILTIN, CONFIG_DIR, load_config
+from rote.models.detectors import DETECTORS, Detector, get_detector, load_checkpoint, load_model
+from rote.models.pointrcnn import PointRCNN
+from rote.models.pvrcnn import PVRCNN, load_pvrcnn_config
 
-__all__ = ["BUILTIN", "CONFIG_DIR", "DETECTORS", "Detector", "PVRCNN", "PointRCNN", "get_detector", "load_checkpoint",
-           "load_config", "load_model", "load_pvrcnn_config"]
+__all__ = [
+    "BUILTIN",
+    "CONFIG_DIR",
+    "DETECTORS",
+    "Detector",
+    "PVRCNN",
+    "PointRCNN",
+    "get_detector",
+    "load_checkpoint",
+    "load_config",
+    "load_model",
+    "load_pvrcnn_config",
+]

@@ -28,8 +28,12 @@ def rotate_z(points: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
 
 def box_corners(boxes: torch.Tensor) -> torch.Tensor:
     """(..., 7) boxes -> (..., 8, 3) corners."""
-    signs = boxes.new_tensor([[1, 1, -1], [1, -1, -1], [-1, -1, -1], [-1, 1, -1],
-                              [1, 1, 1], [1, -1, 1], [-1, -1, 1], [-1, 1, 1]]) / 2
+    signs = (
+        boxes.new_tensor(
+            [[1, 1, -1], [1, -1, -1], [-1, -1, -1], [-1, 1, -1], [1, 1, 1], [1, -1, 1], [-1, -1, 1], [-1, 1, 1]]
+        )
+        / 2
+    )
     local = signs * boxes[..., None, 3:6]
     return rotate_z(local, boxes[..., 6]) + boxes[..., None, 0:3]
 
@@ -68,10 +72,19 @@ class PointResidualCoder:
         a = self._anchor(labels, boxes)
         diag = torch.sqrt(a[:, 0] ** 2 + a[:, 1] ** 2)
         d = boxes[:, 0:3] - points[:, 0:3]
-        return torch.stack([d[:, 0] / diag, d[:, 1] / diag, d[:, 2] / a[:, 2],
-                            torch.log(boxes[:, 3] / a[:, 0]), torch.log(boxes[:, 4] / a[:, 1]),
-                            torch.log(boxes[:, 5] / a[:, 2]), torch.cos(self.heading_factor * boxes[:, 6]),
-                            torch.sin(self.heading_factor * boxes[:, 6])], dim=1)
+        return torch.stack(
+            [
+                d[:, 0] / diag,
+                d[:, 1] / diag,
+                d[:, 2] / a[:, 2],
+                torch.log(boxes[:, 3] / a[:, 0]),
+                torch.log(boxes[:, 4] / a[:, 1]),
+                torch.log(boxes[:, 5] / a[:, 2]),
+                torch.cos(self.heading_factor * boxes[:, 6]),
+                torch.sin(self.heading_factor * boxes[:, 6]),
+            ],
+            dim=1,
+        )
 
     def decode(self, codes, points, labels):
         a = self._anchor(labels, codes)
@@ -98,9 +111,16 @@ class RoIResidualCoder:
         (default the RoIs' own sizes)."""
         diag = torch.sqrt(rois[:, 3] ** 2 + rois[:, 4] ** 2)
         anchor = rois[:, 3:6] if size_anchors is None else size_anchors
-        return torch.cat([boxes_canonical[:, 0:1] / diag[:, None], boxes_canonical[:, 1:2] / diag[:, None],
-                          boxes_canonical[:, 2:3] / rois[:, 5:6], torch.log(boxes_canonical[:, 3:6] / anchor),
-                          boxes_canonical[:, 6:7]], dim=1)
+        return torch.cat(
+            [
+                boxes_canonical[:, 0:1] / diag[:, None],
+                boxes_canonical[:, 1:2] / diag[:, None],
+                boxes_canonical[:, 2:3] / rois[:, 5:6],
+                torch.log(boxes_canonical[:, 3:6] / anchor),
+                boxes_canonical[:, 6:7],
+            ],
+            dim=1,
+        )
 
     @staticmethod
     def decode(codes, rois, size_anchors=None):

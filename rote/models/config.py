@@ -18,7 +18,7 @@ CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 BUILTIN = {"paper": "pointrcnn_paper.yaml", "small": "pointrcnn_small.yaml"}
 
 
-def _read_yaml(path: Path) -> dict:
+def read_yaml(path: Path) -> dict:
     import yaml
 
     if not path.is_file():
@@ -65,8 +65,9 @@ def _check(value, ref, where: str) -> None:
             raise ValueError(f"config: {where} must be a mapping, got {_kind(value)}")
         unknown = sorted(set(value) - set(ref))
         if unknown:
-            raise ValueError(f"config: unknown key {where + '.' if where else ''}{unknown[0]} "
-                             f"(known here: {', '.join(sorted(ref))})")
+            raise ValueError(
+                f"config: unknown key {where + '.' if where else ''}{unknown[0]} (known here: {', '.join(sorted(ref))})"
+            )
         missing = sorted(set(ref) - set(value))
         if missing:
             raise ValueError(f"config: missing key {where + '.' if where else ''}{missing[0]}")
@@ -120,7 +121,7 @@ def _check_number(value, ref, where: str) -> None:
         raise ValueError(f"config: {where} must be a finite number, got {value!r}")
     if isinstance(ref, int) and not isinstance(value, int):
         raise ValueError(f"config: {where} must be a whole number, got {value!r}")
-    if isinstance(value, int) and abs(value) >= 2 ** 31:  # sizes and counts go to torch and the C++ core
+    if isinstance(value, int) and abs(value) >= 2**31:  # sizes and counts go to torch and the C++ core
         raise ValueError(f"config: {where} must be below 2**31, got {value!r}")
 
 
@@ -143,13 +144,15 @@ def _check_values(cfg: dict) -> None:
     for key in FREE_MAPPINGS:
         unknown = sorted(set(d["augment"]["gt_sampling"][key]) - set(m["classes"]))
         if unknown:
-            raise ValueError(f"config: data.augment.gt_sampling.{key} names unknown class {unknown[0]!r} "
-                             f"(model.classes: {', '.join(m['classes'])})")
-    from .box_coding import HEADING_CODES
+            raise ValueError(
+                f"config: data.augment.gt_sampling.{key} names unknown class {unknown[0]!r} "
+                f"(model.classes: {', '.join(m['classes'])})"
+            )
+    from rote.models.box_coding import HEADING_CODES
 
     if m["point_head"]["heading_code"] not in HEADING_CODES:
         raise ValueError(f"config: model.point_head.heading_code must be one of {', '.join(HEADING_CODES)}")
-    from .roi_head import SIZE_ANCHORS
+    from rote.models.roi_head import SIZE_ANCHORS
 
     if m["roi_head"]["size_anchor"] not in SIZE_ANCHORS:
         raise ValueError(f"config: model.roi_head.size_anchor must be one of {', '.join(SIZE_ANCHORS)}")
@@ -163,21 +166,43 @@ def _check_values(cfg: dict) -> None:
 
 def _check_roi_size_learning(roi: dict) -> None:
     aug, bins = roi["size_augment"], roi["extent_bins"]
-    if aug and (len(aug) != 3 or any(not isinstance(r, list) or len(r) != 2 or _kind(r[0]) != "number"
-                                     or _kind(r[1]) != "number" or not 0 < r[0] <= r[1] for r in aug)):
-        raise ValueError(f"config: model.roi_head.size_augment must be [] or three [lo, hi] with 0 < lo <= hi "
-                         f"(x, y, z), got {aug}")
-    if bins and (len(bins) != 3 or any(not isinstance(b, list) or len(b) != 3 or any(_kind(v) != "number" for v in b)
-                                       or not b[0] < b[1] or b[2] != int(b[2]) or b[2] < 1 for b in bins)):
-        raise ValueError(f"config: model.roi_head.extent_bins must be [] or three [lo, hi, bins] with lo < hi and "
-                         f"a positive whole number of bins (x, y, z), got {bins}")
+    if aug and (
+        len(aug) != 3
+        or any(
+            not isinstance(r, list)
+            or len(r) != 2
+            or _kind(r[0]) != "number"
+            or _kind(r[1]) != "number"
+            or not 0 < r[0] <= r[1]
+            for r in aug
+        )
+    ):
+        raise ValueError(
+            f"config: model.roi_head.size_augment must be [] or three [lo, hi] with 0 < lo <= hi (x, y, z), got {aug}"
+        )
+    if bins and (
+        len(bins) != 3
+        or any(
+            not isinstance(b, list)
+            or len(b) != 3
+            or any(_kind(v) != "number" for v in b)
+            or not b[0] < b[1]
+            or b[2] != int(b[2])
+            or b[2] < 1
+            for b in bins
+        )
+    ):
+        raise ValueError(
+            f"config: model.roi_head.extent_bins must be [] or three [lo, hi, bins] with lo < hi and "
+            f"a positive whole number of bins (x, y, z), got {bins}"
+        )
 
 
 def load_validated(spec, builtin: dict, check_values) -> dict:
     """A config dict from a built-in name (a key of `builtin`), a YAML path
     or a dict, checked key by key against the built-in ``paper`` config and
     then by `check_values`; errors name the source."""
-    reference = _read_yaml(CONFIG_DIR / builtin["paper"])
+    reference = read_yaml(CONFIG_DIR / builtin["paper"])
     if isinstance(spec, dict):
         cfg = copy.deepcopy(spec)
         source = "the given config"
@@ -189,7 +214,7 @@ def load_validated(spec, builtin: dict, check_values) -> dict:
             path = Path(name)
         else:
             raise ValueError(f"unknown config {name!r}: use {' or '.join(builtin)}, or a path to a YAML file")
-        cfg = _read_yaml(path)
+        cfg = read_yaml(path)
         source = str(path)
     try:
         _check(cfg, reference, "")

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from . import pointrcnn, pvrcnn
-from .config import _read_yaml, load_config
+from rote.models import pointrcnn, pvrcnn
+from rote.models.config import load_config, read_yaml
 
 
 @dataclass(frozen=True)
@@ -35,12 +35,29 @@ class Detector:
 
 POINTRCNN_LOSS_KEYS = ("loss", "point_cls", "point_box", "rcnn_cls", "rcnn_box", "rcnn_corner")
 
-DETECTORS = {d.name: d for d in (
-    Detector("pointrcnn", pointrcnn.PointRCNN, load_config, pointrcnn.FORMAT, POINTRCNN_LOSS_KEYS,
-             has_fbs=True, config_marker="mean_sizes"),
-    Detector("pvrcnn", pvrcnn.PVRCNN, pvrcnn.load_pvrcnn_config, pvrcnn.FORMAT, pvrcnn.LOSS_KEYS,
-             has_fbs=False, config_marker="voxel"),
-)}
+DETECTORS = {
+    d.name: d
+    for d in (
+        Detector(
+            "pointrcnn",
+            pointrcnn.PointRCNN,
+            load_config,
+            pointrcnn.FORMAT,
+            POINTRCNN_LOSS_KEYS,
+            has_fbs=True,
+            config_marker="mean_sizes",
+        ),
+        Detector(
+            "pvrcnn",
+            pvrcnn.PVRCNN,
+            pvrcnn.load_pvrcnn_config,
+            pvrcnn.FORMAT,
+            pvrcnn.LOSS_KEYS,
+            has_fbs=False,
+            config_marker="voxel",
+        ),
+    )
+}
 DEFAULT = "pointrcnn"  # what a bare config name ("small", "paper") means without a detector
 
 
@@ -74,7 +91,7 @@ def detector_of_config(config) -> Detector | None:
         name = os.fspath(config)
         if not (name.endswith((".yaml", ".yml")) or os.path.sep in name or os.path.isfile(name)):
             return None
-        data = _read_yaml(Path(name))
+        data = read_yaml(Path(name))
     model = data.get("model")
     if not isinstance(model, dict):
         return None
@@ -142,5 +159,13 @@ def _check_weights(weights: dict, expected: dict, source: str) -> None:
             raise ValueError(f"{source}: weight {name!r} holds NaN or inf")
 
 
-__all__ = ["DETECTORS", "Detector", "detector_of_checkpoint", "detector_of_config", "get_detector",
-           "load_checkpoint", "load_model", "resolve_detector"]
+__all__ = [
+    "DETECTORS",
+    "Detector",
+    "detector_of_checkpoint",
+    "detector_of_config",
+    "get_detector",
+    "load_checkpoint",
+    "load_model",
+    "resolve_detector",
+]

@@ -6,7 +6,7 @@ Targets come from boxes: a point inside a box takes its class; a point inside
 the box enlarged by ``gt_extra_width`` but outside the box itself is left out
 of the classification loss (the boundary is ambiguous). When the batch carries
 PP-scores and FB-S is on, the classification targets pass through
-:func:`rote.supervision.fbs_targets` (docs/method.md §4); box targets do not
+:func:`rote.method.fbs.fbs_targets` (docs/method.md §4); box targets do not
 change.
 """
 
@@ -17,9 +17,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..boxes import points_in_boxes
-from .box_coding import PointResidualCoder
-from .pointnet2 import MLP
+from rote.geometry.boxes import points_in_boxes
+from rote.models.box_coding import PointResidualCoder
+from rote.models.pointnet2 import MLP
 
 
 class FCHead(nn.Module):
@@ -98,9 +98,9 @@ class PointHead(nn.Module):
     # ------------------------------------------------------------------ loss
     def cls_targets(self, labels: torch.Tensor, ppscore: torch.Tensor | None):
         """One-hot targets (B, N, C) and weights (B, N) whose focal-loss sum is
-        the normalised loss; FB-S (:func:`rote.supervision.fbs_targets`) when
+        the normalised loss; FB-S (:func:`rote.method.fbs.fbs_targets`) when
         ``ppscore`` is given."""
-        from ..supervision import fbs_targets
+        from rote.method.fbs import fbs_targets
 
         if ppscore is None:  # the usual PointRCNN targets, normalised by the foreground count
             valid = (labels >= 0).float()
@@ -117,14 +117,22 @@ class PointHead(nn.Module):
         return t, w
 
     def loss(self, cls_logits, box_codes, labels, box_targets, ppscore=None) -> dict:
-        from ..supervision import sigmoid_focal_loss
+        from rote.models.losses import sigmoid_focal_loss
 
         targets, weights = self.cls_targets(labels, ppscore)
-        loss_cls = sigmoid_focal_loss(cls_logits.reshape(-1, self.num_classes), targets.reshape(-1, self.num_classes),
-                                      weights.reshape(-1), self.cfg["focal_alpha"], self.cfg["focal_gamma"])
+        loss_cls = sigmoid_focal_loss(
+            cls_logits.reshape(-1, self.num_classes),
+            targets.reshape(-1, self.num_classes),
+            weights.reshape(-1),
+            self.cfg["focal_alpha"],
+            self.cfg["focal_gamma"],
+        )
         fg = labels > 0
         n_fg = fg.float().sum().clamp(min=1.0)
         diff = (box_codes - box_targets) * fg[..., None].float()
         loss_box = smooth_l1(diff, 1.0 / 9.0).sum() / n_fg
-        return {"point_cls": loss_cls * self.cfg["cls_weight"], "point_box": loss_box * self.cfg["reg_weight"],
-                "point_fg": fg.float().sum() / labels.shape[0]}
+        return {
+            "point_cls": loss_cls * self.cfg["cls_weight"],
+            "point_box": loss_box * self.cfg["reg_weight"],
+            "point_fg": fg.float().sum() / labels.shape[0],
+        }

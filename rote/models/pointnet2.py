@@ -1,6 +1,6 @@
 """PointNet++ building blocks (Qi et al., NeurIPS 2017) on rote's index ops.
 
-The ops of :mod:`rote.ops` (furthest point sampling, ball query, three
+The ops of :mod:`rote.geometry.ops` (furthest point sampling, ball query, three
 nearest neighbours) return indices; gathering, the shared MLPs and pooling
 are torch, so everything here is differentiable and runs on any device (the
 index ops run on the CPU; their inputs and outputs are moved as needed).
@@ -12,11 +12,11 @@ import torch
 from torch import nn
 
 
-def _ops():
+def core_ops():
     try:
-        from .. import ops
+        from rote.geometry import ops
     except ImportError as exc:  # pragma: no cover - depends on the build
-        raise ImportError(f"rote.models needs rote.ops (the compiled index ops): {exc}") from exc
+        raise ImportError(f"rote.models needs rote.geometry.ops (the compiled index ops): {exc}") from exc
     return ops
 
 
@@ -27,12 +27,12 @@ def _on_cpu(*tensors):
 def furthest_point_sample(xyz: torch.Tensor, npoint: int) -> torch.Tensor:
     """(B, npoint) int64 indices of furthest point sampling, on xyz's device."""
     (x,) = _on_cpu(xyz)
-    return _ops().furthest_point_sample(x, int(npoint)).to(xyz.device)
+    return core_ops().furthest_point_sample(x, int(npoint)).to(xyz.device)
 
 
 def ball_query(xyz, new_xyz, radius: float, nsample: int):
     x, q = _on_cpu(xyz, new_xyz)
-    idx, found = _ops().ball_query(x, q, float(radius), int(nsample))
+    idx, found = core_ops().ball_query(x, q, float(radius), int(nsample))
     return idx.to(xyz.device), found.to(xyz.device)
 
 
@@ -143,7 +143,7 @@ class FeaturePropagation(nn.Module):
 
     def forward(self, fine_xyz, coarse_xyz, fine_features, coarse_features):
         u, k = _on_cpu(fine_xyz, coarse_xyz)
-        ops = _ops()
+        ops = core_ops()
         dist, idx = ops.three_nn(u, k)
         weights = ops.three_interpolate_weights(dist).to(coarse_features.device, coarse_features.dtype)
         idx = idx.to(coarse_features.device)
@@ -160,8 +160,9 @@ class PointNet2MSG(nn.Module):
     def __init__(self, in_channels: int, sa_levels, fp_mlps):
         super().__init__()
         if len(fp_mlps) != len(sa_levels):
-            raise ValueError(f"backbone: {len(sa_levels)} set abstraction levels need as many fp_mlps, "
-                             f"got {len(fp_mlps)}")
+            raise ValueError(
+                f"backbone: {len(sa_levels)} set abstraction levels need as many fp_mlps, got {len(fp_mlps)}"
+            )
         self.sa = nn.ModuleList()
         channels = [in_channels]
         c = in_channels

@@ -26,10 +26,10 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from .config import load_config
-from .point_head import PointHead
-from .pointnet2 import PointNet2MSG, _ops
-from .roi_head import RoIHead
+from rote.models.config import load_config
+from rote.models.point_head import PointHead
+from rote.models.pointnet2 import PointNet2MSG, core_ops
+from rote.models.roi_head import RoIHead
 
 
 def nms_proposals(boxes_of, scores, labels, cfg):
@@ -41,8 +41,9 @@ def nms_proposals(boxes_of, scores, labels, cfg):
         s = scores[b]
         top = torch.topk(s, min(cfg["nms_pre"], len(s))).indices
         boxes = boxes_of(b, top)
-        keep = _ops().nms(boxes.detach().cpu().double(), s[top].detach().cpu().double(), cfg["nms_thresh"],
-                          max_keep=cfg["nms_post"])
+        keep = core_ops().nms(
+            boxes.detach().cpu().double(), s[top].detach().cpu().double(), cfg["nms_thresh"], max_keep=cfg["nms_post"]
+        )
         keep = torch.as_tensor(keep, dtype=torch.int64).to(boxes.device)
         rois.append(boxes[keep])
         roi_labels.append(labels[b, top][keep] + 1)
@@ -66,12 +67,20 @@ def sample_training_rois(roi_head, rois, roi_labels, index, gt_boxes, generator,
     """Per scan, the RoIs that train stage two (``roi_head.sample``), joined
     into a :class:`TrainingRoIs`. `gt_size_weight` (B, K): each ground-truth
     box's weight in the size losses (default 1)."""
-    sampled = [roi_head.sample(rois[index == b], roi_labels[index == b], gt_boxes[b], generator,
-                               None if gt_size_weight is None else gt_size_weight[b])
-               for b in range(gt_boxes.shape[0])]
+    sampled = [
+        roi_head.sample(
+            rois[index == b],
+            roi_labels[index == b],
+            gt_boxes[b],
+            generator,
+            None if gt_size_weight is None else gt_size_weight[b],
+        )
+        for b in range(gt_boxes.shape[0])
+    ]
     s_rois = torch.cat([s[0] for s in sampled])
-    s_index = torch.cat([torch.full((len(s[0]),), b, dtype=torch.int64, device=s_rois.device)
-                         for b, s in enumerate(sampled)])
+    s_index = torch.cat(
+        [torch.full((len(s[0]),), b, dtype=torch.int64, device=s_rois.device) for b, s in enumerate(sampled)]
+    )
     return TrainingRoIs(s_rois, *(torch.cat([s[k] for s in sampled]) for k in range(1, 5)), s_index)
 
 
@@ -123,22 +132,25 @@ class PointRCNN(Checkpointed, nn.Module):
         scores, labels = torch.sigmoid(cls_logits).max(dim=2)
         return nms_proposals(
             lambda b, top: self.point_head.coder.decode(box_codes[b, top].float(), xyz[b, top], labels[b, top]),
-            scores, labels, cfg)
+            scores,
+            labels,
+            cfg,
+        )
 
     # ------------------------------------------------------------------ forward
     def forward(self, batch: dict):
         points = batch["points"]
         if points.dim() != 3 or points.shape[2] != 3 + self.num_point_features:
-            raise ValueError(f"points must be (B, N, {3 + self.num_point_features}) for this config, "
-                             f"got {tuple(points.shape)}")
+            raise ValueError(
+                f"points must be (B, N, {3 + self.num_point_features}) for this config, got {tuple(points.shape)}"
+            )
         stage_one = self._stage_one(points)
         if not self.training:
             return self.detect(*stage_one)
         xyz, point_features, cls_logits, box_codes = stage_one
         point_scores = torch.sigmoid(cls_logits).amax(dim=2)
         rois, roi_labels, roi_scores, index = self.proposals(xyz, cls_logits.detach(), box_codes.detach())
-        return self._losses(batch, xyz, point_features, point_scores, cls_logits, box_codes,
-                            rois, roi_labels, index)
+        return self._losses(batch, xyz, point_features, point_scores, cls_logits, box_codes, rois, roi_labels, index)
 
     def detect(self, xyz, point_features, cls_logits, box_codes):
         """Stage two and post-processing on stage one's outputs (eval mode):
@@ -154,12 +166,29 @@ class PointRCNN(Checkpointed, nn.Module):
         labels, box_targets = self.point_head.assign_targets(xyz, gt_boxes)
         losses = self.point_head.loss(cls_logits, box_codes, labels, box_targets, batch.get("ppscore"))
         weight = batch.get("gt_size_weight")
-        t = sample_training_rois(self.roi_head, rois, roi_labels, index, gt_boxes, batch.get("generator"),
-                                 None if weight is None else weight.to(xyz.device))
+        t = sample_training_rois(
+            self.roi_head,
+            rois,
+            roi_labels,
+            index,
+            gt_boxes,
+            batch.get("generator"),
+            None if weight is None else weight.to(xyz.device),
+        )
         scales = self.roi_head.training_scales(len(t.rois), batch.get("generator"), xyz.device)
         cls, codes = self.roi_head(xyz, point_features, point_scores, t.rois, t.index, scales=scales)
-        losses.update(self.roi_head.loss(cls, codes, t.rois, t.matched, t.iou,
-                                         self.roi_head.size_anchors(t.rois, t.labels), scales, t.size_weight))
+        losses.update(
+            self.roi_head.loss(
+                cls,
+                codes,
+                t.rois,
+                t.matched,
+                t.iou,
+                self.roi_head.size_anchors(t.rois, t.labels),
+                scales,
+                t.size_weight,
+            )
+        )
         fg_point = losses.pop("point_fg")
         total = sum(losses.values())
         losses["loss"] = total
@@ -174,9 +203,15 @@ class PointRCNN(Checkpointed, nn.Module):
             sel = (index == b) & (scores >= post["score_thresh"])
             bx, sc, lb = boxes[sel], scores[sel], labels[sel]
             if len(bx):
-                keep = torch.as_tensor(_ops().nms(bx.detach().cpu().double(), sc.detach().cpu().double(),
-                                                  post["nms_thresh"], max_keep=post["max_boxes"]),
-                                       dtype=torch.int64)
+                keep = torch.as_tensor(
+                    core_ops().nms(
+                        bx.detach().cpu().double(),
+                        sc.detach().cpu().double(),
+                        post["nms_thresh"],
+                        max_keep=post["max_boxes"],
+                    ),
+                    dtype=torch.int64,
+                )
                 keep = keep.to(bx.device)
                 bx, sc, lb = bx[keep], sc[keep], lb[keep]
             out.append({"boxes": bx.detach(), "scores": sc.detach(), "labels": lb.detach()})
@@ -195,7 +230,7 @@ def read_checkpoint(path, map_location="cpu", trust=False) -> dict:
     ``weights_only=False`` (``--trust-checkpoint``): only for files you trust."""
     import os
 
-    from ..safe_pickle import load_checkpoint_file
+    from rote.utils.safe_pickle import load_checkpoint_file
 
     path = os.fspath(path)
     if not os.path.isfile(path):
@@ -232,7 +267,9 @@ def checkpoint_of_format(ckpt, fmt: str, map_location="cpu", trust=False) -> dic
     found = ckpt.get("format")
     if found != fmt:
         name = fmt.split(".", 1)[1].split("/", 1)[0]
-        what = f"a {found} checkpoint" if isinstance(found, str) and found.startswith("rote.") else "not a rote checkpoint"
+        what = (
+            f"a {found} checkpoint" if isinstance(found, str) and found.startswith("rote.") else "not a rote checkpoint"
+        )
         raise ValueError(f"{source} is not a rote {name} checkpoint ({what}; rote.models.load_model reads any)")
     return ckpt
 

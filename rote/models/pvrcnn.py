@@ -26,18 +26,24 @@ keys of ``rote/configs/pvrcnn_paper.yaml``.
 
 from __future__ import annotations
 
-
 import numpy as np
 import torch
 from torch import nn
 
-from ..sparse import SparseTensor, mean_voxel_features, voxel_grid_shape, voxelize
-from .config import load_validated
-from .point_head import fc_layers
-from .pointnet2 import _ops
-from .pointrcnn import Checkpointed, PointRCNN, nms_proposals, sample_training_rois
-from .pvrcnn_anchor import AnchorHead
-from .pvrcnn_parts import BEVBackbone, Backbone3D, RoIGridHead, VoxelSetAbstraction, height_compression, keypoint_labels
+from rote.geometry.sparse import SparseTensor, mean_voxel_features, voxel_grid_shape, voxelize
+from rote.models.config import load_validated
+from rote.models.point_head import fc_layers
+from rote.models.pointnet2 import core_ops
+from rote.models.pointrcnn import Checkpointed, PointRCNN, nms_proposals, sample_training_rois
+from rote.models.pvrcnn_anchor import AnchorHead
+from rote.models.pvrcnn_parts import (
+    Backbone3D,
+    BEVBackbone,
+    RoIGridHead,
+    VoxelSetAbstraction,
+    height_compression,
+    keypoint_labels,
+)
 
 PVRCNN_BUILTIN = {"paper": "pvrcnn_paper.yaml", "small": "pvrcnn_small.yaml"}
 FORMAT = "rote.PVRCNN/1"
@@ -52,8 +58,9 @@ def _check_pvrcnn_values(cfg: dict) -> None:
     if not m["classes"]:
         raise ValueError("config: model.classes is empty")
     if len(d["point_range"]) != 6 or len(m["voxel"]["size"]) != 3:
-        raise ValueError("config: data.point_range is [xmin, ymin, zmin, xmax, ymax, zmax] and "
-                         "model.voxel.size [vx, vy, vz]")
+        raise ValueError(
+            "config: data.point_range is [xmin, ymin, zmin, xmax, ymax, zmax] and model.voxel.size [vx, vy, vz]"
+        )
     if len(m["backbone_3d"]["channels"]) != 5:
         raise ValueError("config: model.backbone_3d.channels is [conv_input, stage1, stage2, stage3, stage4]")
     b2 = m["backbone_2d"]
@@ -64,8 +71,9 @@ def _check_pvrcnn_values(cfg: dict) -> None:
         raise ValueError("config: model.anchor_head needs rotations and num_dir_bins >= 1")
     for i, anc in enumerate(a["anchors"]):
         if len(anc["size"]) != 3 or min(anc["size"]) <= 0 or not anc["unmatched"] <= anc["matched"]:
-            raise ValueError(f"config: model.anchor_head.anchors[{i}] needs a positive size [dx, dy, dz] "
-                             "and unmatched <= matched")
+            raise ValueError(
+                f"config: model.anchor_head.anchors[{i}] needs a positive size [dx, dy, dz] and unmatched <= matched"
+            )
     r = m["roi_head"]
     if r["grid_size"] < 1 or m["vsa"]["num_keypoints"] < 1:
         raise ValueError("config: model.roi_head.grid_size and model.vsa.num_keypoints must be positive")
@@ -97,18 +105,27 @@ class PVRCNN(Checkpointed, nn.Module):
         self.grid_shape = (nz + 1, ny, nx)  # one extra z layer, as OpenPCDet's sparse_shape
         out_z, out_y, out_x = Backbone3D.out_shape(self.grid_shape)
         if min(out_z, out_y, out_x) < 1:
-            raise ValueError(f"config: the voxel grid {self.grid_shape} (z, y, x) is too small for 8x "
-                             "downsampling and the output conv along z; use smaller voxels or a larger range")
+            raise ValueError(
+                f"config: the voxel grid {self.grid_shape} (z, y, x) is too small for 8x "
+                "downsampling and the output conv along z; use smaller voxels or a larger range"
+            )
         b3 = m["backbone_3d"]
         self.backbone_3d = Backbone3D(3 + self.num_point_features, b3["channels"], b3["out_channels"])
         self.bev_stride = self.grid_shape[1] // out_y if out_y else 8
         bev_channels = b3["out_channels"] * out_z
         self.backbone_2d = BEVBackbone(bev_channels, m["backbone_2d"])
         head_shape = BEVBackbone.out_shape(m["backbone_2d"], (out_y, out_x))
-        self.anchor_head = AnchorHead(self.backbone_2d.out_channels, self.classes, m["anchor_head"],
-                                      self.point_range, head_shape)
-        self.vsa = VoxelSetAbstraction(m["vsa"], self.num_point_features, self.backbone_3d.stage_channels,
-                                       bev_channels, self.voxel_size, self.point_range)
+        self.anchor_head = AnchorHead(
+            self.backbone_2d.out_channels, self.classes, m["anchor_head"], self.point_range, head_shape
+        )
+        self.vsa = VoxelSetAbstraction(
+            m["vsa"],
+            self.num_point_features,
+            self.backbone_3d.stage_channels,
+            bev_channels,
+            self.voxel_size,
+            self.point_range,
+        )
         ph = m["point_head"]
         self.point_head = fc_layers(self.vsa.in_channels, ph["cls_fc"], 1)
         nn.init.constant_(self.point_head.out.bias, -float(np.log((1 - 0.01) / 0.01)))
@@ -120,15 +137,21 @@ class PVRCNN(Checkpointed, nn.Module):
         max_voxels = vcfg["max_voxels"]["train" if self.training else "test"]
         feats, coords = [], []
         for b in range(points.shape[0]):
-            v = voxelize(points[b], self.voxel_size, self.point_range,
-                         max_points_per_voxel=vcfg["max_points_per_voxel"], max_voxels=max_voxels)
+            v = voxelize(
+                points[b],
+                self.voxel_size,
+                self.point_range,
+                max_points_per_voxel=vcfg["max_points_per_voxel"],
+                max_voxels=max_voxels,
+            )
             feats.append(mean_voxel_features(v.features, v.num_points))
             coords.append(torch.cat([torch.full((len(v.coords), 1), b, dtype=torch.int32), v.coords], dim=1))
         if not sum(len(c) for c in coords):
             raise ValueError("no point of the batch lies inside data.point_range")
         dev = points.device
-        return SparseTensor(torch.cat(feats).to(dev, points.dtype), torch.cat(coords).to(dev), self.grid_shape,
-                            points.shape[0])
+        return SparseTensor(
+            torch.cat(feats).to(dev, points.dtype), torch.cat(coords).to(dev), self.grid_shape, points.shape[0]
+        )
 
     def _in_range(self, points: torch.Tensor) -> torch.Tensor:
         lo = points.new_tensor(self.point_range[:3])
@@ -145,7 +168,7 @@ class PVRCNN(Checkpointed, nn.Module):
             xyz = points[b, inside[b], :3]
             if not len(xyz):
                 xyz = points.new_tensor(self.point_range[:3])[None]
-            idx = _ops().furthest_point_sample(xyz.detach().cpu().float().contiguous(), min(k, len(xyz)))
+            idx = core_ops().furthest_point_sample(xyz.detach().cpu().float().contiguous(), min(k, len(xyz)))
             idx = idx.to(points.device)
             if len(idx) < k:
                 idx = idx[torch.arange(k, device=idx.device) % len(idx)]
@@ -154,7 +177,7 @@ class PVRCNN(Checkpointed, nn.Module):
 
     @torch.no_grad()
     def proposals(self, cls_logits, boxes):
-        """Per scan: top-scoring anchor boxes after rotated NMS (:func:`rote.ops.nms`).
+        """Per scan: top-scoring anchor boxes after rotated NMS (:func:`rote.geometry.ops.nms`).
         Returns rois (R, 7), labels (R,) 1-based, scores (R,), batch index (R,)."""
         cfg = self.config["model"]["proposal"]["train" if self.training else "test"]
         scores, labels = torch.sigmoid(cls_logits).max(dim=2)
@@ -170,8 +193,9 @@ class PVRCNN(Checkpointed, nn.Module):
         points = batch["points"]
         c = 3 + self.num_point_features
         if not isinstance(points, torch.Tensor) or points.dim() != 3 or points.shape[2] != c:
-            raise ValueError(f"points must be a (B, N, {c}) tensor for this config, "
-                             f"got {tuple(getattr(points, 'shape', ()))}")
+            raise ValueError(
+                f"points must be a (B, N, {c}) tensor for this config, got {tuple(getattr(points, 'shape', ()))}"
+            )
         if self.training and "gt_boxes" not in batch:
             raise ValueError("training needs batch['gt_boxes'] (B, K, 8)")
         x = self._voxels(points)
@@ -194,12 +218,14 @@ class PVRCNN(Checkpointed, nn.Module):
             cls, codes = self.roi_head(keypoints, weighted, rois, index)
             final = self.roi_head.decode(codes, rois)  # sizes relative to the RoI: its grid scales with it
             return PointRCNN._postprocess(self, final, torch.sigmoid(cls), roi_labels, index, points.shape[0])
-        return self._losses(batch, cls_logits, box_codes, dir_logits, keypoints, point_logits, weighted,
-                            rois, roi_labels, index)
+        return self._losses(
+            batch, cls_logits, box_codes, dir_logits, keypoints, point_logits, weighted, rois, roi_labels, index
+        )
 
-    def _losses(self, batch, cls_logits, box_codes, dir_logits, keypoints, point_logits, weighted,
-                rois, roi_labels, index):
-        from ..supervision import sigmoid_focal_loss
+    def _losses(
+        self, batch, cls_logits, box_codes, dir_logits, keypoints, point_logits, weighted, rois, roi_labels, index
+    ):
+        from rote.models.losses import sigmoid_focal_loss
 
         gt_boxes = batch["gt_boxes"].to(cls_logits.device)
         if gt_boxes.dim() != 3 or gt_boxes.shape[0] != cls_logits.shape[0] or gt_boxes.shape[2] != 8:
@@ -211,8 +237,12 @@ class PVRCNN(Checkpointed, nn.Module):
         kp_labels = keypoint_labels(keypoints, gt_boxes, ph["gt_extra_width"])
         fg = (kp_labels > 0).float()
         w = (kp_labels >= 0).float() / fg.sum().clamp(min=1.0)
-        losses["point_cls"] = sigmoid_focal_loss(point_logits.reshape(-1, 1), fg.reshape(-1, 1), w.reshape(-1),
-                                                 ph["focal_alpha"], ph["focal_gamma"]) * ph["cls_weight"]
+        losses["point_cls"] = (
+            sigmoid_focal_loss(
+                point_logits.reshape(-1, 1), fg.reshape(-1, 1), w.reshape(-1), ph["focal_alpha"], ph["focal_gamma"]
+            )
+            * ph["cls_weight"]
+        )
 
         t = sample_training_rois(self.roi_head, rois, roi_labels, index, gt_boxes, batch.get("generator"))
         cls, codes = self.roi_head(keypoints, weighted, t.rois, t.index)
@@ -227,6 +257,11 @@ class PVRCNN(Checkpointed, nn.Module):
     def results(self, preds: list[dict]) -> list[dict]:
         """Eval outputs -> per scan ``name`` (class names), ``score``, ``boxes_lidar`` as numpy arrays."""
         classes = np.array(self.classes)
-        return [{"name": classes[p["labels"].cpu().numpy() - 1], "score": p["scores"].cpu().double().numpy(),
-                 "boxes_lidar": p["boxes"].cpu().double().numpy()} for p in preds]
-
+        return [
+            {
+                "name": classes[p["labels"].cpu().numpy() - 1],
+                "score": p["scores"].cpu().double().numpy(),
+                "boxes_lidar": p["boxes"].cpu().double().numpy(),
+            }
+            for p in preds
+        ]

@@ -18,9 +18,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..boxes import iou_bev
-from .box_coding import limit_period
-from .point_head import smooth_l1
+from rote.geometry.boxes import iou_bev
+from rote.models.box_coding import limit_period
+from rote.models.point_head import smooth_l1
 
 
 class ResidualCoder:
@@ -33,16 +33,30 @@ class ResidualCoder:
     @staticmethod
     def encode(boxes: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
         diag = torch.sqrt(anchors[:, 3] ** 2 + anchors[:, 4] ** 2)
-        return torch.stack([(boxes[:, 0] - anchors[:, 0]) / diag, (boxes[:, 1] - anchors[:, 1]) / diag,
-                            (boxes[:, 2] - anchors[:, 2]) / anchors[:, 5], torch.log(boxes[:, 3] / anchors[:, 3]),
-                            torch.log(boxes[:, 4] / anchors[:, 4]), torch.log(boxes[:, 5] / anchors[:, 5]),
-                            boxes[:, 6] - anchors[:, 6]], dim=1)
+        return torch.stack(
+            [
+                (boxes[:, 0] - anchors[:, 0]) / diag,
+                (boxes[:, 1] - anchors[:, 1]) / diag,
+                (boxes[:, 2] - anchors[:, 2]) / anchors[:, 5],
+                torch.log(boxes[:, 3] / anchors[:, 3]),
+                torch.log(boxes[:, 4] / anchors[:, 4]),
+                torch.log(boxes[:, 5] / anchors[:, 5]),
+                boxes[:, 6] - anchors[:, 6],
+            ],
+            dim=1,
+        )
 
     @staticmethod
     def decode(codes: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
         diag = torch.sqrt(anchors[..., 3] ** 2 + anchors[..., 4] ** 2)
-        xyz = torch.stack([codes[..., 0] * diag + anchors[..., 0], codes[..., 1] * diag + anchors[..., 1],
-                           codes[..., 2] * anchors[..., 5] + anchors[..., 2]], dim=-1)
+        xyz = torch.stack(
+            [
+                codes[..., 0] * diag + anchors[..., 0],
+                codes[..., 1] * diag + anchors[..., 1],
+                codes[..., 2] * anchors[..., 5] + anchors[..., 2],
+            ],
+            dim=-1,
+        )
         size = torch.exp(codes[..., 3:6].clamp(max=6.0)) * anchors[..., 3:6]
         return torch.cat([xyz, size, (codes[..., 6] + anchors[..., 6])[..., None]], dim=-1)
 
@@ -71,7 +85,7 @@ def make_anchors(anchor_cfgs, rotations, point_range, height: int, width: int) -
 
 def assign_class(anchors: np.ndarray, gt: np.ndarray, matched: float, unmatched: float):
     """OpenPCDet's AxisAlignedTargetAssigner for the anchors and boxes of one
-    class (no sampling), with the rotated BEV IoU of :func:`rote.boxes.iou_bev`.
+    class (no sampling), with the rotated BEV IoU of :func:`rote.geometry.boxes.iou_bev`.
 
     Returns ``(labels, gt_index)``: int64 (N,) labels 1 (foreground), 0
     (background), -1 (ignored: IoU between the thresholds); and the matched
@@ -114,8 +128,9 @@ class AnchorHead(nn.Module):
         self.num_rot = len(cfg["rotations"])
         self.num_anchors = self.num_classes * self.num_rot
         self.num_dir_bins = int(cfg["num_dir_bins"])
-        self.register_buffer("anchors", make_anchors(self.anchor_cfgs, cfg["rotations"], point_range, *bev_shape),
-                             persistent=False)
+        self.register_buffer(
+            "anchors", make_anchors(self.anchor_cfgs, cfg["rotations"], point_range, *bev_shape), persistent=False
+        )
         self.conv_cls = nn.Conv2d(in_channels, self.num_anchors * self.num_classes, 1)
         self.conv_box = nn.Conv2d(in_channels, self.num_anchors * ResidualCoder.code_size, 1)
         self.conv_dir = nn.Conv2d(in_channels, self.num_anchors * self.num_dir_bins, 1)
@@ -131,8 +146,11 @@ class AnchorHead(nn.Module):
         def flat(x, k):
             return x.permute(0, 2, 3, 1).reshape(b, -1, k)
 
-        return (flat(self.conv_cls(bev), self.num_classes), flat(self.conv_box(bev), ResidualCoder.code_size),
-                flat(self.conv_dir(bev), self.num_dir_bins))
+        return (
+            flat(self.conv_cls(bev), self.num_classes),
+            flat(self.conv_box(bev), ResidualCoder.code_size),
+            flat(self.conv_dir(bev), self.num_dir_bins),
+        )
 
     def anchor_class(self) -> torch.Tensor:
         """(N,) 0-based class of each flattened anchor."""
@@ -175,15 +193,23 @@ class AnchorHead(nn.Module):
 
     # ------------------------------------------------------------------ loss
     def loss(self, cls_logits, box_codes, dir_logits, labels, box_targets, matched) -> dict:
-        from ..supervision import sigmoid_focal_loss
+        from rote.models.losses import sigmoid_focal_loss
 
         b = labels.shape[0]
         fg = (labels > 0).float()
         care = (labels >= 0).float()
         norm = fg.sum(dim=1, keepdim=True).clamp(min=1.0)
         onehot = F.one_hot(labels.clamp(min=0), self.num_classes + 1)[..., 1:].float()
-        loss_cls = sigmoid_focal_loss(cls_logits.reshape(-1, self.num_classes), onehot.reshape(-1, self.num_classes),
-                                      (care / norm).reshape(-1), self.cfg["focal_alpha"], self.cfg["focal_gamma"]) / b
+        loss_cls = (
+            sigmoid_focal_loss(
+                cls_logits.reshape(-1, self.num_classes),
+                onehot.reshape(-1, self.num_classes),
+                (care / norm).reshape(-1),
+                self.cfg["focal_alpha"],
+                self.cfg["focal_gamma"],
+            )
+            / b
+        )
         # The sine of the heading difference, as OpenPCDet's add_sin_difference.
         p, t = box_codes[..., 6], box_targets[..., 6]
         pred = torch.cat([box_codes[..., :6], (torch.sin(p) * torch.cos(t))[..., None]], dim=-1)
@@ -193,8 +219,12 @@ class AnchorHead(nn.Module):
         dir_t = self._dir_targets(matched)
         ce = F.cross_entropy(dir_logits.reshape(-1, self.num_dir_bins), dir_t.reshape(-1), reduction="none")
         loss_dir = (ce * (fg / norm).reshape(-1)).sum() / b
-        return {"rpn_cls": loss_cls * self.cfg["cls_weight"], "rpn_box": loss_box * self.cfg["loc_weight"],
-                "rpn_dir": loss_dir * self.cfg["dir_weight"], "rpn_fg": fg.sum() / b}
+        return {
+            "rpn_cls": loss_cls * self.cfg["cls_weight"],
+            "rpn_box": loss_box * self.cfg["loc_weight"],
+            "rpn_dir": loss_dir * self.cfg["dir_weight"],
+            "rpn_fg": fg.sum() / b,
+        }
 
     # ------------------------------------------------------------------ boxes
     def decode(self, box_codes: torch.Tensor, dir_logits: torch.Tensor) -> torch.Tensor:

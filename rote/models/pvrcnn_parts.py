@@ -10,12 +10,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..boxes import points_in_boxes
-from ..sparse import SparseConv3d, SparseTensor, SubMConv3d
-from .box_coding import RoIResidualCoder, rotate_z
-from .point_head import fc_layers
-from .pointnet2 import MLP, ball_query, gather_points, shared_mlp
-from .roi_head import RoIHead
+from rote.geometry.boxes import points_in_boxes
+from rote.geometry.sparse import SparseConv3d, SparseTensor, SubMConv3d
+from rote.models.box_coding import RoIResidualCoder, rotate_z
+from rote.models.point_head import fc_layers
+from rote.models.pointnet2 import MLP, ball_query, gather_points, shared_mlp
+from rote.models.roi_head import RoIHead
 
 
 def _conv_out(n: int, k: int, s: int, p: int) -> int:
@@ -49,14 +49,19 @@ class Backbone3D(nn.Module):
         self.conv1 = SparseBlock(SubMConv3d(c0, c1, 3, bias=False, indice_key="subm1"))
         stages = []
         for i, (cin, cout) in enumerate(((c1, c2), (c2, c3), (c3, c4)), start=2):
-            stages.append(nn.Sequential(
-                SparseBlock(SparseConv3d(cin, cout, 3, 2, self.STAGE_PADDING[i - 1], bias=False,
-                                         indice_key=f"spconv{i}")),
-                SparseBlock(SubMConv3d(cout, cout, 3, bias=False, indice_key=f"subm{i}")),
-                SparseBlock(SubMConv3d(cout, cout, 3, bias=False, indice_key=f"subm{i}"))))
+            stages.append(
+                nn.Sequential(
+                    SparseBlock(
+                        SparseConv3d(cin, cout, 3, 2, self.STAGE_PADDING[i - 1], bias=False, indice_key=f"spconv{i}")
+                    ),
+                    SparseBlock(SubMConv3d(cout, cout, 3, bias=False, indice_key=f"subm{i}")),
+                    SparseBlock(SubMConv3d(cout, cout, 3, bias=False, indice_key=f"subm{i}")),
+                )
+            )
         self.conv2, self.conv3, self.conv4 = stages
-        self.conv_out = SparseBlock(SparseConv3d(c4, out_channels, (3, 1, 1), (2, 1, 1), 0, bias=False,
-                                                 indice_key="spconv_down2"))
+        self.conv_out = SparseBlock(
+            SparseConv3d(c4, out_channels, (3, 1, 1), (2, 1, 1), 0, bias=False, indice_key="spconv_down2")
+        )
         self.stage_channels = (c1, c2, c3, c4)
         self.out_channels = out_channels
 
@@ -86,8 +91,11 @@ def height_compression(x: SparseTensor) -> torch.Tensor:
 
 
 def _conv_bn(cin, cout, stride=1, padding=1):
-    return [nn.Conv2d(cin, cout, 3, stride=stride, padding=padding, bias=False),
-            nn.BatchNorm2d(cout, eps=1e-3, momentum=0.01), nn.ReLU()]
+    return [
+        nn.Conv2d(cin, cout, 3, stride=stride, padding=padding, bias=False),
+        nn.BatchNorm2d(cout, eps=1e-3, momentum=0.01),
+        nn.ReLU(),
+    ]
 
 
 class BEVBackbone(nn.Module):
@@ -99,14 +107,24 @@ class BEVBackbone(nn.Module):
         super().__init__()
         self.blocks, self.deblocks = nn.ModuleList(), nn.ModuleList()
         c = in_channels
-        for n, stride, filters, up, up_filters in zip(cfg["layer_nums"], cfg["layer_strides"], cfg["num_filters"],
-                                                      cfg["upsample_strides"], cfg["num_upsample_filters"]):
+        for n, stride, filters, up, up_filters in zip(
+            cfg["layer_nums"],
+            cfg["layer_strides"],
+            cfg["num_filters"],
+            cfg["upsample_strides"],
+            cfg["num_upsample_filters"],
+        ):
             layers = [nn.ZeroPad2d(1), *_conv_bn(c, filters, stride, 0)]
             for _ in range(n):
                 layers += _conv_bn(filters, filters)
             self.blocks.append(nn.Sequential(*layers))
-            self.deblocks.append(nn.Sequential(nn.ConvTranspose2d(filters, up_filters, up, stride=up, bias=False),
-                                               nn.BatchNorm2d(up_filters, eps=1e-3, momentum=0.01), nn.ReLU()))
+            self.deblocks.append(
+                nn.Sequential(
+                    nn.ConvTranspose2d(filters, up_filters, up, stride=up, bias=False),
+                    nn.BatchNorm2d(up_filters, eps=1e-3, momentum=0.01),
+                    nn.ReLU(),
+                )
+            )
             c = filters
         self.out_channels = sum(cfg["num_upsample_filters"])
 
@@ -119,8 +137,10 @@ class BEVBackbone(nn.Module):
             h, w = _conv_out(h + 2, 3, stride, 0), _conv_out(w + 2, 3, stride, 0)
             sizes.append((h * up, w * up))
         if len(set(sizes)) != 1:
-            raise ValueError(f"config: the BEV blocks upsample to different sizes {sizes} for a {shape} BEV map; "
-                             "choose point_range / voxel size so that the map divides by the layer strides")
+            raise ValueError(
+                f"config: the BEV blocks upsample to different sizes {sizes} for a {shape} BEV map; "
+                "choose point_range / voxel size so that the map divides by the layer strides"
+            )
         return sizes[0]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -268,7 +288,7 @@ class RoIGridHead(nn.Module):
         self.cfg = cfg
         self.grid_size = int(cfg["grid_size"])
         self.pool = GroupPool(keypoint_channels, cfg["radii"], cfg["nsamples"], cfg["mlps"])
-        self.shared = MLP([self.pool.out_channels * self.grid_size ** 3, *cfg["shared_fc"]])
+        self.shared = MLP([self.pool.out_channels * self.grid_size**3, *cfg["shared_fc"]])
         self.dropout = nn.Dropout(cfg["dropout"]) if cfg["dropout"] > 0 else nn.Identity()
         c = cfg["shared_fc"][-1]
         self.cls_layers = fc_layers(c, cfg["cls_fc"], 1)
@@ -279,7 +299,7 @@ class RoIGridHead(nn.Module):
     def forward(self, keypoints, keypoint_features, rois, batch_index):
         """keypoints (B, K, 3), features (B, K, C), rois (R, 7) with batch
         index (R,) -> confidence logits (R,), box codes (R, 7)."""
-        g3 = self.grid_size ** 3
+        g3 = self.grid_size**3
         pooled = keypoint_features.new_zeros(len(rois), g3, self.pool.out_channels)
         for b in range(keypoints.shape[0]):
             sel = torch.nonzero(batch_index == b).flatten()

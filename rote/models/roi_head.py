@@ -35,11 +35,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..boxes import iou_3d
-from .box_coding import RoIResidualCoder, box_corners, limit_period, rotate_z, to_canonical
-from .point_head import fc_layers, smooth_l1
-from .pointnet2 import SetAbstraction, _ops, gather_points, shared_mlp
-
+from rote.geometry.boxes import iou_3d
+from rote.models.box_coding import RoIResidualCoder, box_corners, limit_period, rotate_z, to_canonical
+from rote.models.point_head import fc_layers, smooth_l1
+from rote.models.pointnet2 import SetAbstraction, core_ops, gather_points, shared_mlp
 
 SIZE_ANCHORS = ("mean_size", "roi")
 
@@ -122,7 +121,7 @@ class RoIHead(nn.Module):
         """Points of each RoI in its canonical frame, with (score, depth,
         features): returns (R, S, 3) xyz, (R, S, 2 + C) features, (R,) empty."""
         s = self.cfg["num_points"]
-        ops = _ops()
+        ops = core_ops()
         depth = xyz.norm(dim=2) / self.cfg["depth_normalizer"] - 0.5
         extra = torch.cat([point_scores[..., None], depth[..., None], point_features], dim=2)
         r = rois.shape[0]
@@ -133,12 +132,15 @@ class RoIHead(nn.Module):
             sel = torch.nonzero(batch_index == b).flatten()
             if not len(sel):
                 continue
-            idx, emp = ops.roi_pool_indices(xyz[b].detach().cpu().float().contiguous(),
-                                            rois[sel].detach().cpu().float().contiguous(), s,
-                                            enlarge=self.cfg["pool_extra_width"])
+            idx, emp = ops.roi_pool_indices(
+                xyz[b].detach().cpu().float().contiguous(),
+                rois[sel].detach().cpu().float().contiguous(),
+                s,
+                enlarge=self.cfg["pool_extra_width"],
+            )
             idx = idx.to(xyz.device)
-            pooled_xyz[sel] = gather_points(xyz[b:b + 1], idx[None])[0]
-            pooled_feat[sel] = gather_points(extra[b:b + 1], idx[None])[0]
+            pooled_xyz[sel] = gather_points(xyz[b : b + 1], idx[None])[0]
+            pooled_feat[sel] = gather_points(extra[b : b + 1], idx[None])[0]
             empty[sel] = emp.to(xyz.device)
         local = rotate_z(pooled_xyz - rois[:, None, 0:3], -rois[:, 6])
         keep = (~empty).to(local.dtype)
@@ -160,8 +162,10 @@ class RoIHead(nn.Module):
         # statistics, so chunks give the same result (up to float rounding),
         # and on a CPU they stay in cache: 1,024 test RoIs run 3x faster in
         # chunks of 64.
-        parts = [self._encode(local[i:i + EVAL_CHUNK_ON_CPU], feats[i:i + EVAL_CHUNK_ON_CPU])
-                 for i in range(0, len(local), EVAL_CHUNK_ON_CPU)]
+        parts = [
+            self._encode(local[i : i + EVAL_CHUNK_ON_CPU], feats[i : i + EVAL_CHUNK_ON_CPU])
+            for i in range(0, len(local), EVAL_CHUNK_ON_CPU)
+        ]
         return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
 
     def training_scales(self, n, generator=None, device=None):
@@ -202,8 +206,13 @@ class RoIHead(nn.Module):
         if c["gt_jitter_rois"] > 0 and len(gt):
             rois, roi_labels = self._with_jittered_gt(rois, roi_labels, gt, c["gt_jitter_rois"], generator)
         if len(gt):
-            iou = torch.from_numpy(iou_3d(rois.detach().cpu().double().numpy(),
-                                          gt[:, :7].detach().cpu().double().numpy())).float().to(rois.device)
+            iou = (
+                torch.from_numpy(
+                    iou_3d(rois.detach().cpu().double().numpy(), gt[:, :7].detach().cpu().double().numpy())
+                )
+                .float()
+                .to(rois.device)
+            )
             iou[roi_labels[:, None] != gt[None, :, 7].long()] = 0.0
             max_iou, assign = iou.max(dim=1)
         else:
@@ -270,11 +279,13 @@ class RoIHead(nn.Module):
         corners = box_corners(RoIResidualCoder.decode(codes[fg], roi, a))
         flipped = target_box.clone()
         flipped[:, 6] += math.pi
-        d = torch.minimum((corners - box_corners(target_box)).norm(dim=2),
-                          (corners - box_corners(flipped)).norm(dim=2))
+        d = torch.minimum((corners - box_corners(target_box)).norm(dim=2), (corners - box_corners(flipped)).norm(dim=2))
         loss_corner = (smooth_l1(d, 1.0).mean(dim=1) * w).sum() / len(roi)
-        return {"rcnn_cls": loss_cls * self.cfg["cls_weight"], "rcnn_box": loss_box * self.cfg["reg_weight"],
-                "rcnn_corner": loss_corner * self.cfg["corner_weight"]}
+        return {
+            "rcnn_cls": loss_cls * self.cfg["cls_weight"],
+            "rcnn_box": loss_box * self.cfg["reg_weight"],
+            "rcnn_corner": loss_corner * self.cfg["corner_weight"],
+        }
 
     def decode(self, codes, rois, labels):
         return RoIResidualCoder.decode(codes, rois, self.size_anchors(rois, labels))

@@ -7,9 +7,9 @@
 * :mod:`rote.sim.writer` -- scans and labels written as a KITTI-layout dataset.
 """
 
-from .presets import PRESETS, CameraSpec, LidarSpec, Preset, SizeDist, TownSpec, TrafficSpec, get_preset
-from .world import World
-from .writer import ScanSimulator, SimulationResult, calibration, simulate
+from rote.sim.presets import PRESETS, CameraSpec, LidarSpec, Preset, SizeDist, TownSpec, TrafficSpec, get_preset
+from rote.sim.world import World
+from rote.sim.writer import ScanSimulator, SimulationResult, calibration, simulate
 
 __all__ = [
     "PRESETS",

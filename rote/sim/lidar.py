@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .presets import LidarSpec
+from rote.sim.presets import LidarSpec
 
 
 def _o3d():
@@ -52,8 +52,10 @@ def make_layer(vertices, triangles, tri_class, tri_instance, tri_reflectivity) -
     # One thread for the BVH build: the result must not depend on the machine.
     scene = o3d.t.geometry.RaycastingScene(nthreads=1)
     if len(triangles):
-        scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
-                            o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)))
+        scene.add_triangles(
+            o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
+            o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)),
+        )
     return Layer(scene, np.asarray(tri_class), np.asarray(tri_instance), np.asarray(tri_reflectivity, np.float32))
 
 

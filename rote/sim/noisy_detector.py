@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..boxes import points_in_boxes
+from rote.geometry.boxes import box_corners, points_in_boxes
 
 __all__ = ["NoisyDetector", "DEFAULT_SIZES"]
 
@@ -103,9 +103,13 @@ class NoisyDetector:
             if rng.random() >= p:
                 continue
             mine = owner == j
-            is_persistent = bool(len(persistent)) and name == "Car" and mine.any() and \
-                np.mean(np.isin(inst[mine], persistent) & (cls[mine] == 10)) > 0.5
-            scale = (4.0 if rng.random() < self.poor_share else 1.0)
+            is_persistent = (
+                bool(len(persistent))
+                and name == "Car"
+                and mine.any()
+                and np.mean(np.isin(inst[mine], persistent) & (cls[mine] == 10)) > 0.5
+            )
+            scale = 4.0 if rng.random() < self.poor_share else 1.0
             b = box.copy()
             b[:2] += rng.normal(0, self.centre_std * (1 + r / 30) * scale, 2)
             b[2] += rng.normal(0, 0.05 * scale)
@@ -123,8 +127,9 @@ class NoisyDetector:
                     size = _size(gt, gt_names, cname)
                     off = rng.uniform(-0.4, 0.4) * box[3]
                     c, s = np.cos(box[6]), np.sin(box[6])
-                    fp = np.array([box[0] + c * off, box[1] + s * off, ground + size[2] / 2, *size,
-                                   rng.uniform(-np.pi, np.pi)])
+                    fp = np.array(
+                        [box[0] + c * off, box[1] + s * off, ground + size[2] / 2, *size, rng.uniform(-np.pi, np.pi)]
+                    )
                 else:  # a car box displaced along the parked car by half its length
                     cname = "Car"
                     off = rng.choice([-1, 1]) * rng.uniform(0.45, 0.7) * box[3]
@@ -174,8 +179,12 @@ class NoisyDetector:
         names = np.array(names, dtype="<U10")[order] if names else np.zeros(0, "<U10")
         kinds = np.array(kinds, dtype="<U13")[order] if kinds else np.zeros(0, "<U13")
         src = np.array(src, np.int64)[order] if src else np.zeros(0, np.int64)
-        det = {"frame_id": fid, "name": names, "score": scores.astype(np.float32),
-               "boxes_lidar": boxes.astype(np.float32)}
+        det = {
+            "frame_id": fid,
+            "name": names,
+            "score": scores.astype(np.float32),
+            "boxes_lidar": boxes.astype(np.float32),
+        }
         det.update(_camera_fields(boxes, calib, width, height))
         det["sim_kind"] = kinds
         det["sim_gt"] = src
@@ -242,28 +251,37 @@ def _pick_class(rng, mix) -> str:
 def _camera_fields(boxes, calib, width, height) -> dict:
     n = len(boxes)
     if not n:
-        return {"truncated": np.zeros(0), "occluded": np.zeros(0), "alpha": np.zeros(0), "bbox": np.zeros((0, 4)),
-                "dimensions": np.zeros((0, 3)), "location": np.zeros((0, 3)), "rotation_y": np.zeros(0)}
+        return {
+            "truncated": np.zeros(0),
+            "occluded": np.zeros(0),
+            "alpha": np.zeros(0),
+            "bbox": np.zeros((0, 4)),
+            "dimensions": np.zeros((0, 3)),
+            "location": np.zeros((0, 3)),
+            "rotation_y": np.zeros(0),
+        }
     loc, dims_hwl, ry = calib.boxes_lidar_to_camera(boxes)
     alpha = (ry - np.arctan2(loc[:, 0], loc[:, 2]) + np.pi) % (2 * np.pi) - np.pi
     bbox = np.zeros((n, 4))
     for i, b in enumerate(boxes):
-        corners = _corners(b)
+        corners = box_corners(b[None])[0]
         rect = calib.lidar_to_rect(corners)
         rect[:, 2] = np.maximum(rect[:, 2], 0.1)
         uv, _ = calib.rect_to_image(rect)
         x1, y1 = uv.min(axis=0)
         x2, y2 = uv.max(axis=0)
-        bbox[i] = [np.clip(x1, 0, width - 1), np.clip(y1, 0, height - 1), np.clip(x2, 0, width - 1),
-                   np.clip(y2, 0, height - 1)]
-    return {"truncated": np.zeros(n), "occluded": np.zeros(n), "alpha": alpha, "bbox": bbox,
-            "dimensions": dims_hwl[:, [2, 0, 1]], "location": loc, "rotation_y": ry}
-
-
-def _corners(b) -> np.ndarray:
-    x, y, z, dx, dy, dz, h = b
-    c, s = np.cos(h), np.sin(h)
-    lx = np.array([1, 1, -1, -1, 1, 1, -1, -1]) * dx / 2
-    ly = np.array([1, -1, -1, 1, 1, -1, -1, 1]) * dy / 2
-    lz = np.array([-1, -1, -1, -1, 1, 1, 1, 1]) * dz / 2
-    return np.column_stack([x + c * lx - s * ly, y + s * lx + c * ly, z + lz])
+        bbox[i] = [
+            np.clip(x1, 0, width - 1),
+            np.clip(y1, 0, height - 1),
+            np.clip(x2, 0, width - 1),
+            np.clip(y2, 0, height - 1),
+        ]
+    return {
+        "truncated": np.zeros(n),
+        "occluded": np.zeros(n),
+        "alpha": alpha,
+        "bbox": bbox,
+        "dimensions": dims_hwl[:, [2, 0, 1]],
+        "location": loc,
+        "rotation_y": ry,
+    }

@@ -14,14 +14,23 @@ import numpy as np
 
 # Corner order of a hexahedron: bottom face (z0) counter-clockwise seen from
 # above, then the top face in the same order.
-_HEX_FACES = np.array([
-    [0, 2, 1], [0, 3, 2],  # bottom
-    [4, 5, 6], [4, 6, 7],  # top
-    [0, 1, 5], [0, 5, 4],  # side y-
-    [1, 2, 6], [1, 6, 5],  # side x+
-    [2, 3, 7], [2, 7, 6],  # side y+
-    [3, 0, 4], [3, 4, 7],  # side x-
-], dtype=np.int32)
+_HEX_FACES = np.array(
+    [
+        [0, 2, 1],
+        [0, 3, 2],  # bottom
+        [4, 5, 6],
+        [4, 6, 7],  # top
+        [0, 1, 5],
+        [0, 5, 4],  # side y-
+        [1, 2, 6],
+        [1, 6, 5],  # side x+
+        [2, 3, 7],
+        [2, 7, 6],  # side y+
+        [3, 0, 4],
+        [3, 4, 7],  # side x-
+    ],
+    dtype=np.int32,
+)
 
 
 @dataclass
@@ -39,8 +48,10 @@ def merge(meshes) -> Mesh:
     if not meshes:
         return Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int32))
     offsets = np.cumsum([0] + [len(m.vertices) for m in meshes[:-1]])
-    return Mesh(np.concatenate([m.vertices for m in meshes]),
-                np.concatenate([m.triangles + o for m, o in zip(meshes, offsets)]).astype(np.int32))
+    return Mesh(
+        np.concatenate([m.vertices for m in meshes]),
+        np.concatenate([m.triangles + o for m, o in zip(meshes, offsets)]).astype(np.int32),
+    )
 
 
 def hexahedron(bottom, top, z0: float, z1: float) -> Mesh:
@@ -87,12 +98,46 @@ def _icosphere_unit() -> Mesh:
     """Unit icosphere, one subdivision (42 vertices, 80 triangles)."""
     global _ICO
     if _ICO is None:
-        p = (1 + 5 ** 0.5) / 2
-        v = np.array([[-1, p, 0], [1, p, 0], [-1, -p, 0], [1, -p, 0], [0, -1, p], [0, 1, p], [0, -1, -p],
-                      [0, 1, -p], [p, 0, -1], [p, 0, 1], [-p, 0, -1], [-p, 0, 1]], float)
-        f = [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2],
-             [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5], [2, 4, 11],
-             [6, 2, 10], [8, 6, 7], [9, 8, 1]]
+        p = (1 + 5**0.5) / 2
+        v = np.array(
+            [
+                [-1, p, 0],
+                [1, p, 0],
+                [-1, -p, 0],
+                [1, -p, 0],
+                [0, -1, p],
+                [0, 1, p],
+                [0, -1, -p],
+                [0, 1, -p],
+                [p, 0, -1],
+                [p, 0, 1],
+                [-p, 0, -1],
+                [-p, 0, 1],
+            ],
+            float,
+        )
+        f = [
+            [0, 11, 5],
+            [0, 5, 1],
+            [0, 1, 7],
+            [0, 7, 10],
+            [0, 10, 11],
+            [1, 5, 9],
+            [5, 11, 4],
+            [11, 10, 2],
+            [10, 7, 6],
+            [7, 1, 8],
+            [3, 9, 4],
+            [3, 4, 2],
+            [3, 2, 6],
+            [3, 6, 8],
+            [3, 8, 9],
+            [4, 9, 5],
+            [2, 4, 11],
+            [6, 2, 10],
+            [8, 6, 7],
+            [9, 8, 1],
+        ]
         verts = list(v / np.linalg.norm(v, axis=1, keepdims=True))
         mid = {}
 
@@ -147,13 +192,24 @@ def car_mesh(size, rng: np.random.Generator) -> tuple[Mesh, np.ndarray]:
     belt = h * rng.uniform(0.52, 0.58) + 0.05 * tall * h
     wx = l / 2 - 0.8 * wheel
     wy = w / 2 - 0.13
-    parts = [cuboid(sx * wx - wheel / 2, sx * wx + wheel / 2, sy * wy - 0.12, sy * wy + 0.12, 0.0, wheel)
-             for sx in (-1, 1) for sy in (-1, 1)]
+    parts = [
+        cuboid(sx * wx - wheel / 2, sx * wx + wheel / 2, sy * wy - 0.12, sy * wy + 0.12, 0.0, wheel)
+        for sx in (-1, 1)
+        for sy in (-1, 1)
+    ]
     # Body: from above the wheel hubs to the belt line, hood and boot chamfered.
     z0 = 0.45 * wheel
     chamfer = l * rng.uniform(0.04, 0.08)
-    parts.append(frustum((-l / 2, l / 2), (-w / 2, w / 2), (-l / 2 + 0.5 * chamfer, l / 2 - chamfer),
-                         (-w / 2 + 0.04, w / 2 - 0.04), z0, belt))
+    parts.append(
+        frustum(
+            (-l / 2, l / 2),
+            (-w / 2, w / 2),
+            (-l / 2 + 0.5 * chamfer, l / 2 - chamfer),
+            (-w / 2 + 0.04, w / 2 - 0.04),
+            z0,
+            belt,
+        )
+    )
     # Cabin: shifted back, narrower at the roof.
     cab = l * (rng.uniform(0.42, 0.52) + 0.3 * tall)
     cab = min(cab, 0.9 * l)
@@ -161,8 +217,16 @@ def car_mesh(size, rng: np.random.Generator) -> tuple[Mesh, np.ndarray]:
     front = back + cab
     roof_front = front - (h - belt) * (1.4 - 0.9 * tall)
     roof_back = back + (h - belt) * (0.5 - 0.4 * tall)
-    parts.append(frustum((back, front), (-w / 2 + 0.08, w / 2 - 0.08), (roof_back, max(roof_front, roof_back + 0.3)),
-                         (-w / 2 + 0.2, w / 2 - 0.2), belt, h))
+    parts.append(
+        frustum(
+            (back, front),
+            (-w / 2 + 0.08, w / 2 - 0.08),
+            (roof_back, max(roof_front, roof_back + 0.3)),
+            (-w / 2 + 0.2, w / 2 - 0.2),
+            belt,
+            h,
+        )
+    )
     return _recentre(parts, size)
 
 
@@ -172,18 +236,34 @@ def pedestrian_mesh(size, rng: np.random.Generator, walking: bool = True) -> tup
     hip, shoulder, neck = 0.50 * h, 0.80 * h, 0.86 * h
     stride = (l / 2 - 0.1) * (rng.uniform(0.6, 1.0) if walking else 0.15)
     leg_w = min(0.16, 0.25 * w)
-    legs = [hexahedron(_rect(sx * stride - 0.07, sx * stride + 0.07, sy * 0.1 - leg_w / 2, sy * 0.1 + leg_w / 2),
-                       _rect(-0.08, 0.08, sy * 0.1 - leg_w / 2, sy * 0.1 + leg_w / 2), 0.0, hip)
-            for sx, sy in ((1, 1), (-1, -1))]
+    legs = [
+        hexahedron(
+            _rect(sx * stride - 0.07, sx * stride + 0.07, sy * 0.1 - leg_w / 2, sy * 0.1 + leg_w / 2),
+            _rect(-0.08, 0.08, sy * 0.1 - leg_w / 2, sy * 0.1 + leg_w / 2),
+            0.0,
+            hip,
+        )
+        for sx, sy in ((1, 1), (-1, -1))
+    ]
     torso_w = w - 0.2
-    torso = frustum((-0.12, 0.12), (-torso_w / 2 + 0.04, torso_w / 2 - 0.04), (-0.13, 0.13),
-                    (-torso_w / 2, torso_w / 2), hip, shoulder)
+    torso = frustum(
+        (-0.12, 0.12),
+        (-torso_w / 2 + 0.04, torso_w / 2 - 0.04),
+        (-0.13, 0.13),
+        (-torso_w / 2, torso_w / 2),
+        hip,
+        shoulder,
+    )
     swing = stride * 0.6
-    arms = [hexahedron(_rect(-sx * swing - 0.05, -sx * swing + 0.05, sy * w / 2 - 0.1 * sy - 0.05,
-                             sy * w / 2 - 0.1 * sy + 0.05),
-                       _rect(-0.05, 0.05, sy * (torso_w / 2 + 0.03) - 0.05, sy * (torso_w / 2 + 0.03) + 0.05),
-                       0.5 * h, shoulder)
-            for sx, sy in ((1, 1), (-1, -1))]
+    arms = [
+        hexahedron(
+            _rect(-sx * swing - 0.05, -sx * swing + 0.05, sy * w / 2 - 0.1 * sy - 0.05, sy * w / 2 - 0.1 * sy + 0.05),
+            _rect(-0.05, 0.05, sy * (torso_w / 2 + 0.03) - 0.05, sy * (torso_w / 2 + 0.03) + 0.05),
+            0.5 * h,
+            shoulder,
+        )
+        for sx, sy in ((1, 1), (-1, -1))
+    ]
     head = cuboid(-0.1, 0.1, -0.08, 0.08, neck, h)
     neck_part = cuboid(-0.05, 0.05, -0.05, 0.05, shoulder, neck)
     return _recentre(legs + [torso] + arms + [neck_part, head], size)
@@ -197,19 +277,29 @@ def cyclist_mesh(size, rng: np.random.Generator) -> tuple[Mesh, np.ndarray]:
     parts = [cuboid(x - d / 2, x + d / 2, -0.025, 0.025, 0.0, d) for x in (xf, xr)]
     seat_z = 0.62 * h * 0.9 + 0.05
     bar_z = seat_z + 0.12
-    parts.append(hexahedron(_rect(xr, xf - 0.1, -0.03, 0.03), _rect(xr + 0.25, xf - 0.15, -0.03, 0.03),
-                            d / 2, d / 2 + 0.35))  # frame
+    parts.append(
+        hexahedron(_rect(xr, xf - 0.1, -0.03, 0.03), _rect(xr + 0.25, xf - 0.15, -0.03, 0.03), d / 2, d / 2 + 0.35)
+    )  # frame
     parts.append(cuboid(xr + 0.2, xr + 0.3, -0.03, 0.03, d / 2, seat_z))  # seat tube
     parts.append(cuboid(xf - 0.2, xf - 0.12, -0.03, 0.03, d / 2, bar_z))  # head tube
     parts.append(cuboid(xf - 0.22, xf - 0.1, -w / 2, w / 2, bar_z, bar_z + 0.04))  # handlebar
     # Rider: legs down to the pedals, torso leaning forward, arms to the bar.
     parts += [cuboid(xr + 0.2, xr + 0.45, sy * 0.12 - 0.07, sy * 0.12 + 0.07, 0.22, seat_z + 0.05) for sy in (-1, 1)]
     shoulder_z = h - 0.28
-    parts.append(hexahedron(_rect(xr + 0.15, xr + 0.45, -0.2, 0.2), _rect(xf - 0.55, xf - 0.3, -0.21, 0.21),
-                            seat_z + 0.05, shoulder_z))
-    parts += [hexahedron(_rect(xf - 0.5, xf - 0.4, sy * 0.2 - 0.05, sy * 0.2 + 0.05),
-                         _rect(xf - 0.22, xf - 0.14, sy * 0.24 - 0.04, sy * 0.24 + 0.04), shoulder_z - 0.05,
-                         bar_z + 0.04) for sy in (-1, 1)]
+    parts.append(
+        hexahedron(
+            _rect(xr + 0.15, xr + 0.45, -0.2, 0.2), _rect(xf - 0.55, xf - 0.3, -0.21, 0.21), seat_z + 0.05, shoulder_z
+        )
+    )
+    parts += [
+        hexahedron(
+            _rect(xf - 0.5, xf - 0.4, sy * 0.2 - 0.05, sy * 0.2 + 0.05),
+            _rect(xf - 0.22, xf - 0.14, sy * 0.24 - 0.04, sy * 0.24 + 0.04),
+            shoulder_z - 0.05,
+            bar_z + 0.04,
+        )
+        for sy in (-1, 1)
+    ]
     parts.append(cuboid(xf - 0.5, xf - 0.3, -0.09, 0.09, shoulder_z + 0.02, h))  # head
     return _recentre(parts, size)
 

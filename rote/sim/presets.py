@@ -122,11 +122,20 @@ class Preset:
 # Velodyne HDL-64E: two blocks of 32 lasers (+2..-8.33 and -8.83..-24.9 degrees).
 _HDL64 = tuple(np.round(np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.9, 32)]), 3).tolist())
 # Hesai Pandar40-like: sparse at the top and bottom, 1/3 degree around the horizon.
-_P40 = tuple(np.round(np.concatenate([[15, 11, 8, 5, 3], np.linspace(2.0, -6.0, 25),
-                                      [-7, -8, -9, -10, -11, -12, -13, -14, -19, -25]]), 3).tolist())
+_P40 = tuple(
+    np.round(
+        np.concatenate(
+            [[15, 11, 8, 5, 3], np.linspace(2.0, -6.0, 25), [-7, -8, -9, -10, -11, -12, -13, -14, -19, -25]]
+        ),
+        3,
+    ).tolist()
+)
 # 128 beams, densest between +3 and -8 degrees.
-_B128 = tuple(np.round(np.concatenate([np.linspace(15.0, 3.5, 24), np.linspace(3.2, -8.0, 80),
-                                       np.linspace(-8.6, -25.0, 24)]), 3).tolist())
+_B128 = tuple(
+    np.round(
+        np.concatenate([np.linspace(15.0, 3.5, 24), np.linspace(3.2, -8.0, 80), np.linspace(-8.6, -25.0, 24)]), 3
+    ).tolist()
+)
 
 _KITTI_CAMERA = CameraSpec(width=1242, height=375, fx=721.5377, fy=721.5377, cx=609.5593, cy=172.854)
 
@@ -134,54 +143,123 @@ PRESETS: dict = {
     "kitti-like": Preset(
         name="kitti-like",
         description="source domain: HDL-64E-like 64 beams at 1.73 m, European cars (3.9 x 1.6 x 1.56 m)",
-        lidar=LidarSpec(_HDL64, azimuth_steps=2048, max_range=120.0, min_range=2.0, range_noise=0.02,
-                        dropout=0.04, height=1.73),
+        lidar=LidarSpec(
+            _HDL64, azimuth_steps=2048, max_range=120.0, min_range=2.0, range_noise=0.02, dropout=0.04, height=1.73
+        ),
         camera=_KITTI_CAMERA,
         car=SizeDist((3.9, 1.6, 1.56), (0.35, 0.09, 0.12)),
         pedestrian=SizeDist((0.84, 0.66, 1.76), (0.12, 0.08, 0.09)),
         cyclist=SizeDist((1.76, 0.60, 1.73), (0.12, 0.05, 0.07)),
-        town=TownSpec(block_x=90.0, block_y=70.0, road_half_width=7.0, sidewalk_width=3.0, setback=(0.0, 1.0),
-                      building_width=(8.0, 24.0), building_depth=(10.0, 18.0), building_height=(8.0, 22.0),
-                      building_gap=(2.0, 7.0), gap_probability=0.35, wall_probability=0.5, tree_spacing=28.0,
-                      bush_spacing=40.0, pole_spacing=30.0, sign_spacing=70.0),
-        traffic=TrafficSpec(car_gap=45.0, car_speed=(6.0, 12.0), parking_slot=6.0, parking_occupancy=0.35,
-                            persistent_share=0.2, pedestrians_per_100m=1.0, standing_share=0.3,
-                            crossing_pedestrians=0.3, cyclists_per_km=3.0, cyclist_speed=(3.0, 6.0)),
+        town=TownSpec(
+            block_x=90.0,
+            block_y=70.0,
+            road_half_width=7.0,
+            sidewalk_width=3.0,
+            setback=(0.0, 1.0),
+            building_width=(8.0, 24.0),
+            building_depth=(10.0, 18.0),
+            building_height=(8.0, 22.0),
+            building_gap=(2.0, 7.0),
+            gap_probability=0.35,
+            wall_probability=0.5,
+            tree_spacing=28.0,
+            bush_spacing=40.0,
+            pole_spacing=30.0,
+            sign_spacing=70.0,
+        ),
+        traffic=TrafficSpec(
+            car_gap=45.0,
+            car_speed=(6.0, 12.0),
+            parking_slot=6.0,
+            parking_occupancy=0.35,
+            persistent_share=0.2,
+            pedestrians_per_100m=1.0,
+            standing_share=0.3,
+            crossing_pedestrians=0.3,
+            cyclists_per_km=3.0,
+            cyclist_speed=(3.0, 6.0),
+        ),
     ),
     "lyft-like": Preset(
         name="lyft-like",
         description="target domain: 40 beams (Pandar40-like) at 2.0 m, US cars (4.7 x 1.9 x 1.7 m), "
-                    "more pedestrians and cyclists",
-        lidar=LidarSpec(_P40, azimuth_steps=1800, max_range=100.0, min_range=2.0, range_noise=0.03,
-                        dropout=0.08, height=2.0),
+        "more pedestrians and cyclists",
+        lidar=LidarSpec(
+            _P40, azimuth_steps=1800, max_range=100.0, min_range=2.0, range_noise=0.03, dropout=0.08, height=2.0
+        ),
         camera=CameraSpec(width=1224, height=1024, fx=880.0, fy=880.0, cx=612.0, cy=512.0, baseline_tx=0.0),
         car=SizeDist((4.7, 1.9, 1.7), (0.45, 0.12, 0.18)),
         pedestrian=SizeDist((0.80, 0.77, 1.78), (0.13, 0.10, 0.10)),
         cyclist=SizeDist((1.78, 0.66, 1.72), (0.13, 0.06, 0.08)),
-        town=TownSpec(block_x=110.0, block_y=80.0, road_half_width=8.0, sidewalk_width=3.5, setback=(1.0, 6.0),
-                      building_width=(10.0, 30.0), building_depth=(10.0, 22.0), building_height=(4.0, 12.0),
-                      building_gap=(3.0, 12.0), gap_probability=0.7, wall_probability=0.35, tree_spacing=16.0,
-                      bush_spacing=20.0, pole_spacing=35.0, sign_spacing=60.0),
-        traffic=TrafficSpec(car_gap=40.0, car_speed=(6.0, 13.0), parking_slot=6.5, parking_occupancy=0.3,
-                            persistent_share=0.2, pedestrians_per_100m=2.0, standing_share=0.3,
-                            crossing_pedestrians=0.8, cyclists_per_km=8.0, cyclist_speed=(3.0, 6.0)),
+        town=TownSpec(
+            block_x=110.0,
+            block_y=80.0,
+            road_half_width=8.0,
+            sidewalk_width=3.5,
+            setback=(1.0, 6.0),
+            building_width=(10.0, 30.0),
+            building_depth=(10.0, 22.0),
+            building_height=(4.0, 12.0),
+            building_gap=(3.0, 12.0),
+            gap_probability=0.7,
+            wall_probability=0.35,
+            tree_spacing=16.0,
+            bush_spacing=20.0,
+            pole_spacing=35.0,
+            sign_spacing=60.0,
+        ),
+        traffic=TrafficSpec(
+            car_gap=40.0,
+            car_speed=(6.0, 13.0),
+            parking_slot=6.5,
+            parking_occupancy=0.3,
+            persistent_share=0.2,
+            pedestrians_per_100m=2.0,
+            standing_share=0.3,
+            crossing_pedestrians=0.8,
+            cyclists_per_km=8.0,
+            cyclist_speed=(3.0, 6.0),
+        ),
     ),
     "ithaca-like": Preset(
         name="ithaca-like",
         description="target domain: 128 beams at 1.85 m, US cars, leafy small town",
-        lidar=LidarSpec(_B128, azimuth_steps=1500, max_range=120.0, min_range=2.0, range_noise=0.02,
-                        dropout=0.04, height=1.85),
+        lidar=LidarSpec(
+            _B128, azimuth_steps=1500, max_range=120.0, min_range=2.0, range_noise=0.02, dropout=0.04, height=1.85
+        ),
         camera=CameraSpec(width=1920, height=1208, fx=1400.0, fy=1400.0, cx=960.0, cy=604.0, baseline_tx=0.0),
         car=SizeDist((4.55, 1.85, 1.65), (0.45, 0.12, 0.17)),
         pedestrian=SizeDist((0.80, 0.72, 1.76), (0.13, 0.10, 0.10)),
         cyclist=SizeDist((1.78, 0.64, 1.72), (0.13, 0.06, 0.08)),
-        town=TownSpec(block_x=120.0, block_y=90.0, road_half_width=7.5, sidewalk_width=2.5, setback=(4.0, 12.0),
-                      building_width=(10.0, 22.0), building_depth=(10.0, 16.0), building_height=(5.0, 10.0),
-                      building_gap=(6.0, 18.0), gap_probability=0.85, wall_probability=0.2, tree_spacing=12.0,
-                      bush_spacing=15.0, pole_spacing=40.0, sign_spacing=80.0),
-        traffic=TrafficSpec(car_gap=60.0, car_speed=(6.0, 12.0), parking_slot=6.5, parking_occupancy=0.25,
-                            persistent_share=0.2, pedestrians_per_100m=1.2, standing_share=0.3,
-                            crossing_pedestrians=0.4, cyclists_per_km=4.0, cyclist_speed=(3.0, 6.0)),
+        town=TownSpec(
+            block_x=120.0,
+            block_y=90.0,
+            road_half_width=7.5,
+            sidewalk_width=2.5,
+            setback=(4.0, 12.0),
+            building_width=(10.0, 22.0),
+            building_depth=(10.0, 16.0),
+            building_height=(5.0, 10.0),
+            building_gap=(6.0, 18.0),
+            gap_probability=0.85,
+            wall_probability=0.2,
+            tree_spacing=12.0,
+            bush_spacing=15.0,
+            pole_spacing=40.0,
+            sign_spacing=80.0,
+        ),
+        traffic=TrafficSpec(
+            car_gap=60.0,
+            car_speed=(6.0, 12.0),
+            parking_slot=6.5,
+            parking_occupancy=0.25,
+            persistent_share=0.2,
+            pedestrians_per_100m=1.2,
+            standing_share=0.3,
+            crossing_pedestrians=0.4,
+            cyclists_per_km=4.0,
+            cyclist_speed=(3.0, 6.0),
+        ),
     ),
 }
 

@@ -30,8 +30,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import objects as obj
-from .presets import Preset
+from rote.geometry.boxes import box_corners
+from rote.sim import objects as obj
+from rote.sim.presets import Preset
 
 # Point classes (see rote.data.POINT_CLASSES).
 ROAD, SIDEWALK, BUILDING, WALL, POLE, VEGETATION, TERRAIN = 1, 2, 3, 4, 5, 6, 7
@@ -39,8 +40,18 @@ CAR, PEDESTRIAN, CYCLIST = 10, 11, 12
 CLASS_NAMES = {CAR: "Car", PEDESTRIAN: "Pedestrian", CYCLIST: "Cyclist"}
 
 # LiDAR reflectivity per class (objects draw their own around these).
-REFLECTIVITY = {ROAD: 0.12, SIDEWALK: 0.22, BUILDING: 0.32, WALL: 0.36, POLE: 0.5, VEGETATION: 0.45, TERRAIN: 0.25,
-                CAR: 0.3, PEDESTRIAN: 0.3, CYCLIST: 0.35}
+REFLECTIVITY = {
+    ROAD: 0.12,
+    SIDEWALK: 0.22,
+    BUILDING: 0.32,
+    WALL: 0.36,
+    POLE: 0.5,
+    VEGETATION: 0.45,
+    TERRAIN: 0.25,
+    CAR: 0.3,
+    PEDESTRIAN: 0.3,
+    CYCLIST: 0.35,
+}
 
 CURB_HEIGHT = 0.15
 LANE_OFFSET = 1.75  # lane centre from the street centre line
@@ -49,7 +60,7 @@ EGO_SIZE = (4.6, 1.9)  # footprint of the ego vehicle, for keeping others clear 
 MAX_OBJECTS_PER_TRAVERSAL = 60000  # instance ids are 16-bit in point_labels
 
 
-def _rng(seed: int, *keys: int) -> np.random.Generator:
+def seeded_rng(seed: int, *keys: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, *[int(k) for k in keys]]))
 
 
@@ -83,7 +94,9 @@ def _staircase(block_x: float, block_y: float, length: float) -> np.ndarray:
     legs = [np.array([1.5 * block_x, 0.0])]
     total = 0.0
     while True:
-        step = legs.pop(0) if legs else (np.array([0.0, block_y]) if len(pts) % 2 == 0 else np.array([2 * block_x, 0.0]))
+        step = (
+            legs.pop(0) if legs else (np.array([0.0, block_y]) if len(pts) % 2 == 0 else np.array([2 * block_x, 0.0]))
+        )
         pts.append(pts[-1] + step)
         total += float(np.abs(step).sum())
         if total >= length + TURN_RADIUS:
@@ -196,10 +209,11 @@ class World:
         bx, by = town.block_x, town.block_y
         self.xs = np.arange(np.floor(way[:, 0].min() / bx) - 1, np.ceil(way[:, 0].max() / bx) + 2) * bx
         self.ys = np.arange(np.floor(way[:, 1].min() / by) - 1, np.ceil(way[:, 1].max() / by) + 2) * by
-        self.streets = ([Street(0, y, self.xs[0], self.xs[-1]) for y in self.ys]
-                        + [Street(1, x, self.ys[0], self.ys[-1]) for x in self.xs])
+        self.streets = [Street(0, y, self.xs[0], self.xs[-1]) for y in self.ys] + [
+            Street(1, x, self.ys[0], self.ys[-1]) for x in self.xs
+        ]
         self._static = None
-        rng = _rng(self.seed, self._city, 0)
+        rng = seeded_rng(self.seed, self._city, 0)
         self.parking = self._parking_slots()
         self.persistent_slots, self.persistent = self._persistent_cars(rng)
         self._layout_rng_state = rng.bit_generator.state
@@ -228,7 +242,9 @@ class World:
                             heading = 0.0 if side < 0 else np.pi
                         else:
                             heading = np.pi / 2 if side < 0 else -np.pi / 2
-                        slots.append(ParkingSlot(np.asarray(xy, float), float(heading), self.preset.traffic.parking_slot))
+                        slots.append(
+                            ParkingSlot(np.asarray(xy, float), float(heading), self.preset.traffic.parking_slot)
+                        )
         return slots
 
     def _persistent_cars(self, rng) -> tuple[set, list]:
@@ -261,10 +277,15 @@ class World:
 
         x0, x1, y0, y1 = self.bounds
         pad = 250.0
-        ground = obj.Mesh(np.array([[x0 - pad, y0 - pad, 0], [x1 + pad, y0 - pad, 0], [x1 + pad, y1 + pad, 0],
-                                    [x0 - pad, y1 + pad, 0]], float), np.array([[0, 1, 2], [0, 2, 3]], np.int32))
+        ground = obj.Mesh(
+            np.array(
+                [[x0 - pad, y0 - pad, 0], [x1 + pad, y0 - pad, 0], [x1 + pad, y1 + pad, 0], [x0 - pad, y1 + pad, 0]],
+                float,
+            ),
+            np.array([[0, 1, 2], [0, 2, 3]], np.int32),
+        )
         add(ground, ROAD)
-        hw, sw = t.road_half_width, t.sidewalk_width
+        hw = t.road_half_width
         for i in range(len(self.xs) - 1):
             for j in range(len(self.ys) - 1):
                 bx0, bx1 = self.xs[i] + hw, self.xs[i + 1] - hw
@@ -276,7 +297,8 @@ class World:
         merged = obj.merge(meshes)
         counts = [m.num_triangles for m in meshes]
         return StaticScene(
-            merged.vertices, merged.triangles,
+            merged.vertices,
+            merged.triangles,
             np.repeat([p[1] for p in parts], counts).astype(np.uint16),
             np.repeat([p[2] for p in parts], counts).astype(np.uint16),
             np.repeat([p[3] for p in parts], counts).astype(np.float32),
@@ -320,13 +342,26 @@ class World:
             height = rng.uniform(*t.building_height)
             front = sw + setback
             c = p0 + d * (u + width / 2) + n * (front + depth / 2)
-            add(obj.oriented_cuboid(c[0], c[1], heading, width, depth, 0.0, height), BUILDING,
-                refl=REFLECTIVITY[BUILDING] * rng.uniform(0.7, 1.3))
+            add(
+                obj.oriented_cuboid(c[0], c[1], heading, width, depth, 0.0, height),
+                BUILDING,
+                refl=REFLECTIVITY[BUILDING] * rng.uniform(0.7, 1.3),
+            )
             if rng.random() < 0.35 and height > 7:  # stepped upper floors
                 inset = rng.uniform(1.0, 3.0)
                 c2 = c + n * inset / 2
-                add(obj.oriented_cuboid(c2[0], c2[1], heading, max(width - 2 * inset, 2.0), max(depth - inset, 2.0),
-                                        height, height + rng.uniform(2.5, 6.0)), BUILDING)
+                add(
+                    obj.oriented_cuboid(
+                        c2[0],
+                        c2[1],
+                        heading,
+                        max(width - 2 * inset, 2.0),
+                        max(depth - inset, 2.0),
+                        height,
+                        height + rng.uniform(2.5, 6.0),
+                    ),
+                    BUILDING,
+                )
             if rng.random() < 0.2 and setback < 1.5 and width > 6:  # awning / porch roof over the sidewalk
                 ca = p0 + d * (u + width / 2) + n * (front - 0.8)
                 add(obj.oriented_cuboid(ca[0], ca[1], heading, width * 0.6, 1.6, 2.8, 3.0), BUILDING)
@@ -437,7 +472,7 @@ class TraversalPlan:
         self.world = world
         self.index = t
         p = world.preset
-        rng = _rng(world.seed, world._city, 1, t)
+        rng = seeded_rng(world.seed, world._city, 1, t)
         self.speed = float(rng.uniform(*p.ego_speed))
         self.lateral = float(np.clip(rng.normal(0, p.lateral_std), -2 * p.lateral_std, 2 * p.lateral_std))
         spacing = self.speed * p.scan_interval
@@ -480,11 +515,40 @@ class TraversalPlan:
         town, tr = p.town, p.traffic
         rows = []  # dicts
 
-        def add(cls, kind, origin, direction, length, speed, u0, size, mesh, priority, category, lateral=0.0,
-                refl=None, base=0.0):
-            rows.append(dict(cls=cls, kind=kind, origin=origin, direction=direction, length=length, speed=speed,
-                             u0=u0, lateral=lateral, size=size, mesh=mesh, priority=priority, category=category,
-                             refl=REFLECTIVITY[cls] if refl is None else refl, base=base))
+        def add(
+            cls,
+            kind,
+            origin,
+            direction,
+            length,
+            speed,
+            u0,
+            size,
+            mesh,
+            priority,
+            category,
+            lateral=0.0,
+            refl=None,
+            base=0.0,
+        ):
+            rows.append(
+                dict(
+                    cls=cls,
+                    kind=kind,
+                    origin=origin,
+                    direction=direction,
+                    length=length,
+                    speed=speed,
+                    u0=u0,
+                    lateral=lateral,
+                    size=size,
+                    mesh=mesh,
+                    priority=priority,
+                    category=category,
+                    refl=REFLECTIVITY[cls] if refl is None else refl,
+                    base=base,
+                )
+            )
 
         def car():
             mesh, dims = obj.car_mesh(p.car.sample(rng), rng)
@@ -502,8 +566,21 @@ class TraversalPlan:
             u -= 9.0 + rng.exponential(tr.car_gap)
         for off in offsets:
             mesh, dims = car()
-            add(CAR, FOLLOW, np.zeros(2), np.zeros(2), 0.0, self.speed, off, dims, mesh, 1, "moving",
-                lateral=-LANE_OFFSET + rng.normal(0, 0.1), refl=rng.uniform(0.05, 0.6))
+            add(
+                CAR,
+                FOLLOW,
+                np.zeros(2),
+                np.zeros(2),
+                0.0,
+                self.speed,
+                off,
+                dims,
+                mesh,
+                1,
+                "moving",
+                lateral=-LANE_OFFSET + rng.normal(0, 0.1),
+                refl=rng.uniform(0.05, 0.6),
+            )
 
         ego_lanes = _route_lanes(w)
         for si, st in enumerate(w.streets):
@@ -518,8 +595,20 @@ class TraversalPlan:
                     u = rng.uniform(0, tr.car_gap)
                     while u < st.length:
                         mesh, dims = car()
-                        add(CAR, WRAP, along_origin + right * (LANE_OFFSET + rng.normal(0, 0.1)), direction,
-                            st.length, speed, u, dims, mesh, 4, "moving", refl=rng.uniform(0.05, 0.6))
+                        add(
+                            CAR,
+                            WRAP,
+                            along_origin + right * (LANE_OFFSET + rng.normal(0, 0.1)),
+                            direction,
+                            st.length,
+                            speed,
+                            u,
+                            dims,
+                            mesh,
+                            4,
+                            "moving",
+                            refl=rng.uniform(0.05, 0.6),
+                        )
                         u += dims[0] + 5.0 + rng.exponential(tr.car_gap)
                 # Cyclists in the bike lane, one speed per lane.
                 n_cyc = rng.poisson(tr.cyclists_per_km * st.length / 1000)
@@ -532,17 +621,42 @@ class TraversalPlan:
                     last = u
                     mesh, dims = obj.cyclist_mesh(p.cyclist.sample(rng), rng)
                     off = town.road_half_width - 2.9 + rng.normal(0, 0.1)
-                    add(CYCLIST, WRAP, along_origin + right * off, direction, st.length, speed, u, dims, mesh, 3,
-                        "moving")
+                    add(
+                        CYCLIST,
+                        WRAP,
+                        along_origin + right * off,
+                        direction,
+                        st.length,
+                        speed,
+                        u,
+                        dims,
+                        mesh,
+                        3,
+                        "moving",
+                    )
 
         # Parked cars in the free slots.
-        tr_occ = tr.parking_occupancy * (1 - tr.persistent_share) / max(1e-9, 1 - tr.parking_occupancy * tr.persistent_share)
+        tr_occ = (
+            tr.parking_occupancy * (1 - tr.persistent_share) / max(1e-9, 1 - tr.parking_occupancy * tr.persistent_share)
+        )
         for k, slot in enumerate(w.parking):
             if k in w.persistent_slots or rng.random() >= tr_occ:
                 continue
             pc = _parked_car(rng, p, slot, 0)
-            add(CAR, STATIC, pc.xy, np.array([np.cos(pc.heading), np.sin(pc.heading)]), 0.0, 0.0, 0.0, pc.size,
-                pc.mesh, 0, "parked", refl=pc.reflectivity)
+            add(
+                CAR,
+                STATIC,
+                pc.xy,
+                np.array([np.cos(pc.heading), np.sin(pc.heading)]),
+                0.0,
+                0.0,
+                0.0,
+                pc.size,
+                pc.mesh,
+                0,
+                "parked",
+                refl=pc.reflectivity,
+            )
 
         # Pedestrians on the sidewalks (walking back and forth, or standing).
         hw, sw = town.road_half_width, town.sidewalk_width
@@ -551,10 +665,11 @@ class TraversalPlan:
                 bx0, bx1 = w.xs[i] + hw, w.xs[i + 1] - hw
                 by0, by1 = w.ys[j] + hw, w.ys[j + 1] - hw
                 for start, d, n, length in (
-                        (np.array([bx0, by0]), np.array([1.0, 0]), np.array([0, 1.0]), bx1 - bx0),
-                        (np.array([bx1, by1]), np.array([-1.0, 0]), np.array([0, -1.0]), bx1 - bx0),
-                        (np.array([bx0, by1]), np.array([0, -1.0]), np.array([1.0, 0]), by1 - by0),
-                        (np.array([bx1, by0]), np.array([0, 1.0]), np.array([-1.0, 0]), by1 - by0)):
+                    (np.array([bx0, by0]), np.array([1.0, 0]), np.array([0, 1.0]), bx1 - bx0),
+                    (np.array([bx1, by1]), np.array([-1.0, 0]), np.array([0, -1.0]), bx1 - bx0),
+                    (np.array([bx0, by1]), np.array([0, -1.0]), np.array([1.0, 0]), by1 - by0),
+                    (np.array([bx1, by0]), np.array([0, 1.0]), np.array([-1.0, 0]), by1 - by0),
+                ):
                     for _ in range(rng.poisson(tr.pedestrians_per_100m * length / 100)):
                         lat = rng.uniform(1.5, max(1.6, sw - 0.5))  # the walkway, clear of poles and trees
                         standing = rng.random() < tr.standing_share
@@ -562,11 +677,35 @@ class TraversalPlan:
                         u = rng.uniform(2.0, length - 2.0)
                         if standing:
                             ang = rng.uniform(0, 2 * np.pi)
-                            add(PEDESTRIAN, STATIC, start + d * u + n * lat, np.array([np.cos(ang), np.sin(ang)]),
-                                0.0, 0.0, 0.0, dims, mesh, 2, "standing", base=CURB_HEIGHT)
+                            add(
+                                PEDESTRIAN,
+                                STATIC,
+                                start + d * u + n * lat,
+                                np.array([np.cos(ang), np.sin(ang)]),
+                                0.0,
+                                0.0,
+                                0.0,
+                                dims,
+                                mesh,
+                                2,
+                                "standing",
+                                base=CURB_HEIGHT,
+                            )
                         else:
-                            add(PEDESTRIAN, PINGPONG, start + d * 2.0 + n * lat, d, length - 4.0,
-                                rng.uniform(0.8, 1.6), u - 2.0, dims, mesh, 2, "walking", base=CURB_HEIGHT)
+                            add(
+                                PEDESTRIAN,
+                                PINGPONG,
+                                start + d * 2.0 + n * lat,
+                                d,
+                                length - 4.0,
+                                rng.uniform(0.8, 1.6),
+                                u - 2.0,
+                                dims,
+                                mesh,
+                                2,
+                                "walking",
+                                base=CURB_HEIGHT,
+                            )
         # Pedestrians crossing at intersections (back and forth over the crosswalk).
         for x in w.xs:
             for y in w.ys:
@@ -578,13 +717,26 @@ class TraversalPlan:
                             c = np.array([x, y]) + d * side * (hw + 2.0 + rng.uniform(-0.6, 0.6))
                             mesh, dims = obj.pedestrian_mesh(p.pedestrian.sample(rng), rng)
                             length = 2 * hw - 0.8  # curb to curb, on the road surface
-                            add(PEDESTRIAN, PINGPONG, c - across * length / 2, across, length,
-                                rng.uniform(1.0, 1.6), rng.uniform(0, 2 * length), dims, mesh, 2, "crossing")
+                            add(
+                                PEDESTRIAN,
+                                PINGPONG,
+                                c - across * length / 2,
+                                across,
+                                length,
+                                rng.uniform(1.0, 1.6),
+                                rng.uniform(0, 2 * length),
+                                dims,
+                                mesh,
+                                2,
+                                "crossing",
+                            )
 
         first_id = w.num_persistent + 1
         if len(rows) + first_id > MAX_OBJECTS_PER_TRAVERSAL:
-            raise ValueError(f"the world has too many road users per traversal ({len(rows)}) for 16-bit instance ids; "
-                             "use a shorter route")
+            raise ValueError(
+                f"the world has too many road users per traversal ({len(rows)}) for 16-bit instance ids; "
+                "use a shorter route"
+            )
         k = len(rows)
         return Movers(
             instance=np.arange(first_id, first_id + k, dtype=np.uint16),
@@ -665,11 +817,10 @@ def _route_lanes(world: World) -> set:
     return lanes
 
 
-def _corners(xy, heading, lw):
-    c, s = np.cos(heading), np.sin(heading)
-    hl, hw = lw[0] / 2, lw[1] / 2
-    local = np.array([[hl, hw], [hl, -hw], [-hl, -hw], [-hl, hw]])
-    return local @ np.array([[c, s], [-s, c]]) + xy
+def _footprint(xy, heading, lw):
+    """(4, 2) footprint of a road user: its box's bottom corners seen from above."""
+    box = np.array([[xy[0], xy[1], 0.0, lw[0], lw[1], 1.0, heading]])
+    return box_corners(box)[0, :4, :2]
 
 
 def _overlap(a, b) -> bool:
@@ -693,27 +844,27 @@ def _non_overlapping(xy, heading, lw, ego_xy, ego_heading, margin: float = 0.3) 
         return keep
     grown = lw + margin
     radius = np.linalg.norm(grown, axis=1) / 2
-    ego = _corners(ego_xy, ego_heading, np.array(EGO_SIZE) + margin)
+    ego = _footprint(ego_xy, ego_heading, np.array(EGO_SIZE) + margin)
     ego_r = np.linalg.norm(np.array(EGO_SIZE) + margin) / 2
     kept_quads, kept_xy, kept_r = [], [], []
     for i in range(n):
         quad = None
         if np.linalg.norm(xy[i] - ego_xy) < radius[i] + ego_r:
-            quad = _corners(xy[i], heading[i], grown[i])
+            quad = _footprint(xy[i], heading[i], grown[i])
             if _overlap(quad, ego):
                 continue
         clash = False
         if kept_xy:
             d = np.linalg.norm(np.array(kept_xy) - xy[i], axis=1)
             for j in np.flatnonzero(d < radius[i] + np.array(kept_r)):
-                quad = _corners(xy[i], heading[i], grown[i]) if quad is None else quad
+                quad = _footprint(xy[i], heading[i], grown[i]) if quad is None else quad
                 if _overlap(quad, kept_quads[j]):
                     clash = True
                     break
         if clash:
             continue
         keep[i] = True
-        kept_quads.append(_corners(xy[i], heading[i], grown[i]) if quad is None else quad)
+        kept_quads.append(_footprint(xy[i], heading[i], grown[i]) if quad is None else quad)
         kept_xy.append(xy[i])
         kept_r.append(radius[i])
     return keep

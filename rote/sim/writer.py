@@ -16,16 +16,25 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import __version__
-from ..batch import Task, atomic_write_text, run_batch
-from ..data.kitti import (Calibration, Labels, write_calib, write_labels, write_point_labels, write_pose,
-                          write_velodyne)
-from ..data.traversals import Traversal, read_traversals, write_traversals
-from ..lockfile import LOCK_NAME, holds_folder_lock
-from . import objects as obj
-from .lidar import Lidar, make_layer
-from .presets import Preset, get_preset
-from .world import CLASS_NAMES, World, _rng
+from rote import __version__
+from rote.data.kitti import (
+    Calibration,
+    Labels,
+    write_calib,
+    write_labels,
+    write_point_labels,
+    write_pose,
+    write_velodyne,
+)
+from rote.data.traversals import Traversal, read_traversals, write_traversals
+from rote.geometry.boxes import box_corners
+from rote.sim import objects as obj
+from rote.sim.lidar import Lidar, make_layer
+from rote.sim.presets import Preset, get_preset
+from rote.sim.world import CLASS_NAMES, World, seeded_rng
+from rote.utils.atomic import atomic_write_text
+from rote.utils.lockfile import LOCK_NAME, holds_folder_lock
+from rote.utils.parallel import Task, run_batch
 
 FILES = (("velodyne", ".bin"), ("label_2", ".txt"), ("calib", ".txt"), ("poses", ".txt"), ("point_labels", ".bin"))
 
@@ -86,21 +95,39 @@ class ScanSimulator:
         layers = [self.static]
         if meshes:
             merged = obj.merge(meshes)
-            layers.append(make_layer(merged.vertices, merged.triangles, np.concatenate(classes),
-                                     np.concatenate(insts), np.concatenate(refls)))
+            layers.append(
+                make_layer(
+                    merged.vertices,
+                    merged.triangles,
+                    np.concatenate(classes),
+                    np.concatenate(insts),
+                    np.concatenate(refls),
+                )
+            )
         dirs = self.lidar.directions(plan.azimuth_phase[k])
         hits = self.lidar.cast(layers, pose, dirs, self.nthreads)
-        rng = _rng(self.world.seed, self.world._city, 2, t, k)
+        rng = seeded_rng(self.world.seed, self.world._city, 2, t, k)
         scan = self.lidar.measure(hits, dirs, rng)
 
         # Everything that could get a label: road users of this instant and
         # the persistent parked cars.
-        cand = [(int(m.instance[r]), int(m.cls[r]), xy, hd, m.size[r], mesh, m.base[r])
-                for r, xy, hd, mesh in zip(state.index, state.xy, state.heading, meshes)]
+        cand = [
+            (int(m.instance[r]), int(m.cls[r]), xy, hd, m.size[r], mesh, m.base[r])
+            for r, xy, hd, mesh in zip(state.index, state.xy, state.heading, meshes)
+        ]
         for car in self.world.persistent:
             if np.linalg.norm(car.xy - pose[:2, 3]) < self.preset.label_range + 5:
-                cand.append((car.instance, car.cls, car.xy, car.heading, car.size,
-                             obj.transform(car.mesh, car.xy[0], car.xy[1], car.heading), 0.0))
+                cand.append(
+                    (
+                        car.instance,
+                        car.cls,
+                        car.xy,
+                        car.heading,
+                        car.size,
+                        obj.transform(car.mesh, car.xy[0], car.xy[1], car.heading),
+                        0.0,
+                    )
+                )
         labels, label_ids = self._labels(cand, pose, plan.azimuth_phase[k], hits.instance, dirs)
         return ScanData(scan.points, scan.cls, scan.instance, labels, label_ids, pose)
 
@@ -120,7 +147,7 @@ class ScanSimulator:
             if np.hypot(centre[0], centre[1]) > self.preset.label_range or centre[0] <= 0.5:
                 continue
             box = np.array([*centre, l, w, h, (heading - yaw + np.pi) % (2 * np.pi) - np.pi])
-            corners = _box_corners(box)
+            corners = box_corners(box[None])[0]
             rect = calib.lidar_to_rect(corners)
             if rect[:, 2].max() <= 0.1:
                 continue
@@ -142,8 +169,13 @@ class ScanSimulator:
             if not len(cols) or not len(beams):
                 continue
             ray_idx = (cols[:, None] * self.lidar.num_beams + beams[None, :]).ravel()
-            alone = make_layer(mesh.vertices, mesh.triangles, np.ones(mesh.num_triangles, np.uint16),
-                               np.ones(mesh.num_triangles, np.uint16), np.ones(mesh.num_triangles, np.float32))
+            alone = make_layer(
+                mesh.vertices,
+                mesh.triangles,
+                np.ones(mesh.num_triangles, np.uint16),
+                np.ones(mesh.num_triangles, np.uint16),
+                np.ones(mesh.num_triangles, np.float32),
+            )
             own = np.isfinite(self.lidar.cast([alone], pose, dirs[ray_idx], self.nthreads).t)
             n_alone = int(own.sum())
             n_visible = int((first_hit_instance[ray_idx][own] == inst).sum())
@@ -157,20 +189,17 @@ class ScanSimulator:
             ids.append(inst)
         if not rows:
             return Labels.empty(), np.zeros(0, np.uint16)
-        labels = Labels(np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
-                        np.array([r[2] for r in rows], int), np.array([r[3] for r in rows]),
-                        np.array([r[4] for r in rows]), np.array([r[5] for r in rows]),
-                        np.array([r[6] for r in rows]), np.array([r[7] for r in rows]))
+        labels = Labels(
+            np.array([r[0] for r in rows]),
+            np.array([r[1] for r in rows]),
+            np.array([r[2] for r in rows], int),
+            np.array([r[3] for r in rows]),
+            np.array([r[4] for r in rows]),
+            np.array([r[5] for r in rows]),
+            np.array([r[6] for r in rows]),
+            np.array([r[7] for r in rows]),
+        )
         return labels, np.array(ids, np.uint16)
-
-
-def _box_corners(box) -> np.ndarray:
-    x, y, z, dx, dy, dz, hd = box
-    c, s = np.cos(hd), np.sin(hd)
-    lx = np.array([1, 1, -1, -1, 1, 1, -1, -1]) * dx / 2
-    ly = np.array([1, -1, -1, 1, 1, -1, -1, 1]) * dy / 2
-    lz = np.array([-1, -1, -1, -1, 1, 1, 1, 1]) * dz / 2
-    return np.column_stack([x + c * lx - s * ly, y + s * lx + c * ly, z + lz])
 
 
 # --------------------------------------------------------------------------- dataset writer
@@ -196,9 +225,15 @@ def _write_scan(out: str, fid: str, t: int, k: int) -> dict:
 
 
 def generator_info(preset: Preset, seed: int) -> dict:
-    return {"tool": "rote simulate", "rote_version": __version__, "preset": preset.name, "seed": int(seed),
-            "traversals": int(preset.traversals), "route_length": float(preset.route_length),
-            "settings": json.loads(json.dumps(asdict(preset)))}
+    return {
+        "tool": "rote simulate",
+        "rote_version": __version__,
+        "preset": preset.name,
+        "seed": int(seed),
+        "traversals": int(preset.traversals),
+        "route_length": float(preset.route_length),
+        "settings": json.loads(json.dumps(asdict(preset))),
+    }
 
 
 def plan_frames(world: World, plans=None) -> list:
@@ -241,9 +276,17 @@ class SimulationResult:
 
 
 @holds_folder_lock("out")
-def simulate(out, preset="lyft-like", *, seed: int = 0, traversals: int | None = None,
-             route_length: float | None = None, workers: int | None = None, progress: bool = True,
-             **overrides) -> SimulationResult:
+def simulate(
+    out,
+    preset="lyft-like",
+    *,
+    seed: int = 0,
+    traversals: int | None = None,
+    route_length: float | None = None,
+    workers: int | None = None,
+    progress: bool = True,
+    **overrides,
+) -> SimulationResult:
     """Simulate `traversals` drives of a preset's town and write them to `out`
     in the KITTI layout (see docs/data.md, "Layouts"). An existing
     output of the same settings is completed (finished scans are kept); one
@@ -263,9 +306,11 @@ def simulate(out, preset="lyft-like", *, seed: int = 0, traversals: int | None =
     if meta.exists():
         old = read_traversals(meta).extra.get("generator")
         if old != info:
-            raise ValueError(f"{root} already holds a dataset made with other settings "
-                             f"(preset {old.get('preset') if old else '?'}, seed {old.get('seed') if old else '?'}); "
-                             "choose another --out or delete it")
+            raise ValueError(
+                f"{root} already holds a dataset made with other settings "
+                f"(preset {old.get('preset') if old else '?'}, seed {old.get('seed') if old else '?'}); "
+                "choose another --out or delete it"
+            )
     elif root.exists() and any(p.name != LOCK_NAME for p in root.iterdir()):
         raise ValueError(f"{root} exists and is not empty (and is not a rote simulate output); choose another --out")
 
@@ -288,19 +333,33 @@ def simulate(out, preset="lyft-like", *, seed: int = 0, traversals: int | None =
     persistent = [c.instance for c in world.persistent]
     root.mkdir(parents=True, exist_ok=True)
     # traversals.json first: it is what lets a resumed run recognise the folder as its own.
-    write_traversals(meta, travs, generator=info, persistent_instances=persistent, instances=instances,
-                     route_s={f[0]: round(f[4], 3) for f in frames})
+    write_traversals(
+        meta,
+        travs,
+        generator=info,
+        persistent_instances=persistent,
+        instances=instances,
+        route_s={f[0]: round(f[4], 3) for f in frames},
+    )
     for name, ids in splits(world, frames).items():
         atomic_write_text(root / "ImageSets" / f"{name}.txt", "".join(f"{i}\n" for i in ids))
 
-    tasks = [Task(fid, (str(root), fid, t, k), [root / d / f"{fid}{ext}" for d, ext in FILES])
-             for fid, t, k, _, _ in frames]
+    tasks = [
+        Task(fid, (str(root), fid, t, k), [root / d / f"{fid}{ext}" for d, ext in FILES]) for fid, t, k, _, _ in frames
+    ]
     if workers is None:
         import os
 
         workers = min(os.cpu_count() or 1, 8)
     # With several worker processes each casts rays on one thread; alone, on all.
     nthreads = 1 if workers > 1 else 0
-    result = run_batch(_write_scan, tasks, workers=workers, initializer=_init_worker,
-                       initargs=(preset, seed, nthreads), desc=f"simulate {preset.name}", progress=progress)
+    result = run_batch(
+        _write_scan,
+        tasks,
+        workers=workers,
+        initializer=_init_worker,
+        initargs=(preset, seed, nthreads),
+        desc=f"simulate {preset.name}",
+        progress=progress,
+    )
     return SimulationResult(root, len(frames), len(result.ran), len(result.skipped), time.perf_counter() - t0)

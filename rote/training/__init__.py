@@ -4,9 +4,20 @@ and augmentation (:mod:`rote.training.data`), the trainer
 (:mod:`rote.training.predict`) and the torchrun processes of both
 (:mod:`rote.training.distributed`)."""
 
-from .data import DetectionDataset, GTDatabase, augment, collate
-from .predict import kitti_fields, predict, predict_to_file
-from .trainer import default_device, latest_checkpoint, read_log, train
+from rote.training.data import DetectionDataset, GTDatabase, augment, collate
+from rote.training.predict import kitti_fields, predict, predict_to_file
+from rote.training.trainer import default_device, latest_checkpoint, read_log, train
 
-__all__ = ["DetectionDataset", "GTDatabase", "augment", "collate", "default_device", "kitti_fields",
-           "latest_checkpoint", "predict", "predict_to_file", "read_log", "train"]
+__all__ = [
+    "DetectionDataset",
+    "GTDatabase",
+    "augment",
+    "collate",
+    "default_device",
+    "kitti_fields",
+    "latest_checkpoint",
+    "predict",
+    "predict_to_file",
+    "read_log",
+    "train",
+]

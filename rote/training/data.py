@@ -27,11 +27,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..batch import atomic_write_bytes
-from ..boxes import box_corners, box_point_indices, iou_bev, points_in_boxes
-from ..data import KittiDataset
-from ..data.kitti import POINT_CLASS_IDS
-
+from rote.data import KittiDataset
+from rote.data.kitti import POINT_CLASS_IDS
+from rote.geometry.boxes import box_corners, box_point_indices, iou_bev, points_in_boxes
+from rote.utils.atomic import atomic_write_bytes
 
 # The pipeline settings of a config without them (PV-RCNN's): OpenPCDet's
 # pv_rcnn.yaml augmentations, and no point sampling, as voxels need none.
@@ -40,9 +39,17 @@ VOXEL_PIPELINE = {
         "num_points": None,  # keep every point; collate pads the batch (PAD_COORDINATE)
         "front_view": True,
         "far_depth": 40.0,  # unused without sampling
-        "augment": {"flip": True, "rotation": 0.785398, "scaling": [0.95, 1.05], "object_scaling": [1.0, 1.0],
-                    "gt_sampling": {"enabled": True, "per_class": {"Car": 15, "Pedestrian": 10, "Cyclist": 10},
-                                    "min_points": {"Car": 5, "Pedestrian": 5, "Cyclist": 5}}},
+        "augment": {
+            "flip": True,
+            "rotation": 0.785398,
+            "scaling": [0.95, 1.05],
+            "object_scaling": [1.0, 1.0],
+            "gt_sampling": {
+                "enabled": True,
+                "per_class": {"Car": 15, "Pedestrian": 10, "Cyclist": 10},
+                "min_points": {"Car": 5, "Pedestrian": 5, "Cyclist": 5},
+            },
+        },
     },
     "train": {"workers": 0, "log_every": 10},
 }
@@ -137,14 +144,25 @@ class GTDatabase:
         return len(self.entries)
 
     @classmethod
-    def build(cls, dataset: KittiDataset, classes, *, labels=None, with_ppscore=False, frame_ids=None,
-              transform=None, progress=True):
+    def build(
+        cls,
+        dataset: KittiDataset,
+        classes,
+        *,
+        labels=None,
+        with_ppscore=False,
+        frame_ids=None,
+        transform=None,
+        progress=True,
+    ):
         """The database of the scans' (pseudo-)labels; `transform` as in
         :class:`DetectionDataset` (so that SN-resized cars are sampled)."""
         from tqdm import tqdm
 
         entries = []
-        for fid in tqdm(dataset.frame_ids if frame_ids is None else frame_ids, desc="gt database", disable=not progress, unit="scan"):
+        for fid in tqdm(
+            dataset.frame_ids if frame_ids is None else frame_ids, desc="gt database", disable=not progress, unit="scan"
+        ):
             boxes, names, ignored = _labels_of(dataset, fid, classes, labels)
             boxes, names = boxes[~ignored], names[~ignored]
             if not len(boxes):
@@ -155,21 +173,28 @@ class GTDatabase:
                 pts, boxes = transform(pts, boxes, names, pps)
             for k, idx in enumerate(box_point_indices(pts, boxes)):
                 if len(idx):
-                    entries.append({"name": str(names[k]), "box": boxes[k].astype(np.float64),
-                                    "points": pts[idx].copy(), "ppscore": None if pps is None else pps[idx].copy(),
-                                    "frame_id": fid})
+                    entries.append(
+                        {
+                            "name": str(names[k]),
+                            "box": boxes[k].astype(np.float64),
+                            "points": pts[idx].copy(),
+                            "ppscore": None if pps is None else pps[idx].copy(),
+                            "frame_id": fid,
+                        }
+                    )
         return cls(entries, with_ppscore)
 
     def save(self, path) -> Path:
-        return atomic_write_bytes(path, pickle.dumps({"entries": self.entries, "with_ppscore": self.with_ppscore},
-                                                     protocol=4))
+        return atomic_write_bytes(
+            path, pickle.dumps({"entries": self.entries, "with_ppscore": self.with_ppscore}, protocol=4)
+        )
 
     @classmethod
     def load(cls, path) -> GTDatabase:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"ground-truth database not found: {path}")
-        from ..safe_pickle import load_pickle
+        from rote.utils.safe_pickle import load_pickle
 
         data = load_pickle(path)  # plain data only: no code from the file runs
         if not isinstance(data, dict) or not {"entries", "with_ppscore"} <= set(data):
@@ -184,9 +209,12 @@ class GTDatabase:
         existing = boxes.copy()
         for cls_name, target in per_class.items():
             want = int(target) - int(np.sum(names == cls_name))
-            pool = [i for i in self.by_class.get(cls_name, [])
-                    if len(self.entries[i]["points"]) >= min_points.get(cls_name, 0)
-                    and self.entries[i]["frame_id"] != frame_id]
+            pool = [
+                i
+                for i in self.by_class.get(cls_name, [])
+                if len(self.entries[i]["points"]) >= min_points.get(cls_name, 0)
+                and self.entries[i]["frame_id"] != frame_id
+            ]
             if want <= 0 or not pool:
                 continue
             cand = [self.entries[i] for i in rng.choice(pool, min(want, len(pool)), replace=False)]
@@ -212,8 +240,10 @@ class GTDatabase:
             elif key == "ppscore":
                 out[key] = np.concatenate([value[keep]] + [e["ppscore"] for e in new_entries])
             else:  # per-point class ids
-                out[key] = np.concatenate([value[keep]] + [np.full(len(e["points"]), POINT_CLASS_IDS[e["name"]],
-                                                                  value.dtype) for e in new_entries])
+                out[key] = np.concatenate(
+                    [value[keep]]
+                    + [np.full(len(e["points"]), POINT_CLASS_IDS[e["name"]], value.dtype) for e in new_entries]
+                )
         return np.concatenate([boxes, nb]), np.concatenate([names, np.array(new_names)]), points, out
 
 
@@ -229,8 +259,10 @@ def _labels_of(dataset: KittiDataset, fid, classes, labels):
         boxes, names = dataset.boxes(fid)
         ignored = np.zeros(len(boxes), bool)
     else:
-        raise FileNotFoundError(f"no labels for scan {fid}: {dataset.path('label_2', fid)} is missing "
-                                "(give pseudo-labels, or use a split with labels)")
+        raise FileNotFoundError(
+            f"no labels for scan {fid}: {dataset.path('label_2', fid)} is missing "
+            "(give pseudo-labels, or use a split with labels)"
+        )
     keep = np.isin(names, list(classes))
     return boxes[keep], names[keep], ignored[keep]
 
@@ -251,8 +283,20 @@ class DetectionDataset(torch.utils.data.Dataset):
     scan before cropping (Statistical Normalization uses it).
     """
 
-    def __init__(self, dataset, config: dict, *, split=None, train: bool, labels=None, use_ppscore=False,
-                 gt_database: GTDatabase | None = None, seed: int = 0, transform=None, frame_ids=None):
+    def __init__(
+        self,
+        dataset,
+        config: dict,
+        *,
+        split=None,
+        train: bool,
+        labels=None,
+        use_ppscore=False,
+        gt_database: GTDatabase | None = None,
+        seed: int = 0,
+        transform=None,
+        frame_ids=None,
+    ):
         self.ds = dataset if isinstance(dataset, KittiDataset) else KittiDataset(dataset, split)
         self.cfg = pipeline_config(config)
         self.classes = list(config["model"]["classes"])
@@ -270,8 +314,10 @@ class DetectionDataset(torch.utils.data.Dataset):
         if use_ppscore:
             absent = [f for f in self.frame_ids if not self.ds.path("ppscore", f).is_file()]
             if absent:
-                raise FileNotFoundError(f"{len(absent)} of {len(self.frame_ids)} scans have no PP-scores "
-                                        f"(first {self.ds.path('ppscore', absent[0])}); run `rote ppscore` first")
+                raise FileNotFoundError(
+                    f"{len(absent)} of {len(self.frame_ids)} scans have no PP-scores "
+                    f"(first {self.ds.path('ppscore', absent[0])}); run `rote ppscore` first"
+                )
         if train and labels is None:
             self.ds.check(("velodyne", "calib", "label_2"))
 
@@ -290,8 +336,11 @@ class DetectionDataset(torch.utils.data.Dataset):
         ppscore = self.ds.ppscore(fid) if self.use_ppscore else None
         if ppscore is not None and len(ppscore) != len(raw):
             raise ValueError(f"scan {fid}: {len(ppscore)} PP-scores for {len(raw)} points")
-        plabels = self.ds.point_labels(fid)[0].astype(np.int64) if self.ds.has("point_labels") and \
-            self.ds.path("point_labels", fid).is_file() else None
+        plabels = (
+            self.ds.point_labels(fid)[0].astype(np.int64)
+            if self.ds.has("point_labels") and self.ds.path("point_labels", fid).is_file()
+            else None
+        )
         if self.train or self.labels is not None or self.ds.path("label_2", fid).is_file():
             boxes, names, ignored = _labels_of(self.ds, fid, self.classes, self.labels)
         else:
@@ -302,14 +351,17 @@ class DetectionDataset(torch.utils.data.Dataset):
         whole = boxes_in_view(boxes, calib) if d["front_view"] else np.ones(len(boxes), bool)
         keep = front_view_mask(pts, calib) if d["front_view"] else np.ones(len(pts), bool)
         pts = pts[keep]
-        extras = {"ppscore": None if ppscore is None else ppscore[keep],
-                  "point_labels": None if plabels is None else plabels[keep]}
+        extras = {
+            "ppscore": None if ppscore is None else ppscore[keep],
+            "point_labels": None if plabels is None else plabels[keep],
+        }
         if self.train:
             aug = d["augment"]
             if self.gt_database is not None and aug["gt_sampling"]["enabled"]:
                 n0 = len(boxes)
-                boxes, names, pts, extras = self.gt_database.sample(boxes, names, pts, extras, aug["gt_sampling"],
-                                                                    rng, fid)
+                boxes, names, pts, extras = self.gt_database.sample(
+                    boxes, names, pts, extras, aug["gt_sampling"], rng, fid
+                )
                 ignored = np.concatenate([ignored, np.zeros(len(boxes) - n0, bool)])
                 whole = np.concatenate([whole, np.ones(len(boxes) - n0, bool)])  # sampled objects are whole
             pts, boxes = scale_objects(pts, boxes, aug["object_scaling"], rng)
@@ -330,7 +382,8 @@ class DetectionDataset(torch.utils.data.Dataset):
         return {
             "frame_id": fid,
             "points": pts[idx].astype(np.float32),
-            "gt_boxes": np.concatenate([boxes, cls[:, None]], axis=1).astype(np.float32) if len(boxes)
+            "gt_boxes": np.concatenate([boxes, cls[:, None]], axis=1).astype(np.float32)
+            if len(boxes)
             else np.zeros((0, 8), np.float32),
             # 1 for a box the field-of-view crop leaves whole, 0 for one it cuts (no size loss in stage two).
             "gt_size_weight": whole.astype(np.float32),
@@ -419,9 +472,12 @@ def collate(samples: list[dict]) -> dict:
     n = max(len(s["points"]) for s in samples)
     pad_point = np.zeros(samples[0]["points"].shape[1], np.float32)
     pad_point[:3] = PAD_COORDINATE
-    batch = {"frame_ids": [s["frame_id"] for s in samples],
-             "points": torch.from_numpy(_pad([s["points"] for s in samples], n, pad_point)),
-             "gt_boxes": torch.from_numpy(gt), "gt_size_weight": torch.from_numpy(size_weight)}
+    batch = {
+        "frame_ids": [s["frame_id"] for s in samples],
+        "points": torch.from_numpy(_pad([s["points"] for s in samples], n, pad_point)),
+        "gt_boxes": torch.from_numpy(gt),
+        "gt_size_weight": torch.from_numpy(size_weight),
+    }
     for key, value in (("ppscore", 0.0), ("point_labels", -1)):
         if all(s[key] is not None for s in samples):
             batch[key] = torch.from_numpy(_pad([s[key] for s in samples], n, value))
@@ -432,5 +488,17 @@ def to_device(batch: dict, device) -> dict:
     return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
 
-__all__ = ["DetectionDataset", "GTDatabase", "PAD_COORDINATE", "VOXEL_PIPELINE", "augment", "collate",
-           "boxes_in_view", "front_view_mask", "pipeline_config", "range_mask", "sample_indices", "to_device"]
+__all__ = [
+    "DetectionDataset",
+    "GTDatabase",
+    "PAD_COORDINATE",
+    "VOXEL_PIPELINE",
+    "augment",
+    "collate",
+    "boxes_in_view",
+    "front_view_mask",
+    "pipeline_config",
+    "range_mask",
+    "sample_indices",
+    "to_device",
+]

@@ -63,8 +63,10 @@ def world_from_env(env=None) -> World:
     for name in ENV_NAMES:
         raw = env.get(name)
         if raw is None:
-            raise ValueError(f"WORLD_SIZE is set but {name} is not: launch data-parallel runs with torchrun, "
-                             "which sets RANK, WORLD_SIZE and LOCAL_RANK")
+            raise ValueError(
+                f"WORLD_SIZE is set but {name} is not: launch data-parallel runs with torchrun, "
+                "which sets RANK, WORLD_SIZE and LOCAL_RANK"
+            )
         try:
             values[name] = int(raw)
         except ValueError:
@@ -95,8 +97,10 @@ def process_device(device, world: World) -> torch.device:
         if device.index is None:
             device = torch.device("cuda", world.local_rank)
         if device.index >= torch.cuda.device_count():
-            raise ValueError(f"rank {world.rank} wants {device} but this node has {torch.cuda.device_count()} "
-                             "GPU(s): give torchrun at most one process per GPU (--nproc_per_node)")
+            raise ValueError(
+                f"rank {world.rank} wants {device} but this node has {torch.cuda.device_count()} "
+                "GPU(s): give torchrun at most one process per GPU (--nproc_per_node)"
+            )
     return device
 
 
@@ -130,11 +134,12 @@ def start(device=None) -> tuple[World, torch.device]:
         group = dist.new_group(backend="gloo", timeout=_timeout()) if backend != "gloo" else dist.group.WORLD
         _state["cpu_group"] = group
     elif dist.get_backend() == "nccl" and device.type != "cuda":
-        raise ValueError(f"this run's process group uses NCCL, which cannot reduce tensors on {device}: "
-                         "give every step of the run the same device")
+        raise ValueError(
+            f"this run's process group uses NCCL, which cannot reduce tensors on {device}: "
+            "give every step of the run the same device"
+        )
     if dist.get_world_size() != world.world_size:  # pragma: no cover - a group made by someone else
-        raise ValueError(f"the process group has {dist.get_world_size()} processes, WORLD_SIZE says "
-                         f"{world.world_size}")
+        raise ValueError(f"the process group has {dist.get_world_size()} processes, WORLD_SIZE says {world.world_size}")
     return world, device
 
 
@@ -227,5 +232,18 @@ def finish() -> None:
         _state["cpu_group"] = None
 
 
-__all__ = ["SINGLE", "World", "all_true", "barrier", "batch_share", "broadcast", "current_world", "finish",
-           "max_over_ranks", "mean_over_ranks", "process_device", "start", "world_from_env"]
+__all__ = [
+    "SINGLE",
+    "World",
+    "all_true",
+    "barrier",
+    "batch_share",
+    "broadcast",
+    "current_world",
+    "finish",
+    "max_over_ranks",
+    "mean_over_ranks",
+    "process_device",
+    "start",
+    "world_from_env",
+]

@@ -18,18 +18,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..data import KittiDataset
-from .data import DetectionDataset, collate, to_device
-
-
-def _corners(boxes: np.ndarray) -> np.ndarray:
-    signs = np.array([[1, 1, -1], [1, -1, -1], [-1, -1, -1], [-1, 1, -1],
-                      [1, 1, 1], [1, -1, 1], [-1, -1, 1], [-1, 1, 1]]) / 2
-    local = signs[None] * boxes[:, None, 3:6]
-    c, s = np.cos(boxes[:, 6])[:, None], np.sin(boxes[:, 6])[:, None]
-    x = local[..., 0] * c - local[..., 1] * s
-    y = local[..., 0] * s + local[..., 1] * c
-    return np.stack([x, y, local[..., 2]], axis=-1) + boxes[:, None, 0:3]
+from rote.data import KittiDataset
+from rote.geometry.boxes import box_corners
+from rote.training.data import DetectionDataset, collate, to_device
 
 
 def kitti_fields(boxes: np.ndarray, calib) -> dict:
@@ -40,28 +31,49 @@ def kitti_fields(boxes: np.ndarray, calib) -> dict:
     n = len(boxes)
     bbox = np.zeros((n, 4))
     if n:
-        rect = calib.lidar_to_rect(_corners(boxes).reshape(-1, 3))
+        rect = calib.lidar_to_rect(box_corners(boxes).reshape(-1, 3))
         rect[:, 2] = np.maximum(rect[:, 2], 0.1)
         uv, _ = calib.rect_to_image(rect)
         uv = uv.reshape(n, 8, 2)
         w, h = 2 * calib.P2[0, 2], 2 * calib.P2[1, 2]
-        bbox = np.column_stack([uv[..., 0].min(1).clip(0, w - 1), uv[..., 1].min(1).clip(0, h - 1),
-                                uv[..., 0].max(1).clip(0, w - 1), uv[..., 1].max(1).clip(0, h - 1)])
+        bbox = np.column_stack(
+            [
+                uv[..., 0].min(1).clip(0, w - 1),
+                uv[..., 1].min(1).clip(0, h - 1),
+                uv[..., 0].max(1).clip(0, w - 1),
+                uv[..., 1].max(1).clip(0, h - 1),
+            ]
+        )
     alpha = (ry - np.arctan2(loc[:, 0], loc[:, 2]) + np.pi) % (2 * np.pi) - np.pi
-    return {"truncated": np.zeros(n), "occluded": np.zeros(n), "alpha": alpha, "bbox": bbox,
-            "dimensions": hwl[:, [2, 0, 1]], "location": loc, "rotation_y": ry}
+    return {
+        "truncated": np.zeros(n),
+        "occluded": np.zeros(n),
+        "alpha": alpha,
+        "bbox": bbox,
+        "dimensions": hwl[:, [2, 0, 1]],
+        "location": loc,
+        "rotation_y": ry,
+    }
 
 
 @torch.no_grad()
-def predict(model: torch.nn.Module, dataset, *, split=None, frame_ids=None, batch_size=4, device=None, progress=True,
-            stats: dict | None = None) -> list[dict]:
+def predict(
+    model: torch.nn.Module,
+    dataset,
+    *,
+    split=None,
+    frame_ids=None,
+    batch_size=4,
+    device=None,
+    progress=True,
+    stats: dict | None = None,
+) -> list[dict]:
     """Detections of `model` (a :class:`rote.models.PointRCNN` or
     :class:`rote.models.PVRCNN`, e.g. from :func:`rote.models.load_model`)
     on every scan of the split (or `frame_ids`), in OpenPCDet's result layout.
     ``stats``, if given, receives the scans per second of the forward passes."""
     ds = dataset if isinstance(dataset, KittiDataset) else KittiDataset(dataset, split)
-    return _predict(model, ds, frame_ids, None, batch_size=batch_size, device=device, progress=progress,
-                    stats=stats)
+    return _predict(model, ds, frame_ids, None, batch_size=batch_size, device=device, progress=progress, stats=stats)
 
 
 @torch.no_grad()
@@ -73,8 +85,9 @@ def _predict(model, ds, frame_ids, positions, *, batch_size, device, progress, s
     device = torch.device(device) if device is not None else next(model.parameters()).device
     model = model.to(device).eval()
     data = DetectionDataset(ds, model.config, train=False, frame_ids=frame_ids)
-    loader = torch.utils.data.DataLoader(data, batch_size=batch_size, shuffle=False, collate_fn=collate,
-                                         sampler=positions)
+    loader = torch.utils.data.DataLoader(
+        data, batch_size=batch_size, shuffle=False, collate_fn=collate, sampler=positions
+    )
     classes = np.array(model.classes)
     results = []
     seconds = 0.0
@@ -84,9 +97,12 @@ def _predict(model, ds, frame_ids, positions, *, batch_size, device, progress, s
         seconds += time.perf_counter() - t0
         for fid, p in zip(batch["frame_ids"], preds):
             boxes = p["boxes"].cpu().double().numpy()
-            det = {"frame_id": fid, "name": classes[p["labels"].cpu().numpy() - 1] if len(boxes)
-                   else np.zeros(0, dtype=classes.dtype),
-                   "score": p["scores"].cpu().double().numpy(), "boxes_lidar": boxes}
+            det = {
+                "frame_id": fid,
+                "name": classes[p["labels"].cpu().numpy() - 1] if len(boxes) else np.zeros(0, dtype=classes.dtype),
+                "score": p["scores"].cpu().double().numpy(),
+                "boxes_lidar": boxes,
+            }
             det.update(kitti_fields(boxes, ds.calib(fid)))
             results.append(det)
     if stats is not None:
@@ -99,32 +115,44 @@ def _part_path(path: Path, rank: int, world_size: int) -> Path:
     return path.parent / f".{path.name}.rank{rank:04d}-of-{world_size:04d}.pkl"
 
 
-def predict_to_file(model, dataset, path, *, split=None, frame_ids=None, batch_size=4, device=None, progress=True,
-                    stats: dict | None = None) -> list[dict] | None:
-    """:func:`predict` and :func:`rote.io.save_detections` to `path` (.pkl
+def predict_to_file(
+    model,
+    dataset,
+    path,
+    *,
+    split=None,
+    frame_ids=None,
+    batch_size=4,
+    device=None,
+    progress=True,
+    stats: dict | None = None,
+) -> list[dict] | None:
+    """:func:`predict` and :func:`rote.data.detections.save_detections` to `path` (.pkl
     or .npz). Under torchrun every rank predicts its share of whole batches
     (:func:`rote.training.distributed.batch_share`) into a part file beside
     `path`; rank 0 joins the parts in scan order into `path` and removes
     them. Returns the detections on rank 0 (in one process, always) and
     None on the other ranks, which return once `path` is written. ``stats``:
     scans per second of all ranks together (the slowest rank's forward time)."""
-    from ..io import load_detections, save_detections
-    from . import distributed
+    from rote.data.detections import load_detections, save_detections
+    from rote.training import distributed
 
     path = Path(path)
     ds = dataset if isinstance(dataset, KittiDataset) else KittiDataset(dataset, split)
     world = distributed.current_world()
     if not world.distributed:
-        dets = _predict(model, ds, frame_ids, None, batch_size=batch_size, device=device, progress=progress,
-                        stats=stats)
+        dets = _predict(
+            model, ds, frame_ids, None, batch_size=batch_size, device=device, progress=progress, stats=stats
+        )
         save_detections(dets, path)
         return dets
     distributed.start(device if device is not None else next(model.parameters()).device)  # joins the group once
     ids = list(frame_ids) if frame_ids is not None else list(ds.frame_ids)
     share = distributed.batch_share(len(ids), batch_size, world)
     own = {}
-    part = _predict(model, ds, ids, share, batch_size=batch_size, device=device,
-                    progress=progress and world.is_main, stats=own)
+    part = _predict(
+        model, ds, ids, share, batch_size=batch_size, device=device, progress=progress and world.is_main, stats=own
+    )
     save_detections(part, _part_path(path, world.rank, world.world_size))
     seconds = distributed.max_over_ranks(own["seconds"])  # also waits for every part file
     if stats is not None:

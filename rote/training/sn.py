@@ -1,6 +1,6 @@
 """Statistical Normalization (Wang et al., CVPR 2020) as a training-time
 transform: source cars (boxes and the points inside them) are resized to the
-target domain's mean car size (:func:`rote.baselines.statistical_normalization`)."""
+target domain's mean car size (:func:`rote.method.baselines.statistical_normalization`)."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import numpy as np
 
 
 def dataset_mean_size(root, split="train", cls="Car") -> np.ndarray:
-    from ..baselines import mean_box_size
-    from ..data import KittiDataset
+    from rote.data import KittiDataset
+    from rote.method.baselines import mean_box_size
 
     ds = KittiDataset(root, split)
     ds.check(("calib", "label_2"))
@@ -21,7 +21,7 @@ def sn_transform(target_root, source_root, *, target_split="train", source_split
     """A ``transform(points, boxes, names, ppscore) -> (points, boxes)`` for
     :class:`rote.training.DetectionDataset` moving source cars to the target's
     mean car size (both means from the datasets' labels)."""
-    from ..baselines import statistical_normalization
+    from rote.method.baselines import statistical_normalization
 
     target = dataset_mean_size(target_root, target_split)
     source = dataset_mean_size(source_root, source_split)

@@ -31,13 +31,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .._validate import as_positive_number
-from ..batch import atomic_open, atomic_write_text
-from ..lockfile import holds_folder_lock
-from ..models.detectors import get_detector, load_checkpoint, resolve_detector
-from ..safe_pickle import load_checkpoint_file
-from . import distributed
-from .data import DetectionDataset, GTDatabase, collate, pipeline_config, to_device
+from rote.models.detectors import get_detector, load_checkpoint, resolve_detector
+from rote.training import distributed
+from rote.training.data import DetectionDataset, GTDatabase, collate, pipeline_config, to_device
+from rote.utils.atomic import atomic_open, atomic_write_text
+from rote.utils.checks import as_positive_number
+from rote.utils.lockfile import holds_folder_lock
+from rote.utils.safe_pickle import load_checkpoint_file
 
 
 def default_device() -> torch.device:
@@ -69,9 +69,26 @@ def latest_checkpoint(out) -> Path | None:
 
 
 @holds_folder_lock("out")
-def train(config, dataset, out, *, split="train", labels=None, init=None, use_ppscore=False, epochs=None,
-          device=None, progress=True, frame_ids=None, transform=None, gt_labels_for_db=True,
-          detector=None, lr=None, trust_checkpoint=False, sync_bn=False) -> Path:
+def train(
+    config,
+    dataset,
+    out,
+    *,
+    split="train",
+    labels=None,
+    init=None,
+    use_ppscore=False,
+    epochs=None,
+    device=None,
+    progress=True,
+    frame_ids=None,
+    transform=None,
+    gt_labels_for_db=True,
+    detector=None,
+    lr=None,
+    trust_checkpoint=False,
+    sync_bn=False,
+) -> Path:
     """Train (or fine-tune, with `init` a checkpoint) a detector; returns the
     path of ``out/model.pt``. Rerunning with the same arguments after a crash
     resumes from the last finished epoch; a finished run returns at once.
@@ -106,16 +123,19 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
     from tqdm import tqdm
 
     out = Path(out)
-    init_ckpt = load_checkpoint(init, trust=trust_checkpoint) if init is not None and not isinstance(init, dict) \
-        else init
+    init_ckpt = (
+        load_checkpoint(init, trust=trust_checkpoint) if init is not None and not isinstance(init, dict) else init
+    )
     if config is None:
         if init_ckpt is None:
             raise ValueError("train: give a config or a checkpoint to start from")
         config = init_ckpt["config"]
     det = resolve_detector(detector, config=config, ckpt=init_ckpt)
     if use_ppscore and not det.has_fbs:
-        raise ValueError(f"FB-S (use_ppscore) needs PointRCNN's point classification stage; {det.label()} has "
-                         "none to apply it to (docs/method.md §5 adapts PV-RCNN with PO-F and FB-F only)")
+        raise ValueError(
+            f"FB-S (use_ppscore) needs PointRCNN's point classification stage; {det.label()} has "
+            "none to apply it to (docs/method.md §5 adapts PV-RCNN with PO-F and FB-F only)"
+        )
     cfg = det.load_config(config)
     if epochs is not None:
         if int(epochs) < 1:
@@ -127,8 +147,10 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
     t = pipe["train"]
     world, device = distributed.start(device)
     if sync_bn and world.distributed and device.type != "cuda":
-        raise ValueError(f"--sync-bn: torch's SyncBatchNorm runs on CUDA devices only, not {device}; on CPUs "
-                         "leave it out (each process then normalises by its own batch)")
+        raise ValueError(
+            f"--sync-bn: torch's SyncBatchNorm runs on CUDA devices only, not {device}; on CPUs "
+            "leave it out (each process then normalises by its own batch)"
+        )
     out.mkdir(parents=True, exist_ok=True)
     cfg_path = out / "config.yaml"
     text = _yaml_dump(cfg) + _distributed_section(world, t["batch_size"], sync_bn)
@@ -137,8 +159,10 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
         atomic_write_text(cfg_path, text)
     distributed.barrier()
     if not cfg_path.is_file():
-        raise ValueError(f"rank {world.rank} does not see {cfg_path}, which rank 0 wrote: the run folder must be "
-                         "on a filesystem that every node shares")
+        raise ValueError(
+            f"rank {world.rank} does not see {cfg_path}, which rank 0 wrote: the run folder must be "
+            "on a filesystem that every node shares"
+        )
     final = out / "model.pt"
     if final.is_file():
         return final
@@ -149,24 +173,45 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
     if pipe["data"]["augment"]["gt_sampling"]["enabled"]:
         db_path = out / "gt_database.pkl"
         if world.is_main and not db_path.is_file():  # built by rank 0 alone, read by the others
-            from ..data import KittiDataset
+            from rote.data import KittiDataset
 
             ds = KittiDataset(dataset, split)
-            gt_db = GTDatabase.build(ds, cfg["model"]["classes"], labels=labels, with_ppscore=use_ppscore,
-                                     frame_ids=frame_ids, transform=transform, progress=progress)
+            gt_db = GTDatabase.build(
+                ds,
+                cfg["model"]["classes"],
+                labels=labels,
+                with_ppscore=use_ppscore,
+                frame_ids=frame_ids,
+                transform=transform,
+                progress=progress,
+            )
             gt_db.save(db_path)
         distributed.barrier()
         if gt_db is None:
             gt_db = GTDatabase.load(db_path)
             if gt_db.with_ppscore != bool(use_ppscore):  # pragma: no cover - a hand-edited run folder
-                raise ValueError(f"{db_path} was built {'with' if gt_db.with_ppscore else 'without'} PP-scores; "
-                                 "delete it or use another --out")
-    data = DetectionDataset(dataset, cfg, split=split, train=True, labels=labels, use_ppscore=use_ppscore,
-                            gt_database=gt_db, seed=seed, transform=transform, frame_ids=frame_ids)
+                raise ValueError(
+                    f"{db_path} was built {'with' if gt_db.with_ppscore else 'without'} PP-scores; "
+                    "delete it or use another --out"
+                )
+    data = DetectionDataset(
+        dataset,
+        cfg,
+        split=split,
+        train=True,
+        labels=labels,
+        use_ppscore=use_ppscore,
+        gt_database=gt_db,
+        seed=seed,
+        transform=transform,
+        frame_ids=frame_ids,
+    )
     global_batch = t["batch_size"] * world.world_size
     if len(data) < global_batch:
-        raise ValueError(f"{len(data)} training scans is fewer than one batch of {t['batch_size']}" +
-                         (f" on each of {world.world_size} processes" if world.distributed else ""))
+        raise ValueError(
+            f"{len(data)} training scans is fewer than one batch of {t['batch_size']}"
+            + (f" on each of {world.world_size} processes" if world.distributed else "")
+        )
 
     model = det.model_class(cfg).to(device)
     if init_ckpt is not None:
@@ -177,11 +222,17 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
         model = net.module  # the SyncBatchNorm copy, when converted
     steps_per_epoch = len(data) // global_batch
     total = steps_per_epoch * t["epochs"]
-    opt = torch.optim.AdamW(model.parameters(), lr=t["lr"], betas=(t["moms"][0], 0.99),
-                            weight_decay=t["weight_decay"])
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=t["lr"], total_steps=total, pct_start=t["pct_start"],
-                                                div_factor=t["div_factor"], base_momentum=t["moms"][1],
-                                                max_momentum=t["moms"][0], cycle_momentum=True)
+    opt = torch.optim.AdamW(model.parameters(), lr=t["lr"], betas=(t["moms"][0], 0.99), weight_decay=t["weight_decay"])
+    sched = torch.optim.lr_scheduler.OneCycleLR(
+        opt,
+        max_lr=t["lr"],
+        total_steps=total,
+        pct_start=t["pct_start"],
+        div_factor=t["div_factor"],
+        base_momentum=t["moms"][1],
+        max_momentum=t["moms"][0],
+        cycle_momentum=True,
+    )
     start = 0
     last = distributed.broadcast(latest_checkpoint(out))  # every rank resumes from rank 0's last checkpoint
     if last is not None:
@@ -202,8 +253,18 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
             log.flush()
 
     loss_keys = det.loss_keys
-    write({"event": "start", "epoch": start, "detector": det.name, "device": str(device), "scans": len(data),
-           "world_size": world.world_size, "global_batch": global_batch, "time": time.time()})
+    write(
+        {
+            "event": "start",
+            "epoch": start,
+            "detector": det.name,
+            "device": str(device),
+            "scans": len(data),
+            "world_size": world.world_size,
+            "global_batch": global_batch,
+            "time": time.time(),
+        }
+    )
     progress = progress and world.is_main
     skipped = 0
     try:
@@ -236,22 +297,42 @@ def train(config, dataset, out, *, split="train", labels=None, init=None, use_pp
                 bar.set_postfix(loss=f"{vals['loss']:.3f}")
                 if it % t["log_every"] == 0:
                     # The model's other outputs are foreground counts (point_fg, roi_fg, ...).
-                    counts = distributed.mean_over_ranks({k: float(v) for k, v in losses.items()
-                                                          if k not in loss_keys})
-                    write({"event": "iter", "epoch": epoch + 1, "iter": it, "step": epoch * steps_per_epoch + it,
-                           "lr": sched.get_last_lr()[0], "grad_norm": float(grad), **counts, **vals})
+                    counts = distributed.mean_over_ranks({k: float(v) for k, v in losses.items() if k not in loss_keys})
+                    write(
+                        {
+                            "event": "iter",
+                            "epoch": epoch + 1,
+                            "iter": it,
+                            "step": epoch * steps_per_epoch + it,
+                            "lr": sched.get_last_lr()[0],
+                            "grad_norm": float(grad),
+                            **counts,
+                            **vals,
+                        }
+                    )
             n = max(1, steps_per_epoch)
-            record = {"event": "epoch", "epoch": epoch + 1, "seconds": time.perf_counter() - t0,
-                      "scans_per_s": steps_per_epoch * global_batch / max(time.perf_counter() - t0, 1e-9),
-                      **{k: sums[k] / n for k in loss_keys}}
+            record = {
+                "event": "epoch",
+                "epoch": epoch + 1,
+                "seconds": time.perf_counter() - t0,
+                "scans_per_s": steps_per_epoch * global_batch / max(time.perf_counter() - t0, 1e-9),
+                **{k: sums[k] / n for k in loss_keys},
+            }
             # The record before the checkpoint: a run killed between the two
             # redoes the epoch, and the resume drops the record with the rest of it.
             write(record)
             if world.is_main:
-                save_checkpoint(out / "checkpoints" / f"epoch_{epoch + 1:03d}.pt",
-                                {"model": model.state_dict(), "optimizer": opt.state_dict(),
-                                 "scheduler": sched.state_dict(), "epoch": epoch + 1, "config": cfg,
-                                 "format": det.checkpoint_format})  # `rote predict` takes these too
+                save_checkpoint(
+                    out / "checkpoints" / f"epoch_{epoch + 1:03d}.pt",
+                    {
+                        "model": model.state_dict(),
+                        "optimizer": opt.state_dict(),
+                        "scheduler": sched.state_dict(),
+                        "epoch": epoch + 1,
+                        "config": cfg,
+                        "format": det.checkpoint_format,
+                    },
+                )  # `rote predict` takes these too
     finally:
         if log is not None:
             log.close()
@@ -270,8 +351,16 @@ def _distributed_section(world, batch_size: int, sync_bn: bool) -> str:
     """What config.yaml records of a data-parallel run (nothing for one process)."""
     if not world.distributed:
         return ""
-    return _yaml_dump({"distributed": {"world_size": world.world_size, "batch_per_process": int(batch_size),
-                                       "global_batch": world.world_size * int(batch_size), "sync_bn": bool(sync_bn)}})
+    return _yaml_dump(
+        {
+            "distributed": {
+                "world_size": world.world_size,
+                "batch_per_process": int(batch_size),
+                "global_batch": world.world_size * int(batch_size),
+                "sync_bn": bool(sync_bn),
+            }
+        }
+    )
 
 
 def _split_distributed(text: str) -> tuple[str, dict | None]:
@@ -294,11 +383,21 @@ def _check_same_run(cfg_path: Path, text: str) -> None:
         return
     (old_cfg, old_section), (cfg, section) = _split_distributed(old), _split_distributed(text)
     if old_cfg == cfg:
+
         def said(d):
-            return "1 process" if not d else (f"{d['world_size']} processes (global batch {d['global_batch']}"
-                                              f"{', SyncBatchNorm' if d.get('sync_bn') else ''})")
-        raise ValueError(f"{cfg_path.parent} holds a run trained by {said(old_section)}, not {said(section)}: "
-                         "resume it as it was launched, or use another --out")
+            return (
+                "1 process"
+                if not d
+                else (
+                    f"{d['world_size']} processes (global batch {d['global_batch']}"
+                    f"{', SyncBatchNorm' if d.get('sync_bn') else ''})"
+                )
+            )
+
+        raise ValueError(
+            f"{cfg_path.parent} holds a run trained by {said(old_section)}, not {said(section)}: "
+            "resume it as it was launched, or use another --out"
+        )
     raise ValueError(f"{cfg_path.parent} holds a run with a different config ({cfg_path}); use another --out")
 
 
@@ -311,19 +410,23 @@ class GlobalBatchShare(torch.utils.data.DistributedSampler):
     with the same seed but not the same draws as a shuffling DataLoader.)"""
 
     def __init__(self, data, batch_size: int, world, seed: int):
-        super().__init__(data, num_replicas=world.world_size, rank=world.rank, shuffle=True, seed=seed,
-                         drop_last=True)
+        super().__init__(data, num_replicas=world.world_size, rank=world.rank, shuffle=True, seed=seed, drop_last=True)
         self.batch_size = int(batch_size)
 
     def _global_batches(self):
         gen = torch.Generator().manual_seed(self.seed + self.epoch)
-        return torch.utils.data.DataLoader(range(len(self.dataset)), batch_size=self.batch_size * self.num_replicas,
-                                           shuffle=True, drop_last=True, generator=gen)
+        return torch.utils.data.DataLoader(
+            range(len(self.dataset)),
+            batch_size=self.batch_size * self.num_replicas,
+            shuffle=True,
+            drop_last=True,
+            generator=gen,
+        )
 
     def __iter__(self):
         lo = self.rank * self.batch_size
         for batch in self._global_batches():
-            yield from batch[lo:lo + self.batch_size].tolist()
+            yield from batch[lo : lo + self.batch_size].tolist()
 
     def __len__(self) -> int:
         return len(self.dataset) // (self.batch_size * self.num_replicas) * self.batch_size
@@ -334,12 +437,20 @@ def _loader(data, t, epoch: int, seed: int, world):
     in a data-parallel run, this rank's share of them (:class:`GlobalBatchShare`)."""
     if not world.distributed:
         gen = torch.Generator().manual_seed(seed + epoch)
-        return torch.utils.data.DataLoader(data, batch_size=t["batch_size"], shuffle=True, drop_last=True,
-                                           collate_fn=collate, num_workers=t["workers"], generator=gen)
+        return torch.utils.data.DataLoader(
+            data,
+            batch_size=t["batch_size"],
+            shuffle=True,
+            drop_last=True,
+            collate_fn=collate,
+            num_workers=t["workers"],
+            generator=gen,
+        )
     sampler = GlobalBatchShare(data, t["batch_size"], world, seed)
     sampler.set_epoch(epoch)
-    return torch.utils.data.DataLoader(data, batch_size=t["batch_size"], sampler=sampler, drop_last=True,
-                                       collate_fn=collate, num_workers=t["workers"])
+    return torch.utils.data.DataLoader(
+        data, batch_size=t["batch_size"], sampler=sampler, drop_last=True, collate_fn=collate, num_workers=t["workers"]
+    )
 
 
 def _data_parallel(model, device, sync_bn: bool):
@@ -409,5 +520,12 @@ def plot_losses(log_path, png, loss_keys=None) -> Path:
     return Path(png)
 
 
-__all__ = ["default_device", "latest_checkpoint", "plot_losses", "read_log", "save_checkpoint", "seed_everything",
-           "train"]
+__all__ = [
+    "default_device",
+    "latest_checkpoint",
+    "plot_losses",
+    "read_log",
+    "save_checkpoint",
+    "seed_everything",
+    "train",
+]

@@ -49,8 +49,7 @@ void check_boxes(const double* boxes, std::int64_t n, int cols, int first_extent
 
 // Dense IoU matrices, row-major (na, nb), OpenMP over rows.
 // Rects are (n, 5) arrays, LiDAR boxes (n, 7) arrays.
-void rect_iou_matrix(const double* a, std::int64_t na, const double* b, std::int64_t nb, double* out,
-                     int num_threads);
+void rect_iou_matrix(const double* a, std::int64_t na, const double* b, std::int64_t nb, double* out, int num_threads);
 void box_iou_matrix(const double* a, std::int64_t na, const double* b, std::int64_t nb, bool three_d, double* out,
                     int num_threads);
 
@@ -61,8 +60,7 @@ std::vector<std::int32_t> points_in_boxes(const PointView& points, const double*
                                           int num_threads);
 
 // The points of every box, ascending point indices (boxes may share points).
-NeighborLists box_point_indices(const PointView& points, const double* boxes, std::int64_t num_boxes,
-                                int num_threads);
+NeighborLists box_point_indices(const PointView& points, const double* boxes, std::int64_t num_boxes, int num_threads);
 
 // Greedy non-maximum suppression: visit boxes by descending score (ties:
 // lower index first), keep a box unless its IoU with a kept one exceeds

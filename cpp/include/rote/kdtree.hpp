@@ -22,12 +22,10 @@ class KDTree {
   // radii points at one radius (per_query = false) or one per query.
   void count_radius(const PointView& queries, const double* radii, bool per_query, std::int32_t* out,
                     int num_threads = 0) const;
-  NeighborLists search_radius(const PointView& queries, const double* radii, bool per_query,
-                              int num_threads = 0) const;
+  NeighborLists search_radius(const PointView& queries, const double* radii, bool per_query, int num_threads = 0) const;
   // The k nearest points of each query, nearest first (ties: lower index
   // first), as (n, k) row-major arrays; -1 and +inf pad when k > size().
-  void knn(const PointView& queries, int k, std::int64_t* indices, double* distances,
-           int num_threads = 0) const;
+  void knn(const PointView& queries, int k, std::int64_t* indices, double* distances, int num_threads = 0) const;
 
   std::size_t memory_bytes() const;
 

@@ -43,7 +43,7 @@ constexpr std::int8_t kIgnored = 1;
 
 struct CurveInput {
   const Layout* layout = nullptr;
-  const double* overlaps = nullptr;     // per-scan (n_dt, n_gt) blocks
+  const double* overlaps = nullptr;  // per-scan (n_dt, n_gt) blocks
   const std::int8_t* gt_status = nullptr;
   const std::int8_t* dt_status = nullptr;
   const double* dt_score = nullptr;

@@ -25,8 +25,8 @@ namespace rote {
 // O(n * npoint) per cloud with a running minimum-distance array; parallel
 // over the clouds, and over the points of each step when there are fewer
 // clouds than threads and n is large.
-void furthest_point_sample(const float* xyz, std::int64_t batch, std::int64_t n, std::int64_t npoint,
-                           std::int64_t* out, int num_threads);
+void furthest_point_sample(const float* xyz, std::int64_t batch, std::int64_t n, std::int64_t npoint, std::int64_t* out,
+                           int num_threads);
 
 // Ball query: for each of the m queries of each cloud, the first nsample
 // point indices in index order with |p - q|^2 < radius^2 (strict), padded
@@ -39,8 +39,8 @@ void ball_query(const float* xyz, std::int64_t batch, std::int64_t n, const floa
 // lower index), with their Euclidean distances. If m < 3 the last valid
 // neighbour is repeated. unknown: (batch, n, 3), known: (batch, m, 3), m >= 1;
 // dist, idx: (batch, n, 3).
-void three_nn(const float* unknown, std::int64_t batch, std::int64_t n, const float* known, std::int64_t m,
-              float* dist, std::int64_t* idx, int num_threads);
+void three_nn(const float* unknown, std::int64_t batch, std::int64_t n, const float* known, std::int64_t m, float* dist,
+              std::int64_t* idx, int num_threads);
 
 // RoI point pooling indices. For each of the k LiDAR boxes (x, y, z, dx,
 // dy, dz, heading; z the centre) of each cloud, the points inside the box

@@ -104,8 +104,7 @@ class GridFrame {
   const std::array<double, 3>& origin() const { return origin_; }
 
   static bool inside(const Cell& c) {
-    return c[0] >= 0 && c[1] >= 0 && c[2] >= 0 && c[0] < kCellsPerAxis && c[1] < kCellsPerAxis &&
-           c[2] < kCellsPerAxis;
+    return c[0] >= 0 && c[1] >= 0 && c[2] >= 0 && c[0] < kCellsPerAxis && c[1] < kCellsPerAxis && c[2] < kCellsPerAxis;
   }
   static std::uint64_t pack(const Cell& c) {
     return (std::uint64_t(c[0]) << (2 * kBits)) | (std::uint64_t(c[1]) << kBits) | std::uint64_t(c[2]);
@@ -268,12 +267,12 @@ class CellIndex {
   float r2_inner_ = 0.0f;  // r^2 (1 - 1e-5) and r^2 (1 + 1e-5): the float32
   float r2_outer_ = 0.0f;  // pass is only trusted outside this band
   int num_sets_ = 0;
-  GridFrame frame_;   // cells of edge 2r (1 + margin)
-  GridFrame groups_;  // half cells: the query groups
+  GridFrame frame_;                             // cells of edge 2r (1 + margin)
+  GridFrame groups_;                            // half cells: the query groups
   UninitializedVector<float> x_, y_, z_;        // points, cell by cell, set by set within a cell
   UninitializedVector<std::int32_t> original_;  // row of each stored point in its set (optional)
-  std::vector<std::int32_t> set_start_;   // (cell, set) -> first stored point; size cells*S + 1
-  CellTable table_;                       // cell key -> cell id
+  std::vector<std::int32_t> set_start_;         // (cell, set) -> first stored point; size cells*S + 1
+  CellTable table_;                             // cell key -> cell id
 };
 
 // Fixed-radius neighbour index over one cloud.

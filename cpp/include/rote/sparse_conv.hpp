@@ -62,7 +62,7 @@ Dims3 conv_output_shape(const Dims3& shape, const Dims3& kernel, const Dims3& st
 // kernel or a kernel with more than 2^12 offsets.
 RuleBook submanifold_rules(const SparseSites& sites, const Dims3& kernel, int num_threads = 0);
 
-StridedRules strided_rules(const SparseSites& sites, const Dims3& kernel, const Dims3& stride,
-                           const Dims3& padding, int num_threads = 0);
+StridedRules strided_rules(const SparseSites& sites, const Dims3& kernel, const Dims3& stride, const Dims3& padding,
+                           int num_threads = 0);
 
 }  // namespace rote

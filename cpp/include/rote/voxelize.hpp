@@ -30,16 +30,16 @@ struct Voxels {
   std::int64_t num_voxels = 0;
   std::int64_t max_points = 0;
   std::int64_t channels = 0;
-  std::vector<float> features;          // (num_voxels, max_points, channels), zero-padded
-  std::vector<std::int32_t> coords;     // (num_voxels, 3): z, y, x
-  std::vector<std::int32_t> num_points; // (num_voxels,)
+  std::vector<float> features;           // (num_voxels, max_points, channels), zero-padded
+  std::vector<std::int32_t> coords;      // (num_voxels, 3): z, y, x
+  std::vector<std::int32_t> num_points;  // (num_voxels,)
 };
 
 // Every column of `points` (x, y, z and extras such as intensity) is copied
 // into the voxel features. Throws InvalidArgument on non-finite coordinates,
 // max_points < 1 or max_voxels outside [1, 2^31 - 1].
-Voxels voxelize(const PointView& points, const VoxelGridSpec& spec, std::int64_t max_points,
-                std::int64_t max_voxels, int num_threads = 0);
+Voxels voxelize(const PointView& points, const VoxelGridSpec& spec, std::int64_t max_points, std::int64_t max_voxels,
+                int num_threads = 0);
 
 // Mean of the first num_points[v] rows of each voxel, (m, channels); zeros for
 // a voxel without points. Sums in double precision. Throws InvalidArgument if

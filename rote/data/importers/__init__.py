@@ -19,8 +19,17 @@ from __future__ import annotations
 
 import importlib
 
-from .base import (ClassMap, ImportDataError, ImportResult, BadScanError, ScanRecord, format_result,
-                   read_neighbours, write_layout, write_neighbours)
+from rote.data.importers.base import (
+    BadScanError,
+    ClassMap,
+    ImportDataError,
+    ImportResult,
+    ScanRecord,
+    format_result,
+    read_neighbours,
+    write_layout,
+    write_neighbours,
+)
 
 # format -> (module, function)
 FORMATS = {
@@ -46,5 +55,17 @@ def import_dataset(fmt: str, src, out, **options) -> ImportResult:
     return importer(fmt)(src, out, **options)
 
 
-__all__ = ["FORMATS", "BadScanError", "ClassMap", "ImportDataError", "ImportResult", "ScanRecord", "format_result",
-           "import_dataset", "importer", "read_neighbours", "write_layout", "write_neighbours"]
+__all__ = [
+    "FORMATS",
+    "BadScanError",
+    "ClassMap",
+    "ImportDataError",
+    "ImportResult",
+    "ScanRecord",
+    "format_result",
+    "import_dataset",
+    "importer",
+    "read_neighbours",
+    "write_layout",
+    "write_neighbours",
+]

@@ -35,10 +35,11 @@ from typing import Callable
 
 import numpy as np
 
-from ...batch import Task, atomic_save_npy, atomic_write_text, run_batch
-from ...lockfile import LOCK_NAME
-from ..kitti import Calibration, Labels, write_calib, write_labels, write_pose, write_velodyne
-from ..traversals import Traversal, write_traversals
+from rote.data.kitti import Calibration, Labels, write_calib, write_labels, write_pose, write_velodyne
+from rote.data.traversals import Traversal, write_traversals
+from rote.utils.atomic import atomic_save_npy, atomic_write_text
+from rote.utils.lockfile import LOCK_NAME
+from rote.utils.parallel import Task, run_batch
 
 IMPORT_FORMAT = "rote-import/1"
 NEIGHBOURS_FORMAT = "rote-neighbours/1"
@@ -79,9 +80,13 @@ def quat_to_matrix(q) -> np.ndarray:
     if q.shape != (4,) or not np.isfinite(q).all() or np.linalg.norm(q) < 1e-9:
         raise ValueError(f"a rotation quaternion has 4 finite values w x y z, not all 0; got {q.tolist()}")
     w, x, y, z = q / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def euler_xyz_to_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
@@ -100,8 +105,7 @@ def rigid_error(m) -> float:
     |R^T R - I|, |det R - 1| and |last row - (0 0 0 1)|."""
     m = np.asarray(m, dtype=np.float64)
     r = m[:3, :3]
-    return float(max(np.abs(r.T @ r - np.eye(3)).max(), abs(np.linalg.det(r) - 1.0),
-                     np.abs(m[3] - [0, 0, 0, 1]).max()))
+    return float(max(np.abs(r.T @ r - np.eye(3)).max(), abs(np.linalg.det(r) - 1.0), np.abs(m[3] - [0, 0, 0, 1]).max()))
 
 
 def check_rigid(m, what: str, tol: float = 1e-4) -> np.ndarray:
@@ -112,8 +116,10 @@ def check_rigid(m, what: str, tol: float = 1e-4) -> np.ndarray:
         raise ImportDataError(f"{what}: the matrix has non-finite values")
     err = rigid_error(m)
     if err > tol:
-        raise ImportDataError(f"{what}: not a rigid transform (rotation not orthonormal or last row not "
-                              f"0 0 0 1; error {err:.2g} > {tol:g})")
+        raise ImportDataError(
+            f"{what}: not a rigid transform (rotation not orthonormal or last row not "
+            f"0 0 0 1; error {err:.2g} > {tol:g})"
+        )
     return m
 
 
@@ -134,11 +140,12 @@ class ClassMap:
 
     def __init__(self, mapping: dict, name: str = "class map"):
         if not isinstance(mapping, dict):
-            raise ImportDataError(f"{name}: expected a JSON object {{\"source name\": \"KITTI name\" or null}}")
+            raise ImportDataError(f'{name}: expected a JSON object {{"source name": "KITTI name" or null}}')
         for k, v in mapping.items():
             if not isinstance(k, str) or not (v is None or (isinstance(v, str) and v and " " not in v)):
-                raise ImportDataError(f"{name}: entry {k!r}: {v!r} must map a name to a class name without "
-                                      "spaces, or to null (drop)")
+                raise ImportDataError(
+                    f"{name}: entry {k!r}: {v!r} must map a name to a class name without spaces, or to null (drop)"
+                )
         self.mapping = dict(mapping)
         self.name = name
 
@@ -178,16 +185,44 @@ class ClassMap:
 # The detector classes of the paper (KITTI's Car / Pedestrian / Cyclist).
 # Other road users become DontCare (ignored by the KITTI metric, not
 # negatives); animals and static objects are dropped.
-KITTI_NAMES = {"Car": "Car", "Van": "Car", "Pedestrian": "Pedestrian", "Person_sitting": "Pedestrian",
-               "Cyclist": "Cyclist", "DontCare": "DontCare"}
-LYFT_CLASSES = {**KITTI_NAMES, "car": "Car", "pedestrian": "Pedestrian", "bicycle": "Cyclist",
-                "motorcycle": "Cyclist", "truck": "DontCare", "bus": "DontCare", "other_vehicle": "DontCare",
-                "emergency_vehicle": "DontCare", "animal": None}
-NUSCENES_CLASSES = {"vehicle.car": "Car", "human.pedestrian.*": "Pedestrian", "vehicle.bicycle": "Cyclist",
-                    "vehicle.motorcycle": "Cyclist", "vehicle.*": "DontCare", "animal": None, "movable_object.*": None,
-                    "static_object.*": None}
-ITHACA365_CLASSES = {"car": "Car", "pedestrian": "Pedestrian", "bicyclist": "Cyclist", "motorcyclist": "Cyclist",
-                     "truck": "DontCare", "bus": "DontCare"}
+KITTI_NAMES = {
+    "Car": "Car",
+    "Van": "Car",
+    "Pedestrian": "Pedestrian",
+    "Person_sitting": "Pedestrian",
+    "Cyclist": "Cyclist",
+    "DontCare": "DontCare",
+}
+LYFT_CLASSES = {
+    **KITTI_NAMES,
+    "car": "Car",
+    "pedestrian": "Pedestrian",
+    "bicycle": "Cyclist",
+    "motorcycle": "Cyclist",
+    "truck": "DontCare",
+    "bus": "DontCare",
+    "other_vehicle": "DontCare",
+    "emergency_vehicle": "DontCare",
+    "animal": None,
+}
+NUSCENES_CLASSES = {
+    "vehicle.car": "Car",
+    "human.pedestrian.*": "Pedestrian",
+    "vehicle.bicycle": "Cyclist",
+    "vehicle.motorcycle": "Cyclist",
+    "vehicle.*": "DontCare",
+    "animal": None,
+    "movable_object.*": None,
+    "static_object.*": None,
+}
+ITHACA365_CLASSES = {
+    "car": "Car",
+    "pedestrian": "Pedestrian",
+    "bicyclist": "Cyclist",
+    "motorcyclist": "Cyclist",
+    "truck": "DontCare",
+    "bus": "DontCare",
+}
 
 
 # --------------------------------------------------------------------------- scan records
@@ -263,21 +298,39 @@ def _settings_check(root: Path, manifest: dict) -> None:
             old = json.loads(path.read_text())
         except json.JSONDecodeError:
             old = None
-        if not isinstance(old, dict) or {k: old.get(k) for k in ("format", "source", "options")} != \
-                {k: manifest[k] for k in ("format", "source", "options")}:
-            raise ImportDataError(f"{root} already holds an import made from another source or with other options "
-                                  f"(see {path}); choose another --out or delete it")
+        if not isinstance(old, dict) or {k: old.get(k) for k in ("format", "source", "options")} != {
+            k: manifest[k] for k in ("format", "source", "options")
+        }:
+            raise ImportDataError(
+                f"{root} already holds an import made from another source or with other options "
+                f"(see {path}); choose another --out or delete it"
+            )
         return
     if root.exists() and any(p.name not in ("import.json", LOCK_NAME) for p in root.iterdir()):
         raise ImportDataError(f"{root} exists and is not empty (and holds no rote import); choose another --out")
     atomic_write_text(path, json.dumps(manifest, indent=1) + "\n")
 
 
-def write_layout(out, fmt: str, source, options: dict, records: list, *, traversal_order: list | None = None,
-                 extras: dict | None = None, copy: bool = False, skip_bad: bool = False, progress: bool = True,
-                 workers: int | None = None, ppscores: Callable[[ScanRecord], Path | None] | None = None,
-                 ppscore_name: str = "ppscore_authors", notes: list | None = None,
-                 skipped: list = (), backend: str | None = None, backend_options: dict | None = None) -> ImportResult:
+def write_layout(
+    out,
+    fmt: str,
+    source,
+    options: dict,
+    records: list,
+    *,
+    traversal_order: list | None = None,
+    extras: dict | None = None,
+    copy: bool = False,
+    skip_bad: bool = False,
+    progress: bool = True,
+    workers: int | None = None,
+    ppscores: Callable[[ScanRecord], Path | None] | None = None,
+    ppscore_name: str = "ppscore_authors",
+    notes: list | None = None,
+    skipped: list = (),
+    backend: str | None = None,
+    backend_options: dict | None = None,
+) -> ImportResult:
     """Write `records` as rote's layout under `out` (see the module docstring).
 
     `traversal_order`: traversal names in the order traversals.json lists
@@ -297,8 +350,10 @@ def write_layout(out, fmt: str, source, options: dict, records: list, *, travers
     if backend is None:
         backend = "serial" if workers in (None, 1) else "thread"
     if backend not in ("serial", "thread", "ray"):
-        raise ImportDataError(f"an import runs on backend 'serial', 'thread' or 'ray', not {backend!r} (its scan "
-                              "readers are closures over the source's metadata, which a process pool cannot take)")
+        raise ImportDataError(
+            f"an import runs on backend 'serial', 'thread' or 'ray', not {backend!r} (its scan "
+            "readers are closures over the source's metadata, which a process pool cannot take)"
+        )
     if workers is None and backend != "ray":
         workers = 1
     root = Path(out)
@@ -310,9 +365,17 @@ def write_layout(out, fmt: str, source, options: dict, records: list, *, travers
     if len(set(ids)) != len(ids):
         dup = next(f for f in ids if ids.count(f) > 1)
         raise ImportDataError(f"{source}: frame id {dup} occurs twice")
-    manifest = json.loads(json.dumps({"format_version": IMPORT_FORMAT, "format": fmt,
-                                      "source": str(Path(source).resolve()),
-                                      "options": options, "frames": len(records)}))
+    manifest = json.loads(
+        json.dumps(
+            {
+                "format_version": IMPORT_FORMAT,
+                "format": fmt,
+                "source": str(Path(source).resolve()),
+                "options": options,
+                "frames": len(records),
+            }
+        )
+    )
     root.mkdir(parents=True, exist_ok=True)
     _settings_check(root, manifest)
 
@@ -370,15 +433,25 @@ def write_layout(out, fmt: str, source, options: dict, records: list, *, travers
         first = next((t.args[0] for t in tasks if not t.done()), None)
         inputs = [root] + ([first.link or first.source] if first is not None else [])
     try:
-        res = run_batch(do, tasks, workers=workers, backend=backend, backend_options=backend_options,
-                        desc=f"import {fmt}", progress=progress, inputs=inputs)
+        res = run_batch(
+            do,
+            tasks,
+            workers=workers,
+            backend=backend,
+            backend_options=backend_options,
+            desc=f"import {fmt}",
+            progress=progress,
+            inputs=inputs,
+        )
     except Exception as exc:
         cause = getattr(exc, "cause", None)
         if isinstance(cause, ImportDataError):
             n_done = sum(1 for t in tasks if t.done())
             hint = " (or --skip-bad to leave such scans out)" if isinstance(cause, BadScanError) else ""
-            raise type(cause)(f"{cause}\n({n_done} scan(s) already imported are kept; fix the input{hint} and "
-                              "run the same command again to resume)") from None
+            raise type(cause)(
+                f"{cause}\n({n_done} scan(s) already imported are kept; fix the input{hint} and "
+                "run the same command again to resume)"
+            ) from None
         raise
     for key, status in res.results.items():
         if status.startswith("skip:"):
@@ -413,17 +486,27 @@ def write_layout(out, fmt: str, source, options: dict, records: list, *, travers
     write_traversals(root / "traversals.json", travs, **extra)
     kept = [f for t in travs for f in t.frames]
     atomic_write_text(root / "ImageSets" / "all.txt", "".join(f"{f}\n" for f in kept))
-    return ImportResult(root, fmt, len(kept), len(travs), len(res.ran) - sum(1 for s in res.results.values()
-                                                                             if s.startswith("skip:")),
-                        len(res.skipped), skipped, time.perf_counter() - t0, list(notes or []), dict(res.nodes))
+    return ImportResult(
+        root,
+        fmt,
+        len(kept),
+        len(travs),
+        len(res.ran) - sum(1 for s in res.results.values() if s.startswith("skip:")),
+        len(res.skipped),
+        skipped,
+        time.perf_counter() - t0,
+        list(notes or []),
+        dict(res.nodes),
+    )
 
 
 def write_neighbours(path, frames: dict, *, source: str, rule: str) -> Path:
     """``neighbours.json``: for each scan, the scans of each other traversal
     that a rule aggregates ({frame id: [[traversal name, [frame id, ...]],
     ...]}); ``rote ppscore --mode authors --neighbours FILE`` uses them."""
-    return atomic_write_text(path, json.dumps({"format": NEIGHBOURS_FORMAT, "source": source, "rule": rule,
-                                               "frames": frames}) + "\n")
+    return atomic_write_text(
+        path, json.dumps({"format": NEIGHBOURS_FORMAT, "source": source, "rule": rule, "frames": frames}) + "\n"
+    )
 
 
 def read_neighbours(path) -> dict:
@@ -445,16 +528,20 @@ def _read_outside_ppscore(path: Path, n_points: int) -> np.ndarray:
     except ValueError as exc:
         raise ImportDataError(f"{path}: not a plain .npy array ({exc})") from None
     if tau.ndim != 1 or len(tau) != n_points:
-        raise ImportDataError(f"{path}: {tau.shape} PP-scores for a scan of {n_points} points "
-                              "(expected one value per point of the raw scan, in file order)")
+        raise ImportDataError(
+            f"{path}: {tau.shape} PP-scores for a scan of {n_points} points "
+            "(expected one value per point of the raw scan, in file order)"
+        )
     if not np.issubdtype(tau.dtype, np.floating) or not np.isfinite(tau).all():
         raise ImportDataError(f"{path}: PP-scores must be finite floats, got dtype {tau.dtype}")
     return tau.astype(np.float32)
 
 
 def format_result(res: ImportResult) -> str:
-    lines = [f"import {res.format}: {res.frames} scans in {res.traversals} traversals -> {res.root} "
-             f"({res.written} written, {res.resumed} already there) in {res.seconds:.1f} s"]
+    lines = [
+        f"import {res.format}: {res.frames} scans in {res.traversals} traversals -> {res.root} "
+        f"({res.written} written, {res.resumed} already there) in {res.seconds:.1f} s"
+    ]
     for fid, why in res.skipped[:5]:
         lines.append(f"  skipped {fid}: {why}")
     if len(res.skipped) > 5:

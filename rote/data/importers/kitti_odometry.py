@@ -28,9 +28,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from ..kitti import Calibration
-from ...lockfile import holds_folder_lock
-from .base import ImportDataError, ScanRecord, check_rigid, write_layout, yaw_of
+from rote.data.importers.base import ImportDataError, ScanRecord, check_rigid, write_layout, yaw_of
+from rote.data.kitti import Calibration
+from rote.utils.lockfile import holds_folder_lock
 
 # Camera axes -> rote's LiDAR-like axes: x_l = z_c, y_l = -x_c, z_l = -y_c.
 CAMERA_TO_ROTE = np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], dtype=np.float64)
@@ -52,8 +52,9 @@ def read_odometry_calib(path: Path) -> dict:
             raise ImportDataError(f"{path}:{lineno}: non-numeric value in {key.strip()}") from None
     tr = next((mats[k] for k in ("Tr", "Tr_velo_to_cam", "Tr_velo_cam") if k in mats), None)
     if tr is None or tr.size != 12:
-        raise ImportDataError(f"{path}: no Tr (3x4 LiDAR -> camera 0) in the calibration file "
-                              f"(has: {', '.join(mats) or 'nothing'})")
+        raise ImportDataError(
+            f"{path}: no Tr (3x4 LiDAR -> camera 0) in the calibration file (has: {', '.join(mats) or 'nothing'})"
+        )
     p2 = mats.get("P2", mats.get("P0"))
     if p2 is None or p2.size != 12:
         raise ImportDataError(f"{path}: no P2 (or P0) 3x4 projection in the calibration file")
@@ -91,8 +92,10 @@ def _poses_path(seqdir: Path, name: str) -> Path:
     for p in (seqdir / name / "poses.txt", seqdir.parent / "poses" / f"{name}.txt"):
         if p.is_file():
             return p
-    raise ImportDataError(f"sequence {name}: no poses (looked for {seqdir / name / 'poses.txt'} and "
-                          f"{seqdir.parent / 'poses' / f'{name}.txt'})")
+    raise ImportDataError(
+        f"sequence {name}: no poses (looked for {seqdir / name / 'poses.txt'} and "
+        f"{seqdir.parent / 'poses' / f'{name}.txt'})"
+    )
 
 
 def overlap_shares(positions: list, match_distance: float = 3.0) -> list:
@@ -107,8 +110,8 @@ def overlap_shares(positions: list, match_distance: float = 3.0) -> list:
         other = np.concatenate(others)[:, :2]
         near = np.zeros(len(p), bool)
         for i in range(0, len(p), 512):  # bounded memory
-            d = np.linalg.norm(p[i:i + 512, None, :2] - other[None], axis=2)
-            near[i:i + 512] = d.min(axis=1) <= match_distance
+            d = np.linalg.norm(p[i : i + 512, None, :2] - other[None], axis=2)
+            near[i : i + 512] = d.min(axis=1) <= match_distance
         shares.append(float(near.mean()))
     return shares
 
@@ -143,22 +146,44 @@ def icp_align(source_files, source_poses, target_files, target_poses, *, voxel: 
         src = src0.voxel_down_sample(size) if size > voxel else src0
         dst = dst0.voxel_down_sample(size) if size > voxel else dst0
         dst.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * size, max_nn=16))
-        res = reg.registration_icp(src, dst, dist, t, reg.TransformationEstimationPointToPlane(),
-                                   reg.ICPConvergenceCriteria(max_iteration=iters))
+        res = reg.registration_icp(
+            src,
+            dst,
+            dist,
+            t,
+            reg.TransformationEstimationPointToPlane(),
+            reg.ICPConvergenceCriteria(max_iteration=iters),
+        )
         t = np.asarray(res.transformation)
     return t, float(res.fitness), float(res.inlier_rmse)
 
 
 @holds_folder_lock("out")
-def import_kitti_odometry(src, out, *, sequences=None, poses_frame: str = "camera", align: str = "none",
-                          match_distance: float = 3.0, min_overlap: float = 0.5, min_fitness: float = 0.6,
-                          max_rmse: float = 0.3, copy: bool = False, skip_bad: bool = False, progress: bool = True,
-                          workers: int | None = None, backend: str | None = None, backend_options: dict | None = None):
+def import_kitti_odometry(
+    src,
+    out,
+    *,
+    sequences=None,
+    poses_frame: str = "camera",
+    align: str = "none",
+    match_distance: float = 3.0,
+    min_overlap: float = 0.5,
+    min_fitness: float = 0.6,
+    max_rmse: float = 0.3,
+    copy: bool = False,
+    skip_bad: bool = False,
+    progress: bool = True,
+    workers: int | None = None,
+    backend: str | None = None,
+    backend_options: dict | None = None,
+):
     src = Path(src)
     if not src.is_dir():
         raise ImportDataError(f"source folder not found: {src}")
     if poses_frame not in ("camera", "lidar"):
-        raise ImportDataError(f"poses_frame must be 'camera' (KITTI: camera 0 -> world) or 'lidar', got {poses_frame!r}")
+        raise ImportDataError(
+            f"poses_frame must be 'camera' (KITTI: camera 0 -> world) or 'lidar', got {poses_frame!r}"
+        )
     if align not in ("none", "icp"):
         raise ImportDataError(f"align must be 'none' or 'icp', got {align!r}")
     seqdir = _sequences_dir(src)
@@ -167,8 +192,9 @@ def import_kitti_odometry(src, out, *, sequences=None, poses_frame: str = "camer
         want = [str(s) for s in sequences]
         missing = [s for s in want if s not in names]
         if missing:
-            raise ImportDataError(f"sequence(s) {', '.join(missing)} not found in {seqdir} (found: "
-                                  f"{', '.join(names) or 'none'})")
+            raise ImportDataError(
+                f"sequence(s) {', '.join(missing)} not found in {seqdir} (found: {', '.join(names) or 'none'})"
+            )
         names = want
     if not names:
         raise ImportDataError(f"{seqdir}: no sequence with a velodyne/ folder")
@@ -177,13 +203,16 @@ def import_kitti_odometry(src, out, *, sequences=None, poses_frame: str = "camer
     for name in names:
         files = sorted((seqdir / name / "velodyne").glob("*.bin"))
         if len(files) < 2:
-            raise ImportDataError(f"sequence {name}: {len(files)} scan(s) in {seqdir / name / 'velodyne'}; "
-                                  "a traversal needs at least 2")
+            raise ImportDataError(
+                f"sequence {name}: {len(files)} scan(s) in {seqdir / name / 'velodyne'}; a traversal needs at least 2"
+            )
         bad_names = [f.name for i, f in enumerate(files) if not re.fullmatch(rf"0*{i}\.bin", f.name)]
         if bad_names:
-            raise ImportDataError(f"sequence {name}: scans must be numbered 0, 1, 2, ... in "
-                                  f"{seqdir / name / 'velodyne'} (the poses are matched by line number); "
-                                  f"first off: {bad_names[0]}")
+            raise ImportDataError(
+                f"sequence {name}: scans must be numbered 0, 1, 2, ... in "
+                f"{seqdir / name / 'velodyne'} (the poses are matched by line number); "
+                f"first off: {bad_names[0]}"
+            )
         ppath = _poses_path(seqdir, name)
         raw = read_poses_file(ppath)
         if len(raw) != len(files):
@@ -193,8 +222,16 @@ def import_kitti_odometry(src, out, *, sequences=None, poses_frame: str = "camer
             poses = CAMERA_TO_ROTE @ raw @ cal["Tr"]
         else:
             poses = raw
-        seqs.append({"name": name, "files": files, "poses": poses, "calib": cal, "poses_file": ppath,
-                     "starts_at_identity": bool(np.abs(raw[0] - np.eye(4)).max() < 1e-6)})
+        seqs.append(
+            {
+                "name": name,
+                "files": files,
+                "poses": poses,
+                "calib": cal,
+                "poses_file": ppath,
+                "starts_at_identity": bool(np.abs(raw[0] - np.eye(4)).max() < 1e-6),
+            }
+        )
 
     notes = []
     alignment = {}
@@ -202,15 +239,22 @@ def import_kitti_odometry(src, out, *, sequences=None, poses_frame: str = "camer
         first = seqs[0]
         for s in tqdm(seqs[1:], desc="kitti-odometry: ICP", unit="seq", disable=not progress):
             t, fit, rmse = icp_align(s["files"], s["poses"], first["files"], first["poses"])
-            alignment[s["name"]] = {"to": first["name"], "transform": np.round(t, 9).tolist(), "fitness": round(fit, 4),
-                                    "rmse_m": round(rmse, 4)}
-            notes.append(f"ICP {s['name']} -> {first['name']}: fitness {fit:.3f} (share of points with a match "
-                         f"within 0.5 m), RMSE {rmse:.3f} m, shift {np.linalg.norm(t[:3, 3]):.2f} m")
+            alignment[s["name"]] = {
+                "to": first["name"],
+                "transform": np.round(t, 9).tolist(),
+                "fitness": round(fit, 4),
+                "rmse_m": round(rmse, 4),
+            }
+            notes.append(
+                f"ICP {s['name']} -> {first['name']}: fitness {fit:.3f} (share of points with a match "
+                f"within 0.5 m), RMSE {rmse:.3f} m, shift {np.linalg.norm(t[:3, 3]):.2f} m"
+            )
             if fit < min_fitness or rmse > max_rmse:
                 raise ImportDataError(
                     f"sequence {s['name']}: ICP onto sequence {first['name']} fits poorly (fitness {fit:.3f}, "
                     f"needs >= {min_fitness}; RMSE {rmse:.3f} m, needs <= {max_rmse}); the drives may not cover the "
-                    "same place or may start too far apart for ICP from the given poses")
+                    "same place or may start too far apart for ICP from the given poses"
+                )
             s["poses"] = t @ s["poses"]
     ident = [s["name"] for s in seqs if s["starts_at_identity"]]
     if align == "none" and len(ident) > 1:
@@ -218,7 +262,8 @@ def import_kitti_odometry(src, out, *, sequences=None, poses_frame: str = "camer
             f"sequences {', '.join(ident)} each start at the identity, as KITTI odometry's own poses do: their poses "
             "are in a frame per sequence, not one world frame, so they do not overlap in one world frame. "
             "Traversals of one place need poses in one world frame (GNSS/INS or a map); --align icp registers "
-            "each sequence to the first.")
+            "each sequence to the first."
+        )
     if len(seqs) > 1:
         shares = overlap_shares([s["poses"][:, :3, 3] for s in seqs], match_distance)
         poor = [(s["name"], sh) for s, sh in zip(seqs, shares) if sh < min_overlap]
@@ -228,15 +273,19 @@ def import_kitti_odometry(src, out, *, sequences=None, poses_frame: str = "camer
                 hint = f" Sequence {ident[0]} starts at the identity (KITTI odometry's frame per sequence)."
             raise ImportDataError(
                 "the sequences do not overlap in one world frame: "
-                + ", ".join(f"{n} has {100 * sh:.0f}% of its scans within {match_distance:g} m of another sequence"
-                            for n, sh in poor)
-                + f" (need {100 * min_overlap:.0f}%)." + hint
+                + ", ".join(
+                    f"{n} has {100 * sh:.0f}% of its scans within {match_distance:g} m of another sequence"
+                    for n, sh in poor
+                )
+                + f" (need {100 * min_overlap:.0f}%)."
+                + hint
                 + " Traversals of one place need poses in one world frame (GNSS/INS or a map); "
-                  "--align icp registers each sequence to the first.")
+                "--align icp registers each sequence to the first."
+            )
     else:
         notes.append("one sequence only: PP-scores need at least 3 traversals of the same place")
 
-    records, frame_info = [], {}
+    records = []
     n = 0
     for s in seqs:
         cal = s["calib"]
@@ -244,14 +293,42 @@ def import_kitti_odometry(src, out, *, sequences=None, poses_frame: str = "camer
         for i, (f, pose) in enumerate(zip(s["files"], s["poses"])):
             fid = f"{n:06d}"
             n += 1
-            records.append(ScanRecord(fid, s["name"], pose, calib, str(f), link=str(f),
-                                      ego=(float(pose[0, 3]), float(pose[1, 3]), yaw_of(pose)),
-                                      info={"sequence": s["name"], "scan": f.stem}))
-    options = {"sequences": names, "poses_frame": poses_frame, "align": align, "match_distance": match_distance,
-               "min_overlap": min_overlap, "copy": bool(copy)}
+            records.append(
+                ScanRecord(
+                    fid,
+                    s["name"],
+                    pose,
+                    calib,
+                    str(f),
+                    link=str(f),
+                    ego=(float(pose[0, 3]), float(pose[1, 3]), yaw_of(pose)),
+                    info={"sequence": s["name"], "scan": f.stem},
+                )
+            )
+    options = {
+        "sequences": names,
+        "poses_frame": poses_frame,
+        "align": align,
+        "match_distance": match_distance,
+        "min_overlap": min_overlap,
+        "copy": bool(copy),
+    }
     extras = {"frame_numbering": "kitti-odometry: sequences in order, scans in file order (frame_info maps back)"}
     if alignment:
         extras["alignment"] = alignment
-    return write_layout(out, "kitti-odometry", src, options, records, traversal_order=names, extras=extras,
-                        copy=copy, skip_bad=skip_bad, progress=progress, workers=workers, notes=notes,
-                        backend=backend, backend_options=backend_options)
+    return write_layout(
+        out,
+        "kitti-odometry",
+        src,
+        options,
+        records,
+        traversal_order=names,
+        extras=extras,
+        copy=copy,
+        skip_bad=skip_bad,
+        progress=progress,
+        workers=workers,
+        notes=notes,
+        backend=backend,
+        backend_options=backend_options,
+    )

@@ -36,11 +36,23 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from ..kitti import read_calib, read_labels
-from ...lockfile import holds_folder_lock
-from .base import (LYFT_CLASSES, BadScanError, ClassMap, ImportDataError, ScanRecord, check_rigid,
-                   euler_xyz_to_matrix, left_out_as_too_short, rigid, rz, write_layout, write_neighbours,
-                   yaw_of)
+from rote.data.importers.base import (
+    LYFT_CLASSES,
+    BadScanError,
+    ClassMap,
+    ImportDataError,
+    ScanRecord,
+    check_rigid,
+    euler_xyz_to_matrix,
+    left_out_as_too_short,
+    rigid,
+    rz,
+    write_layout,
+    write_neighbours,
+    yaw_of,
+)
+from rote.data.kitti import read_calib, read_labels
+from rote.utils.lockfile import holds_folder_lock
 
 # Native Lyft LiDAR coordinates = K . rote (KITTI) LiDAR coordinates.
 K_LYFT = rz(np.pi)
@@ -53,10 +65,12 @@ def load_outside_pickle(path):
     """A pickle from outside rote, through rote's restricted unpickler
     (containers, scalars and numpy arrays only)."""
     try:
-        from ...safe_pickle import load_pickle
+        from rote.utils.safe_pickle import load_pickle
     except ImportError:  # pragma: no cover - the module ships with rote
-        raise ImportDataError(f"{path}: reading pickles needs rote.safe_pickle, which this installation lacks; "
-                              "give the track list as JSON instead") from None
+        raise ImportDataError(
+            f"{path}: reading pickles needs rote.utils.safe_pickle, which this installation lacks; "
+            "give the track list as JSON instead"
+        ) from None
     try:
         return load_pickle(path)
     except FileNotFoundError:
@@ -90,8 +104,10 @@ def read_track_list(path) -> list:
     """list[list[int]]: the traversals' frame numbers in driving order."""
     raw = _load_list_file(path)
     if not isinstance(raw, (list, tuple)) or not all(isinstance(t, (list, tuple, np.ndarray)) for t in raw):
-        raise ImportDataError(f"{path}: a track list is a list of lists of frame numbers, one list per traversal; "
-                              f"got {type(raw).__name__}")
+        raise ImportDataError(
+            f"{path}: a track list is a list of lists of frame numbers, one list per traversal; "
+            f"got {type(raw).__name__}"
+        )
     tracks = [[_as_int(v, f"{path}: track {i}") for v in t] for i, t in enumerate(raw)]
     seen = {}
     for i, t in enumerate(tracks):
@@ -108,34 +124,48 @@ def read_idx_info(path, tracks: list) -> dict:
     name, [fid, ...]], ...]}."""
     raw = _load_list_file(path)
     if not isinstance(raw, dict):
-        raise ImportDataError(f"{path}: idx-info is a dict frame -> (track, position, [(track, indices), ...]); "
-                              f"got {type(raw).__name__}")
+        raise ImportDataError(
+            f"{path}: idx-info is a dict frame -> (track, position, [(track, indices), ...]); got {type(raw).__name__}"
+        )
     out = {}
     for key, val in raw.items():
         fid = f"{_as_int(key, f'{path}: key'):06d}"
         try:
             origin_seq, origin_pos, valid = val
-            origin_seq, origin_pos = _as_int(origin_seq, f"{path}: frame {fid}"), _as_int(origin_pos, f"{path}: frame {fid}")
-            if origin_seq >= len(tracks) or origin_pos >= len(tracks[origin_seq]) or \
-                    tracks[origin_seq][origin_pos] != int(fid):
-                raise ImportDataError(f"{path}: frame {fid} is not at position {origin_pos} of track {origin_seq} of "
-                                      "the track list: give the (train) track list that the idx-info was made from")
+            origin_seq, origin_pos = (
+                _as_int(origin_seq, f"{path}: frame {fid}"),
+                _as_int(origin_pos, f"{path}: frame {fid}"),
+            )
+            if (
+                origin_seq >= len(tracks)
+                or origin_pos >= len(tracks[origin_seq])
+                or tracks[origin_seq][origin_pos] != int(fid)
+            ):
+                raise ImportDataError(
+                    f"{path}: frame {fid} is not at position {origin_pos} of track {origin_seq} of "
+                    "the track list: give the (train) track list that the idx-info was made from"
+                )
             entries = []
             for seq, idx in valid:
                 seq = _as_int(seq, f"{path}: frame {fid}")
                 if seq >= len(tracks):
-                    raise ImportDataError(f"{path}: frame {fid} names track {seq}, the track list has {len(tracks)} "
-                                          "(give the train track list that the idx-info was made from)")
+                    raise ImportDataError(
+                        f"{path}: frame {fid} names track {seq}, the track list has {len(tracks)} "
+                        "(give the train track list that the idx-info was made from)"
+                    )
                 idx = [_as_int(i, f"{path}: frame {fid}") for i in np.asarray(idx).reshape(-1).tolist()]
                 if idx and max(idx) >= len(tracks[seq]):
-                    raise ImportDataError(f"{path}: frame {fid}: position {max(idx)} is past the end of track {seq} "
-                                          f"({len(tracks[seq])} frames)")
+                    raise ImportDataError(
+                        f"{path}: frame {fid}: position {max(idx)} is past the end of track {seq} "
+                        f"({len(tracks[seq])} frames)"
+                    )
                 entries.append([str(seq), [f"{tracks[seq][i]:06d}" for i in idx]])
         except (TypeError, ValueError) as exc:
             if isinstance(exc, ImportDataError):
                 raise
-            raise ImportDataError(f"{path}: frame {fid}: expected (track, position, [(track, indices), ...]) "
-                                  f"({exc})") from None
+            raise ImportDataError(
+                f"{path}: frame {fid}: expected (track, position, [(track, indices), ...]) ({exc})"
+            ) from None
         out[fid] = entries
     return out
 
@@ -145,8 +175,9 @@ def read_oxts(path: Path) -> np.ndarray:
         raise BadScanError(f"missing oxts file: {path}")
     text = path.read_text().split()
     if len(text) != 6:
-        raise BadScanError(f"{path}: an oxts line of the Lyft conversion has 6 values (tx ty tz roll pitch yaw), "
-                           f"got {len(text)}")
+        raise BadScanError(
+            f"{path}: an oxts line of the Lyft conversion has 6 values (tx ty tz roll pitch yaw), got {len(text)}"
+        )
     try:
         v = np.array([float(x) for x in text])
     except ValueError:
@@ -187,21 +218,37 @@ def _training_dir(src: Path) -> Path:
     for d in (src / "training", src):
         if (d / "velodyne").is_dir() and (d / "oxts").is_dir():
             return d
-    raise ImportDataError(f"{src} is not a Lyft-KITTI conversion: no training/velodyne and training/oxts "
-                          "(nor velodyne/ and oxts/)")
+    raise ImportDataError(
+        f"{src} is not a Lyft-KITTI conversion: no training/velodyne and training/oxts (nor velodyne/ and oxts/)"
+    )
 
 
 @holds_folder_lock("out")
-def import_lyft_kitti(src, out, *, track_list, idx_info=None, kitti2nu: bool = False, class_map=None,
-                      labels: str = "label_2", ppscores=None, copy: bool = False, skip_bad: bool = False,
-                      progress: bool = True, workers: int | None = None,
-                      backend: str | None = None, backend_options: dict | None = None):
+def import_lyft_kitti(
+    src,
+    out,
+    *,
+    track_list,
+    idx_info=None,
+    kitti2nu: bool = False,
+    class_map=None,
+    labels: str = "label_2",
+    ppscores=None,
+    copy: bool = False,
+    skip_bad: bool = False,
+    progress: bool = True,
+    workers: int | None = None,
+    backend: str | None = None,
+    backend_options: dict | None = None,
+):
     src = Path(src)
     if not src.is_dir():
         raise ImportDataError(f"source folder not found: {src}")
     if track_list is None:
-        raise ImportDataError("lyft-kitti needs the track list (--track-list FILE: the authors' "
-                              "lyft_2019_train_sample_tracks.pkl or a JSON list of lists of frame numbers)")
+        raise ImportDataError(
+            "lyft-kitti needs the track list (--track-list FILE: the authors' "
+            "lyft_2019_train_sample_tracks.pkl or a JSON list of lists of frame numbers)"
+        )
     train = _training_dir(src)
     tracks = read_track_list(track_list)
     cmap = ClassMap.load(class_map, LYFT_CLASSES)
@@ -247,11 +294,15 @@ def import_lyft_kitti(src, out, *, track_list, idx_info=None, kitti2nu: bool = F
                     if dr > POSE_TOL_ROT or dt > POSE_TOL_M:
                         hint = ""
                         if max(np.array(_pose_gap(e @ l2e @ other_k, check)) / [POSE_TOL_ROT, POSE_TOL_M]) <= 1:
-                            hint = (" -- it matches without --kitti2nu (Lyft's 180-degree turn)" if kitti2nu else
-                                    " -- it matches with --kitti2nu (MODEST's nuScenes variant, a 90-degree turn)")
+                            hint = (
+                                " -- it matches without --kitti2nu (Lyft's 180-degree turn)"
+                                if kitti2nu
+                                else " -- it matches with --kitti2nu (MODEST's nuScenes variant, a 90-degree turn)"
+                            )
                         raise ImportDataError(
                             f"frame {fid}: the pose from oxts and l2e (E . L . K) disagrees with the one from "
-                            f"{calib_path} (E . inv(Tr_imu_to_velo)) by {dr:.2g} in rotation and {dt:.2g} m{hint}")
+                            f"{calib_path} (E . inv(Tr_imu_to_velo)) by {dr:.2g} in rotation and {dt:.2g} m{hint}"
+                        )
                     n_checked += 1
             except BadScanError as exc:
                 if not skip_bad:
@@ -259,10 +310,18 @@ def import_lyft_kitti(src, out, *, track_list, idx_info=None, kitti2nu: bool = F
                 bad.append((fid, str(exc)))
                 continue
             lab = label_dir / f"{fid}.txt"
-            records.append(ScanRecord(
-                fid, name, pose, calib, str(vel), link=str(vel),
-                labels=(lambda p=lab: cmap.apply(read_labels(p)) if p.is_file() else None),
-                ego=(float(oxts[0]), float(oxts[1]), yaw_of(e))))
+            records.append(
+                ScanRecord(
+                    fid,
+                    name,
+                    pose,
+                    calib,
+                    str(vel),
+                    link=str(vel),
+                    labels=(lambda p=lab: cmap.apply(read_labels(p)) if p.is_file() else None),
+                    ego=(float(oxts[0]), float(oxts[1]), yaw_of(e)),
+                )
+            )
     # A traversal that lost scans to --skip-bad may be too short now.
     counts = {}
     for r in records:
@@ -274,25 +333,47 @@ def import_lyft_kitti(src, out, *, track_list, idx_info=None, kitti2nu: bool = F
     if n_checked < len(records):
         notes.append(f"{len(records) - n_checked} pose(s) not cross-checked (no Tr_imu_to_velo in the calibration)")
 
-    extras = {"frame_numbering": "lyft-kitti (the conversion's frame ids, kept)",
-              "lyft_kitti": {"kitti2nu": bool(kitti2nu), "track_list": str(track_list)}}
+    extras = {
+        "frame_numbering": "lyft-kitti (the conversion's frame ids, kept)",
+        "lyft_kitti": {"kitti2nu": bool(kitti2nu), "track_list": str(track_list)},
+    }
     neigh = None
     if idx_info is not None:
         neigh = read_idx_info(idx_info, tracks)
         known = {r.frame_id for r in records}
         neigh = {f: [e for e in v if all(x in known for x in e[1])] for f, v in neigh.items() if f in known}
-    options = {"track_list": str(track_list), "idx_info": None if idx_info is None else str(idx_info),
-               "kitti2nu": bool(kitti2nu), "class_map": class_map if isinstance(class_map, (dict, type(None)))
-               else str(class_map), "labels": labels, "ppscores": None if pp_dir is None else str(pp_dir),
-               "copy": bool(copy)}
-    res = write_layout(out, "lyft-kitti", src, options, records, traversal_order=order, extras=extras, copy=copy,
-                       skip_bad=skip_bad, progress=progress, workers=workers, backend=backend,
-                       backend_options=backend_options,
-                       ppscores=None if pp_dir is None else
-                       (lambda r: (pp_dir / f"{r.frame_id}.npy") if (pp_dir / f"{r.frame_id}.npy").is_file() else None),
-                       notes=notes, skipped=bad)
+    options = {
+        "track_list": str(track_list),
+        "idx_info": None if idx_info is None else str(idx_info),
+        "kitti2nu": bool(kitti2nu),
+        "class_map": class_map if isinstance(class_map, (dict, type(None))) else str(class_map),
+        "labels": labels,
+        "ppscores": None if pp_dir is None else str(pp_dir),
+        "copy": bool(copy),
+    }
+    res = write_layout(
+        out,
+        "lyft-kitti",
+        src,
+        options,
+        records,
+        traversal_order=order,
+        extras=extras,
+        copy=copy,
+        skip_bad=skip_bad,
+        progress=progress,
+        workers=workers,
+        backend=backend,
+        backend_options=backend_options,
+        ppscores=None
+        if pp_dir is None
+        else (lambda r: (pp_dir / f"{r.frame_id}.npy") if (pp_dir / f"{r.frame_id}.npy").is_file() else None),
+        notes=notes,
+        skipped=bad,
+    )
     if neigh is not None:
         write_neighbours(res.root / "neighbours.json", neigh, source=str(idx_info), rule="authors-lyft")
-        res.notes.append(f"idx-info: the authors' neighbour scans of {len(neigh)} frames -> "
-                         f"{res.root / 'neighbours.json'}")
+        res.notes.append(
+            f"idx-info: the authors' neighbour scans of {len(neigh)} frames -> {res.root / 'neighbours.json'}"
+        )
     return res

@@ -32,11 +32,24 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from ...boxes import box_corners
-from ..kitti import Calibration, Labels
-from ...lockfile import holds_folder_lock
-from .base import (ITHACA365_CLASSES, LYFT_CLASSES, NUSCENES_CLASSES, BadScanError, ClassMap, ImportDataError,
-                   ScanRecord, left_out_as_too_short, quat_to_matrix, rigid, rz, write_layout, yaw_of)
+from rote.data.importers.base import (
+    ITHACA365_CLASSES,
+    LYFT_CLASSES,
+    NUSCENES_CLASSES,
+    BadScanError,
+    ClassMap,
+    ImportDataError,
+    ScanRecord,
+    left_out_as_too_short,
+    quat_to_matrix,
+    rigid,
+    rz,
+    write_layout,
+    yaw_of,
+)
+from rote.data.kitti import Calibration, Labels
+from rote.geometry.boxes import box_corners
+from rote.utils.lockfile import holds_folder_lock
 
 CORE_TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor", "log")
 LABEL_TABLES = ("sample_annotation", "instance", "category")
@@ -65,8 +78,9 @@ class Tables:
         self.rows = {}
         missing = [t for t in required if not (folder / f"{t}.json").is_file()]
         if missing:
-            raise ImportDataError(f"{folder}: missing table(s) {', '.join(f'{t}.json' for t in missing)} "
-                                  f"(needed: {', '.join(required)})")
+            raise ImportDataError(
+                f"{folder}: missing table(s) {', '.join(f'{t}.json' for t in missing)} (needed: {', '.join(required)})"
+            )
         for name in list(required) + [t for t in optional if (folder / f"{t}.json").is_file()]:
             self.rows[name] = self._load(name)
 
@@ -92,8 +106,10 @@ class Tables:
         try:
             return self.rows[table][token]
         except KeyError:
-            raise ImportDataError(f"{where}: {table} token {token!r} does not resolve "
-                                  f"({self.folder / f'{table}.json'} has no such record)") from None
+            raise ImportDataError(
+                f"{where}: {table} token {token!r} does not resolve "
+                f"({self.folder / f'{table}.json'} has no such record)"
+            ) from None
         except TypeError:
             raise ImportDataError(f"{where}: a {table} token must be a string, got {token!r}") from None
 
@@ -115,10 +131,13 @@ def find_tables(src: Path, tables=None) -> Path:
     if len(cands) == 1:
         return cands[0]
     if len(cands) > 1:
-        raise ImportDataError(f"{src} holds several table folders ({', '.join(d.name for d in cands)}); "
-                              "choose one with --tables DIR")
-    raise ImportDataError(f"{src}: no scene.json here or in a sub-folder (e.g. v1.0-trainval/, train_data/); "
-                          "give the tables' folder with --tables DIR")
+        raise ImportDataError(
+            f"{src} holds several table folders ({', '.join(d.name for d in cands)}); choose one with --tables DIR"
+        )
+    raise ImportDataError(
+        f"{src}: no scene.json here or in a sub-folder (e.g. v1.0-trainval/, train_data/); "
+        "give the tables' folder with --tables DIR"
+    )
 
 
 def _bestpos(sd: dict) -> tuple:
@@ -159,11 +178,14 @@ def read_native_points(path: Path, columns: int, flavour: str) -> np.ndarray:
             bad = not (np.all(ring == np.round(ring)) and ring.min(initial=0) >= 0 and ring.max(initial=0) < 1024)
         if bad:
             if four and flavour == "lyft":
-                raise BadScanError(f"{path}: 4 columns per point instead of Lyft's 5 (x y z intensity ring): a known "
-                                   "defect of the Lyft release (lyft/nuscenes-devkit#50); patch the file or leave it "
-                                   "out with --skip-bad")
-            raise BadScanError(f"{path}: {size} bytes is not a whole number of points of 5 float32 values "
-                               "(x y z intensity ring)")
+                raise BadScanError(
+                    f"{path}: 4 columns per point instead of Lyft's 5 (x y z intensity ring): a known "
+                    "defect of the Lyft release (lyft/nuscenes-devkit#50); patch the file or leave it "
+                    "out with --skip-bad"
+                )
+            raise BadScanError(
+                f"{path}: {size} bytes is not a whole number of points of 5 float32 values (x y z intensity ring)"
+            )
     elif size % (4 * columns):
         raise BadScanError(f"{path}: {size} bytes is not a whole number of points of {columns} float32 values")
     pts = raw.reshape(-1, columns)[:, :4]
@@ -231,10 +253,24 @@ def _resolve_file(root: Path, filename: str) -> Path:
 
 
 @holds_folder_lock("out")
-def import_tables(flavour: str, src, out, *, tables=None, sweeps: bool = False, scenes=None, class_map=None,
-                  channel: str = "LIDAR_TOP", ppscores=None, copy: bool = False, skip_bad: bool = False,
-                  progress: bool = True, workers: int | None = None,
-                  backend: str | None = None, backend_options: dict | None = None):
+def import_tables(
+    flavour: str,
+    src,
+    out,
+    *,
+    tables=None,
+    sweeps: bool = False,
+    scenes=None,
+    class_map=None,
+    channel: str = "LIDAR_TOP",
+    ppscores=None,
+    copy: bool = False,
+    skip_bad: bool = False,
+    progress: bool = True,
+    workers: int | None = None,
+    backend: str | None = None,
+    backend_options: dict | None = None,
+):
     if flavour not in FLAVOURS:
         raise ImportDataError(f"unknown table flavour {flavour!r}; known: {', '.join(FLAVOURS)}")
     fl = FLAVOURS[flavour]
@@ -293,20 +329,34 @@ def import_tables(flavour: str, src, out, *, tables=None, sweeps: bool = False, 
     for scene in tqdm(scene_list, desc=f"{flavour}: read tables", unit="scene", disable=not progress):
         name = str(scene.get("name", scene["token"]))
         where = f"{folder / 'scene.json'}: scene {name}"
-        samples = _chain(tb, "sample", tb.field("scene", scene, "first_sample_token"), where,
-                         scene_of=lambda r: r.get("scene_token"), scene=scene["token"])
+        samples = _chain(
+            tb,
+            "sample",
+            tb.field("scene", scene, "first_sample_token"),
+            where,
+            scene_of=lambda r: r.get("scene_token"),
+            scene=scene["token"],
+        )
         if not samples:
             raise ImportDataError(f"{where}: no sample")
         keys = []
         for s in samples:
             if s["token"] not in key_sd:
-                raise ImportDataError(f"{folder / 'sample.json'}: sample {s['token']} of scene {name} has no "
-                                      f"{channel} keyframe in sample_data.json")
+                raise ImportDataError(
+                    f"{folder / 'sample.json'}: sample {s['token']} of scene {name} has no "
+                    f"{channel} keyframe in sample_data.json"
+                )
             keys.append(key_sd[s["token"]])
         if sweeps:
             sample_scene = {t: r.get("scene_token") for t, r in tb.rows["sample"].items()}
-            sds = _chain(tb, "sample_data", keys[0]["token"], f"{sd_path}: scene {name}",
-                         scene_of=lambda r: sample_scene.get(r.get("sample_token")), scene=scene["token"])
+            sds = _chain(
+                tb,
+                "sample_data",
+                keys[0]["token"],
+                f"{sd_path}: scene {name}",
+                scene_of=lambda r: sample_scene.get(r.get("sample_token")),
+                scene=scene["token"],
+            )
         else:
             sds = keys
         if left_out_as_too_short(where, len(sds), name, skip_bad, skipped):
@@ -329,8 +379,13 @@ def import_tables(flavour: str, src, out, *, tables=None, sweeps: bool = False, 
             path = _resolve_file(src, tb.field("sample_data", sd, "filename"))
             is_key = bool(sd.get("is_key_frame", False))
             sample_tok = sd.get("sample_token", "") if is_key else ""
-            info = {"sample_data_token": tok, "sample_token": sample_tok, "timestamp": sd.get("timestamp"),
-                    "keyframe": is_key, "calibrated_sensor": cs["token"]}
+            info = {
+                "sample_data_token": tok,
+                "sample_token": sample_tok,
+                "timestamp": sd.get("timestamp"),
+                "keyframe": is_key,
+                "calibrated_sensor": cs["token"],
+            }
             if flavour == "ithaca365":
                 pt, hs = _bestpos(sd)
                 loc = sd.get("location_token", "")
@@ -339,6 +394,7 @@ def import_tables(flavour: str, src, out, *, tables=None, sweeps: bool = False, 
                 info.update(location_token=loc, pos_type=pt, hgt_stdev=hs, scene=name)
             labels = None
             if have_labels and is_key:
+
                 def labels(sample=sd.get("sample_token"), pose=pose, w=w):
                     boxes, cls = [], []
                     for a in anns.get(sample, []):
@@ -350,16 +406,37 @@ def import_tables(flavour: str, src, out, *, tables=None, sweeps: bool = False, 
                         boxes.append(world_box_to_lidar(a, pose))
                         cls.append(mapped)
                     return boxes_to_labels(np.array(boxes).reshape(-1, 7), cls, calib)
+
             if fl["columns"] == 4 and np.allclose(k, np.eye(4)):
-                rec = ScanRecord(fid, name, pose, calib, str(path), link=str(path), labels=labels,
-                                 ego=(float(e[0, 3]), float(e[1, 3]), yaw_of(e)), info=info)
+                rec = ScanRecord(
+                    fid,
+                    name,
+                    pose,
+                    calib,
+                    str(path),
+                    link=str(path),
+                    labels=labels,
+                    ego=(float(e[0, 3]), float(e[1, 3]), yaw_of(e)),
+                    info=info,
+                )
             else:
+
                 def points(path=path, cols=fl["columns"]):
                     p = read_native_points(path, cols, flavour)
                     p[:, :3] = p[:, :3] @ kinv[:3, :3].T.astype(np.float32)
                     return p
-                rec = ScanRecord(fid, name, pose, calib, str(path), points=points, labels=labels,
-                                 ego=(float(e[0, 3]), float(e[1, 3]), yaw_of(e)), info=info)
+
+                rec = ScanRecord(
+                    fid,
+                    name,
+                    pose,
+                    calib,
+                    str(path),
+                    points=points,
+                    labels=labels,
+                    ego=(float(e[0, 3]), float(e[1, 3]), yaw_of(e)),
+                    info=info,
+                )
             records.append(rec)
 
     def pp_file(r: ScanRecord):
@@ -367,17 +444,39 @@ def import_tables(flavour: str, src, out, *, tables=None, sweeps: bool = False, 
         p = pp_dir / f"{tok}.npy" if tok else None
         return p if p is not None and p.is_file() else None
 
-    options = {"tables": str(folder), "sweeps": bool(sweeps), "scenes": scenes, "channel": channel,
-               "class_map": class_map if isinstance(class_map, (dict, type(None))) else str(class_map),
-               "ppscores": None if pp_dir is None else str(pp_dir), "copy": bool(copy)}
-    extras = {"frame_numbering": f"{flavour}: scenes in table order, {channel} "
-                                 f"{'sample_data (sweeps included)' if sweeps else 'keyframes'} in driving order",
-              "tables": {"flavour": flavour, "folder": str(folder), "sweeps": bool(sweeps), "channel": channel},
-              "sensor_to_ego": sensor_to_ego}
-    return write_layout(out, flavour, src, options, records, traversal_order=order, extras=extras, copy=copy,
-                        skip_bad=skip_bad, progress=progress, workers=workers, backend=backend,
-                        backend_options=backend_options,
-                        ppscores=None if pp_dir is None else pp_file, notes=notes, skipped=skipped)
+    options = {
+        "tables": str(folder),
+        "sweeps": bool(sweeps),
+        "scenes": scenes,
+        "channel": channel,
+        "class_map": class_map if isinstance(class_map, (dict, type(None))) else str(class_map),
+        "ppscores": None if pp_dir is None else str(pp_dir),
+        "copy": bool(copy),
+    }
+    extras = {
+        "frame_numbering": f"{flavour}: scenes in table order, {channel} "
+        f"{'sample_data (sweeps included)' if sweeps else 'keyframes'} in driving order",
+        "tables": {"flavour": flavour, "folder": str(folder), "sweeps": bool(sweeps), "channel": channel},
+        "sensor_to_ego": sensor_to_ego,
+    }
+    return write_layout(
+        out,
+        flavour,
+        src,
+        options,
+        records,
+        traversal_order=order,
+        extras=extras,
+        copy=copy,
+        skip_bad=skip_bad,
+        progress=progress,
+        workers=workers,
+        backend=backend,
+        backend_options=backend_options,
+        ppscores=None if pp_dir is None else pp_file,
+        notes=notes,
+        skipped=skipped,
+    )
 
 
 def import_nuscenes(src, out, **kw):

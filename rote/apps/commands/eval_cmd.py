@@ -9,21 +9,40 @@ import time
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "eval", help="evaluate detections (KITTI-metric AP, by depth range, or distance-matched AP)",
+        "eval",
+        help="evaluate detections (KITTI-metric AP, by depth range, or distance-matched AP)",
         description="Evaluate detections against KITTI-layout ground truth and print a table. "
-                    "Scans are paired by frame id: those of the result file, or every ground-truth file "
-                    "when --det is a label directory (which must then hold a file for each).")
+        "Scans are paired by frame id: those of the result file, or every ground-truth file "
+        "when --det is a label directory (which must then hold a file for each).",
+    )
     p.add_argument("--gt", required=True, help="ground truth: a KITTI label_2 directory (or an OpenPCDet info .pkl)")
-    p.add_argument("--det", required=True, help="detections: an OpenPCDet result.pkl or a KITTI-format label directory "
-                                                "(16 fields per line, the last one the score)")
-    p.add_argument("--by-range", action="store_true",
-                   help="KITTI metric broken down by depth (camera z) instead of by difficulty")
-    p.add_argument("--metric", choices=("kitti", "distance"), default="kitti",
-                   help="kitti (IoU-matched AP, default) or distance (nuScenes-style centre-distance AP, by range)")
-    p.add_argument("--classes", default="Car,Pedestrian,Cyclist", help="comma-separated (default Car,Pedestrian,Cyclist)")
-    p.add_argument("--ranges", default="0-30,30-50,50-80,0-80", help="depth ranges in metres (default 0-30,30-50,50-80,0-80)")
-    p.add_argument("--convention", choices=("remove", "ignore"), default="remove",
-                   help="by-range convention: remove out-of-range boxes (Rote-DA, default) or ignore them (Wang et al.)")
+    p.add_argument(
+        "--det",
+        required=True,
+        help="detections: an OpenPCDet result.pkl or a KITTI-format label directory "
+        "(16 fields per line, the last one the score)",
+    )
+    p.add_argument(
+        "--by-range", action="store_true", help="KITTI metric broken down by depth (camera z) instead of by difficulty"
+    )
+    p.add_argument(
+        "--metric",
+        choices=("kitti", "distance"),
+        default="kitti",
+        help="kitti (IoU-matched AP, default) or distance (nuScenes-style centre-distance AP, by range)",
+    )
+    p.add_argument(
+        "--classes", default="Car,Pedestrian,Cyclist", help="comma-separated (default Car,Pedestrian,Cyclist)"
+    )
+    p.add_argument(
+        "--ranges", default="0-30,30-50,50-80,0-80", help="depth ranges in metres (default 0-30,30-50,50-80,0-80)"
+    )
+    p.add_argument(
+        "--convention",
+        choices=("remove", "ignore"),
+        default="remove",
+        help="by-range convention: remove out-of-range boxes (Rote-DA, default) or ignore them (Wang et al.)",
+    )
     p.add_argument("--split", help="file of frame ids (one per line) to restrict the evaluation to")
     p.add_argument("--recall-points", default="40", choices=("11", "40", "both"), help="rows to print (default 40)")
     p.add_argument("--format", choices=("text", "markdown", "latex"), default="text", help="table format")
@@ -51,7 +70,7 @@ def _frame_ids(annos, what):
 
 
 def _load(args):
-    from ..eval import io
+    from rote.eval import annotations as io
 
     ids = io.read_split(args.split) if args.split else None
     if os.path.isdir(args.det):
@@ -64,7 +83,8 @@ def _load(args):
 
 
 def run(args) -> int:
-    from ..eval import distance, io, kitti
+    from rote.eval import annotations as io
+    from rote.eval import distance, kitti
 
     classes = [c.strip() for c in args.classes.split(",") if c.strip()]
     ranges = _parse_ranges(args.ranges)
@@ -80,16 +100,19 @@ def run(args) -> int:
         table = result.table(fmt=args.format)
     else:
         if args.by_range:
-            result = kitti.evaluate_by_range(gt, det, classes, ranges=ranges, convention=args.convention,
-                                             num_threads=args.num_threads)
+            result = kitti.evaluate_by_range(
+                gt, det, classes, ranges=ranges, convention=args.convention, num_threads=args.num_threads
+            )
         else:
             result = kitti.evaluate(gt, det, classes, num_threads=args.num_threads)
         rps = (11, 40) if args.recall_points == "both" else (int(args.recall_points),)
         table = result.table(recall_points=rps, fmt=args.format)
     elapsed = time.perf_counter() - t0 - t_read
     print(table)
-    print(f"\n{len(gt)} scans, {sum(len(a['name']) for a in gt)} ground-truth boxes, "
-          f"{sum(len(a['name']) for a in det)} detections; read in {t_read:.2f} s, evaluated in {elapsed:.2f} s")
+    print(
+        f"\n{len(gt)} scans, {sum(len(a['name']) for a in gt)} ground-truth boxes, "
+        f"{sum(len(a['name']) for a in det)} detections; read in {t_read:.2f} s, evaluated in {elapsed:.2f} s"
+    )
     if args.json:
         with open(args.json, "w", encoding="utf-8") as f:
             json.dump(result.to_dict(), f, indent=2)

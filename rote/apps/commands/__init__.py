@@ -1,0 +1,1 @@
+"""Sub-commands of the `rote` CLI, one module each (see rote/apps/cli.py)."""

@@ -1,1 +1,0 @@
-"""Sub-commands of the `rote` CLI, one module each (see rote/cli.py)."""

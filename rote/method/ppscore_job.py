@@ -1,0 +1,637 @@
+"""The PP-score job: a PP-score for every point of every scan of a dataset,
+computed against the *other* traversals of the same place (docs/method.md §1-2).
+
+Three modes:
+
+* ``authors`` -- the neighbour scans exactly as the authors' Lyft or
+  Ithaca365 code picks them (:mod:`rote.method.authors_format`), re-aggregated for
+  each scan; neighbours counted within r, as their code counts.
+* ``window`` (called ``reference`` before; that name still works) --
+  rote's per-scan rule: every other traversal whose nearest pose lies
+  within `match_distance` (3 m, 2-D) contributes its frames from that
+  nearest pose onwards, one every `step` (2 m) of distance travelled over
+  `horizon` (70 m) ahead, each frame once, full 360 degrees, brought into
+  the scan's frame; a neighbour index is built per scan. It differs from
+  the authors' selection (straight-line distances, independent slots that
+  can repeat a frame, ego instead of sensor positions, no drop of
+  traversals that stop short of 70 m): see docs/data-import.md.
+* ``map`` (default) -- each traversal's frames are brought into world
+  coordinates once, over the whole route, as one column of a single
+  :class:`rote.TraversalIndex`; every scan is moved into world coordinates
+  and counted against it, and the entropy uses the columns of the other
+  traversals that pass within `match_distance` of it (never its own).
+  Scans run in parallel threads. Faster (2.5x on the built-in world); it
+  differs from the reference in which frames are counted: all of
+  each traversal's frames (also those behind the scan and farther than the
+  horizon), not the 0-70 m ahead, so the counts are larger and far or
+  backward-facing places are covered better. A dataset whose traversals
+  hold more than ``MAP_POINTS`` points is scored in tiles of scan positions,
+  each against a map of only the points near its scans: the same scores,
+  with the memory of a tile rather than of the whole dataset.
+
+Scans with fewer than 2 usable other traversals get no score (they are
+listed as dropped), as in the reference code. Outputs:
+``<root>/<output>/NNNNNN.npy`` (float32, the scan's point order),
+``params.json`` (settings; a rerun with other settings is refused) and,
+where ``point_labels`` exist, ``report.json`` with AUROCs of 1 - tau.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from rote.data import KittiDataset
+from rote.data.kitti import POINT_CLASS_IDS
+from rote.eval.auroc import auroc
+from rote.geometry import ppscore as pp
+from rote.utils.atomic import atomic_save_npy, atomic_write_text
+from rote.utils.lockfile import folder_lock
+from rote.utils.parallel import Task, run_batch
+
+# "window" was called "reference" before the authors' own rule came in as
+# "authors"; "reference" is still accepted and means "window".
+MODES = ("map", "window", "reference", "authors")
+
+
+@dataclass
+class ScanPlan:
+    frame_id: str
+    traversal: int
+    others: list  # usable other traversals
+    anchors: dict  # traversal -> index of its pose nearest to the scan
+
+
+@dataclass
+class JobResult:
+    output: Path
+    mode: str
+    scored: list  # frame ids with a score file (new or resumed)
+    computed: list  # frame ids computed by this run
+    dropped: list  # frame ids with fewer than 2 usable other traversals
+    seconds: float
+    timings: dict = field(default_factory=dict)
+    report: dict | None = None
+    nodes: dict = field(default_factory=dict)  # frame id -> Ray node id of the scans computed on Ray
+
+
+class _Context:
+    """What a job needs about its dataset: frames, poses, traversal layout."""
+
+    def __init__(self, ds: KittiDataset, match_distance: float):
+        travs = ds.traversals
+        if travs is None:
+            raise FileNotFoundError(
+                f"{ds.root} has no traversals.json: the PP-score job needs to know which scans "
+                "form each traversal (see rote.data.write_traversals)"
+            )
+        if len(travs) < 3:
+            raise ValueError(
+                f"{ds.root} has {len(travs)} traversal(s); PP-scores compare a scan with at least 2 "
+                "other traversals of the same place, so the dataset needs at least 3"
+            )
+        self.ds = ds
+        self.travs = travs
+        missing = [f for f in travs.frames if not ds.path("velodyne", f).is_file()]
+        if missing:
+            raise FileNotFoundError(
+                f"{len(missing)} scan(s) of traversals.json have no velodyne file "
+                f"(first: {ds.path('velodyne', missing[0])})"
+            )
+        missing = [f for f in travs.frames if not ds.path("poses", f).is_file()]
+        if missing:
+            raise FileNotFoundError(
+                f"{len(missing)} scan(s) have no pose (first: {ds.path('poses', missing[0])}); "
+                "the PP-score job needs poses/NNNNNN.txt for every scan of traversals.json"
+            )
+        self.poses = {f: ds.pose(f) for f in travs.frames}
+        self.xy = [np.array([self.poses[f][:2, 3] for f in t.frames]).reshape(-1, 2) for t in travs]
+        # Distance travelled along each traversal (for the reference rule).
+        self.travelled = [
+            np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))]) for p in self.xy
+        ]
+        self.match_distance = match_distance
+        self.bounds = None  # frame id -> world x-y bounds of its points, for map mode's tiles
+
+    def plan(self, frame_id: str) -> ScanPlan:
+        t, _ = self.travs.locate(frame_id)
+        q = self.poses[frame_id][:2, 3]
+        others, anchors = [], {}
+        for u, xy in enumerate(self.xy):
+            if u == t or not len(xy):
+                continue
+            d = np.linalg.norm(xy - q, axis=1)
+            j = int(np.argmin(d))
+            if d[j] <= self.match_distance:
+                others.append(u)
+                anchors[u] = j
+        return ScanPlan(frame_id, t, others, anchors)
+
+
+def _check_settings(out: Path, params: dict) -> None:
+    path = out / "params.json"
+    if path.is_file():
+        old = json.loads(path.read_text())
+        if old != params:
+            diff = ", ".join(f"{k}: {old.get(k)!r} -> {params[k]!r}" for k in params if old.get(k) != params[k])
+            raise ValueError(
+                f"{out} holds PP-scores made with other settings ({diff}); "
+                "delete it or write elsewhere with --output NAME"
+            )
+    else:
+        atomic_write_text(path, json.dumps(params, indent=1) + "\n")
+
+
+def run_ppscore_job(
+    root,
+    *,
+    mode: str = "map",
+    radius: float = 0.3,
+    split: str | None = None,
+    frames=None,
+    output: str = "ppscore",
+    match_distance: float = 3.0,
+    horizon: float = 70.0,
+    step: float = 2.0,
+    workers: int | None = None,
+    num_threads: int | None = None,
+    progress: bool = True,
+    report: bool = True,
+    backend: str | None = None,
+    backend_options: dict | None = None,
+    rule: str = "auto",
+    radius_rule: str | None = None,
+    neighbours=None,
+) -> JobResult:
+    """Compute and store the PP-scores of the scans of `root` (all scans in
+    traversals.json, or those of ImageSets/`split`, or the frame ids in
+    `frames`). Every traversal of the dataset serves as history, whatever
+    the selection. Resumable: scans with a score file are skipped.
+
+    Reference mode runs its scans on a batch backend (`backend`: process
+    pool by default, ``"ray"`` for a Ray cluster whose workers see the
+    dataset at the same path, ``"serial"``); map mode shares one in-memory
+    index between threads of this process and takes no backend."""
+    from rote.utils.checks import as_radius, as_threads
+
+    if mode not in MODES:
+        raise ValueError(f"unknown PP-score mode {mode!r}; choose one of {', '.join(MODES)}")
+    mode = "window" if mode == "reference" else mode
+    # The authors count neighbours within r (<= r), rote strictly inside (< r).
+    radius_rule = radius_rule or ("le" if mode == "authors" else "lt")
+    if mode == "authors" and (backend not in (None, "thread") or backend_options):
+        raise ValueError("authors mode runs its scans on threads of this process; it takes no other backend")
+    if mode == "map" and (backend not in (None, "thread") or backend_options):
+        raise ValueError(
+            "map mode runs in this process (one shared index, scans on threads); "
+            "use --mode window to run on another backend such as a Ray cluster"
+        )
+    radius = as_radius(radius)
+    match_distance = as_radius(match_distance, "match_distance")
+    horizon = as_radius(horizon, "horizon")
+    step = as_radius(step, "step")
+    as_threads(num_threads)
+    if not str(output) or Path(str(output)).name != str(output):
+        raise ValueError(f"output must be a plain folder name inside the dataset, got {output!r}")
+    t0 = time.perf_counter()
+    ds = KittiDataset(root, split)
+    ctx = _Context(ds, match_distance)
+    known = set(ctx.travs.frames)
+    if frames is not None:
+        frames = [str(f) for f in frames]
+        unknown = [f for f in frames if f not in known or f not in ds]
+        if unknown:
+            raise ValueError(
+                f"{len(unknown)} requested frame(s) are not scans of the selection / traversals.json "
+                f"(first: {unknown[0]})"
+            )
+    else:
+        frames = [f for f in ds.frame_ids if f in known]
+    if not frames:
+        raise ValueError(f"no scan of split {split!r} is in traversals.json")
+    out = ds.data_dir / output
+    params = {"mode": mode, "radius": radius, "match_distance": match_distance}
+    if mode == "window":
+        params.update(horizon=horizon, step=step)
+    if radius_rule != "lt":
+        params.update(radius_rule=radius_rule)
+    if mode == "authors":
+        from rote.method.authors_format import pick_rule
+
+        rule = pick_rule(ctx.travs, rule)
+        params.update(rule=rule, neighbours=None if neighbours is None else str(neighbours))
+    # One run at a time per output folder (a second one is refused).
+    with folder_lock(out):
+        _check_settings(out, params)
+
+        if mode == "authors":
+            from rote.data.importers import read_neighbours
+            from rote.method.authors_format import run_authors
+
+            res, scored, dropped = run_authors(
+                ctx,
+                frames,
+                out,
+                rule=rule,
+                radius=radius,
+                radius_rule=radius_rule,
+                match_distance=match_distance,
+                workers=workers,
+                num_threads=num_threads,
+                neighbours=None if neighbours is None else read_neighbours(neighbours),
+                progress=progress,
+            )
+            result = JobResult(out, mode, scored, res.ran, dropped, time.perf_counter() - t0)
+            if report and ds.has("point_labels"):
+                result.report = score_report(ds, scored, output=output)
+                result.report.update(mode=mode, radius=radius, scans=len(scored), dropped=len(dropped))
+                atomic_write_text(out / "report.json", json.dumps(result.report, indent=1) + "\n")
+            return result
+        if radius_rule == "le":
+            from rote.method.authors_format import effective_radius
+
+            radius = effective_radius(radius, "le")
+        plans = [ctx.plan(f) for f in frames]
+        dropped = [p.frame_id for p in plans if len(p.others) < 2]
+        usable = [p for p in plans if len(p.others) >= 2]
+        if not usable:
+            raise ValueError(
+                f"no scan has 2 other traversals with a pose within {match_distance} m; are the poses of "
+                "all traversals in one world frame (and is --match-distance large enough)?"
+            )
+        tasks = [Task(p.frame_id, (p,), [out / f"{p.frame_id}.npy"]) for p in usable]
+        timings = {}
+        todo = [t for t in tasks if not t.done()]
+        if mode == "map":
+            if todo:
+                res = _run_map(ctx, tasks, todo, out, radius, workers, num_threads, progress, timings)
+            else:
+                res = run_batch(lambda p: 0, tasks, workers=1, progress=False)
+        else:
+            if workers is None and backend != "ray":  # Ray sizes itself: one worker per CPU of the cluster
+                workers = os.cpu_count() or 1
+            threads = num_threads if num_threads is not None else (1 if workers is None or workers > 1 else None)
+            tq = time.perf_counter()
+            # What a worker reads: checked on every node of a Ray cluster first.
+            inputs = [ds.root / "traversals.json", out] + ([ds.path("velodyne", todo[0].key)] if todo else [])
+            res = run_batch(
+                _reference_task,
+                tasks,
+                workers=workers,
+                initializer=_init_reference,
+                initargs=(
+                    str(ds.root.resolve()),
+                    split,
+                    match_distance,
+                    radius,
+                    horizon,
+                    step,
+                    str(out.resolve()),
+                    threads,
+                ),
+                desc="ppscore (reference)",
+                progress=progress,
+                backend=backend,
+                backend_options=backend_options,
+                inputs=inputs,
+            )
+            timings["query_s"] = time.perf_counter() - tq
+        scored = [t.key for t in tasks]
+        result = JobResult(out, mode, scored, res.ran, dropped, time.perf_counter() - t0, timings, nodes=res.nodes)
+        if report and ds.has("point_labels"):
+            result.report = score_report(ds, scored, output=output)
+            result.report.update(mode=mode, radius=radius, scans=len(scored), dropped=len(dropped))
+            atomic_write_text(out / "report.json", json.dumps(result.report, indent=1) + "\n")
+        return result
+
+
+# --------------------------------------------------------------------------- map mode
+
+
+def _to_world(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    xyz = points[:, :3].astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
+    return xyz.astype(np.float32)
+
+
+# Map mode holds every traversal's points at once up to this many (about
+# 1.5 GB with the index). A larger dataset is scored tile by tile: a tile's
+# map holds only the points that can be within the radius of its scans'
+# points, so memory stays that of a tile however long the drives are, and
+# the scores are the same.
+MAP_POINTS = 60_000_000
+MAP_TILE = 250.0  # metres: the side of a square tile of scan positions
+
+
+def _run_map(
+    ctx: _Context,
+    tasks: list,
+    todo: list,
+    out: Path,
+    radius: float,
+    workers,
+    num_threads,
+    progress: bool,
+    timings: dict,
+):
+    """Score the scans of `todo` against the map (per tile when the dataset
+    is large); returns the batch result of the scans computed."""
+    from tqdm import tqdm
+
+    from rote.utils.parallel import BatchResult
+
+    # Scans in parallel threads, one core each (the C++ core releases the
+    # GIL): no idle cores while a scan is read or saved.
+    workers = (os.cpu_count() or 1) if workers is None else workers
+    per_scan = 1 if num_threads is None else num_threads
+    tiles = _map_tiles(ctx, [t.args[0] for t in todo], radius)
+    res = BatchResult()
+    timings.update(build_s=0.0, query_s=0.0, tiles=len(tiles))
+    for region, plans in tqdm(tiles, desc="ppscore (map): tiles", unit="tile", disable=not progress or len(tiles) < 2):
+        tb = time.perf_counter()
+        index = _build_map(ctx, radius, num_threads, progress and len(tiles) < 2, region)
+        timings["build_s"] += time.perf_counter() - tb
+
+        def score(plan: ScanPlan, index=index) -> int:
+            q = _to_world(ctx.ds.points(plan.frame_id), ctx.poses[plan.frame_id])
+            counts = index.counts(q, num_threads=per_scan)
+            # The scan's own traversal (and any that never comes near) is
+            # left out of the entropy (docs/method.md §1).
+            tau = pp.entropy_score(np.ascontiguousarray(counts[:, plan.others]))
+            atomic_save_npy(out / f"{plan.frame_id}.npy", tau.astype(np.float32))
+            return len(tau)
+
+        mine = {p.frame_id for p in plans}
+        tq = time.perf_counter()
+        part = run_batch(
+            score,
+            [t for t in tasks if t.key in mine] if region is not None else tasks,
+            workers=workers,
+            backend="thread",
+            desc="ppscore (map)",
+            progress=progress and region is None,
+        )
+        timings["query_s"] += time.perf_counter() - tq
+        res.results.update(part.results)
+        del index
+    return res
+
+
+def _map_tiles(ctx: _Context, plans: list, radius: float) -> list:
+    """(region, plans) pairs: one with region None (the whole map) when the
+    traversals hold at most MAP_POINTS points, else one per MAP_TILE square
+    of scan positions, its region the world x-y bounds (xmin, ymin, xmax,
+    ymax) of its scans' points widened by twice the radius."""
+    total = sum(ctx.ds.num_points(f) or 0 for f in ctx.travs.frames)
+    if total <= MAP_POINTS:
+        return [(None, plans)]
+    if ctx.bounds is None:
+        ctx.bounds = {f: _world_bounds(ctx.ds.points(f), ctx.poses[f]) for f in ctx.travs.frames}
+    cells = {}
+    for p in plans:
+        cell = tuple(np.floor(ctx.poses[p.frame_id][:2, 3] / MAP_TILE).astype(int).tolist())
+        cells.setdefault(cell, []).append(p)
+    tiles = []
+    for group in cells.values():
+        b = np.array([ctx.bounds[p.frame_id] for p in group])
+        tiles.append((np.concatenate([b[:, :2].min(0) - 2 * radius, b[:, 2:].max(0) + 2 * radius]), group))
+    return tiles
+
+
+def _world_bounds(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """(xmin, ymin, xmax, ymax) of a scan's points in world coordinates (its position for an empty scan)."""
+    xy = _to_world(points, pose)[:, :2] if len(points) else pose[None, :2, 3]
+    return np.concatenate([xy.min(0), xy.max(0)]).astype(np.float64)
+
+
+def _build_map(ctx: _Context, radius: float, num_threads, progress: bool, region=None) -> pp.TraversalIndex:
+    """Every traversal's frames in world coordinates, one column each of a
+    single rote.TraversalIndex (one shared grid: a query looks its cells up
+    once for all traversals, which measured 1.6x faster than one grid per
+    traversal even though the scan's own column is counted and dropped).
+    With `region` (xmin, ymin, xmax, ymax): only the frames and points inside it."""
+    from tqdm import tqdm
+
+    clouds = []
+    eye = np.eye(4)
+    for t in tqdm(ctx.travs, desc="ppscore (map): index traversals", unit="trav", disable=not progress):
+        fids = t.frames if region is None else [f for f in t.frames if _overlaps(ctx.bounds[f], region)]
+        frames = [ctx.ds.points(f) for f in fids]
+        poses = np.array([ctx.poses[f] for f in fids]).reshape(-1, 4, 4)
+        cloud = (
+            pp.aggregate_traversal(frames, poses, eye, num_threads=num_threads)
+            if frames
+            else np.zeros((0, 3), np.float32)
+        )
+        if region is not None:
+            cloud = cloud[
+                (cloud[:, 0] >= region[0])
+                & (cloud[:, 1] >= region[1])
+                & (cloud[:, 0] <= region[2])
+                & (cloud[:, 1] <= region[3])
+            ]
+        clouds.append(cloud)
+    return pp.TraversalIndex(clouds, radius, num_threads=num_threads)
+
+
+def _overlaps(a, b) -> bool:
+    return a[0] <= b[2] and b[0] <= a[2] and a[1] <= b[3] and b[1] <= a[3]
+
+
+# --------------------------------------------------------------------------- reference mode
+
+_REF = {}
+
+
+def _init_reference(root, split, match_distance, radius, horizon, step, out, num_threads):
+    ds = KittiDataset(root, split)
+    _REF.update(
+        ctx=_Context(ds, match_distance),
+        radius=radius,
+        horizon=horizon,
+        step=step,
+        out=Path(out),
+        threads=num_threads,
+        cache=OrderedDict(),
+    )
+
+
+def _cached_points(frame_id: str) -> np.ndarray:
+    cache = _REF["cache"]
+    if frame_id in cache:
+        cache.move_to_end(frame_id)
+        return cache[frame_id]
+    pts = _REF["ctx"].ds.points(frame_id)
+    cache[frame_id] = pts
+    if len(cache) > 400:  # consecutive scans reuse most frames
+        cache.popitem(last=False)
+    return pts
+
+
+def reference_frames(travelled: np.ndarray, anchor: int, horizon: float, step: float) -> list:
+    """Indices of the frames of a traversal used for a scan: from `anchor`
+    onwards, one every `step` metres of travel, up to `horizon` metres."""
+    picked = [anchor]
+    last = travelled[anchor]
+    for j in range(anchor + 1, len(travelled)):
+        d = travelled[j] - travelled[anchor]
+        if d > horizon + 1e-9:
+            break
+        if travelled[j] - last >= step - 1e-9:
+            picked.append(j)
+            last = travelled[j]
+    return picked
+
+
+def _reference_task(plan: ScanPlan) -> int:
+    ctx = _REF["ctx"]
+    pose = ctx.poses[plan.frame_id]
+    clouds = []
+    for u in plan.others:
+        trav = ctx.travs[u]
+        idx = reference_frames(ctx.travelled[u], plan.anchors[u], _REF["horizon"], _REF["step"])
+        frames = [_cached_points(trav.frames[j]) for j in idx]
+        poses = np.array([ctx.poses[trav.frames[j]] for j in idx])
+        clouds.append(pp.aggregate_traversal(frames, poses, pose, num_threads=_REF["threads"]))
+    scan = ctx.ds.points(plan.frame_id)
+    tau = pp.TraversalIndex(clouds, _REF["radius"], num_threads=_REF["threads"]).ppscore(
+        scan, num_threads=_REF["threads"]
+    )
+    atomic_save_npy(_REF["out"] / f"{plan.frame_id}.npy", tau.astype(np.float32))
+    return len(tau)
+
+
+# --------------------------------------------------------------------------- report
+
+
+def instance_groups(ds: KittiDataset) -> dict:
+    """Per traversal, instance id -> category ("Car:moving", "Car:parked",
+    "Car:persistent", ...), from the simulator's extras in traversals.json."""
+    extra = ds.traversals.extra if ds.traversals is not None else {}
+    persistent = set(extra.get("persistent_instances", []))
+    groups = []
+    for by_cat in extra.get("instances", []):
+        g = {i: cat for cat, ids in by_cat.items() for i in ids}
+        g.update({i: "Car:persistent" for i in persistent})
+        groups.append(g)
+    return {"groups": groups, "persistent": persistent}
+
+
+def score_report(
+    ds: KittiDataset, frames, *, output: str = "ppscore", max_points: int = 4_000_000, seed: int = 0
+) -> dict:
+    """AUROC of 1 - tau for mobile-object points against background points,
+    overall and per class (and per kind of object where traversals.json
+    says), over `frames`. Background = point classes below Car (road,
+    buildings, ...). Parked cars that stay in every traversal are reported
+    on their own ("Car:persistent") and left out of "mobile": no
+    persistency prior can find them. For speed, at most `max_points` points
+    (an even random sample) enter each AUROC."""
+    car, ped, cyc = POINT_CLASS_IDS["Car"], POINT_CLASS_IDS["Pedestrian"], POINT_CLASS_IDS["Cyclist"]
+    names = {car: "Car", ped: "Pedestrian", cyc: "Cyclist"}
+    info = instance_groups(ds)
+    taus, cats = [], []
+    cat_ids = {"background": 0}
+    # The sample is drawn before the scans are read and taken scan by scan,
+    # so that memory does not grow with the dataset (every score file holds
+    # one score per point of its scan: ds.ppscore checks).
+    total = sum(ds.num_points(f) or 0 for f in frames)
+    keep = np.sort(np.random.default_rng(seed).choice(total, max_points, replace=False)) if total > max_points else None
+    start = 0
+    for f in frames:
+        tau = ds.ppscore(f, output)
+        cls, inst = ds.point_labels(f)
+        if len(cls) != len(tau):
+            raise ValueError(f"{ds.path(output, f)} has {len(tau)} scores for {len(cls)} points")
+        t, _ = ds.traversals.locate(f) if ds.traversals is not None else (None, None)
+        group = info["groups"][t] if t is not None and t < len(info["groups"]) else {}
+        cat = np.full(len(cls), -1, np.int32)  # -1: neither (unlabeled)
+        cat[(cls > 0) & (cls < car)] = 0
+        obj = np.isin(cls, list(names))
+        if obj.any():
+            pair = (cls[obj].astype(np.int64) << 16) | inst[obj]
+            uniq, inv = np.unique(pair, return_inverse=True)
+            codes = np.empty(len(uniq), np.int32)
+            for j, pk in enumerate(uniq.tolist()):
+                ci, ii = pk >> 16, pk & 0xFFFF
+                key = group.get(ii)
+                if key is None:
+                    key = f"{names[ci]}:persistent" if ii in info["persistent"] and ci == car else names[ci]
+                codes[j] = cat_ids.setdefault(key, len(cat_ids))
+            cat[obj] = codes[inv.ravel()]
+        if keep is not None:
+            mine = keep[np.searchsorted(keep, start) : np.searchsorted(keep, start + len(tau))] - start
+            tau, cat = tau[mine], cat[mine]
+        start += len(cls)
+        taus.append(tau)
+        cats.append(cat)
+    tau = np.concatenate(taus) if taus else np.zeros(0, np.float32)
+    cat = np.concatenate(cats) if cats else np.zeros(0, np.int32)
+    code_name = {v: k for k, v in cat_ids.items()}
+    bg = cat == 0
+    out = {
+        "points": int(len(tau)),
+        "total_points": int(total),
+        "sampled": bool(total > len(tau)),
+        "background_points": int(bg.sum()),
+        "background_mean_tau": float(tau[bg].mean()) if bg.any() else None,
+        "classes": {},
+    }
+
+    def entry(mask):
+        sel = mask | bg
+        return {
+            "points": int(mask.sum()),
+            "mean_tau": float(tau[mask].mean()) if mask.any() else None,
+            "auroc": auroc(1.0 - tau[sel], mask[sel]) if mask.any() and bg.any() else None,
+        }
+
+    mobile = np.zeros(len(cat), bool)
+    for code, name in sorted(code_name.items(), key=lambda kv: kv[1]):
+        if code == 0:
+            continue
+        m = cat == code
+        out["classes"][name] = entry(m)
+        if not name.endswith(":persistent"):
+            mobile |= m
+    # Per class over all its kinds except persistent.
+    for cname in names.values():
+        m = np.zeros(len(cat), bool)
+        for code, name in code_name.items():
+            if name.split(":")[0] == cname and not name.endswith(":persistent") and code != 0:
+                m |= cat == code
+        if m.any() and cname not in out["classes"]:
+            out["classes"][cname] = entry(m)
+    out["mobile"] = entry(mobile)
+    return out
+
+
+def format_report(rep: dict) -> str:
+    sample = f"a random {rep['points']:,} of " if rep.get("sampled") else ""
+    lines = [
+        f"  AUROC of 1 - PP-score, object points vs. background ({sample}{rep.get('total_points', rep['points']):,}"
+        f" points; background mean tau "
+        f"{rep['background_mean_tau']:.3f}):"
+        if rep.get("background_mean_tau") is not None
+        else "  (no background points)"
+    ]
+    m = rep["mobile"]
+    if m["auroc"] is not None:
+        lines.append(
+            f"    {'mobile objects (all)':<24} AUROC {m['auroc']:.4f}   mean tau {m['mean_tau']:.3f}   "
+            f"{m['points']:,} points"
+        )
+    for name, e in sorted(rep["classes"].items()):
+        if e["auroc"] is None:
+            continue
+        label = name.replace(":", " ")
+        note = "  (stays in every traversal: not mobile)" if name.endswith(":persistent") else ""
+        lines.append(
+            f"    {label:<24} AUROC {e['auroc']:.4f}   mean tau {e['mean_tau']:.3f}   {e['points']:,} points{note}"
+        )
+    return "\n".join(lines)
