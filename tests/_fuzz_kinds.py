@@ -1121,8 +1121,9 @@ def _shipped(name: str) -> dict:
     return yaml.safe_load((CONFIG_DIR / name).read_text())
 
 
-POINTRCNN_CONFIG = _config_kind("PointRCNN config .yaml", "pointrcnn_small.yaml", "rote.models.config.load_config")
-PVRCNN_CONFIG = _config_kind("PV-RCNN config .yaml", "pvrcnn_small.yaml", "rote.models.pvrcnn.load_pvrcnn_config")
+# The complete shipped files (the small ones name a base: the reference, which reads one file, does not merge).
+POINTRCNN_CONFIG = _config_kind("PointRCNN config .yaml", "pointrcnn_paper.yaml", "rote.models.config.load_config")
+PVRCNN_CONFIG = _config_kind("PV-RCNN config .yaml", "pvrcnn_paper.yaml", "rote.models.pvrcnn.load_pvrcnn_config")
 
 
 # --------------------------------------------------------------------------- checkpoints

@@ -219,7 +219,7 @@ def test_configs_with_nan_or_fractional_counts(tmp_path):
     from rote.models import load_config
     from rote.models.config import CONFIG_DIR
 
-    text = (CONFIG_DIR / "pointrcnn_small.yaml").read_text()
+    small, paper = [(CONFIG_DIR / f"pointrcnn_{name}.yaml").read_text() for name in ("small", "paper")]
     path = tmp_path / "c.yaml"
     for old, new, match in (
         ("lr: 0.0015", "lr: .nan", "finite"),
@@ -231,10 +231,11 @@ def test_configs_with_nan_or_fractional_counts(tmp_path):
         ("Cyclist: 15}", "Cyclist: .inf}", "per_class.Cyclist must be a finite"),
         ("num_points: 4096", "num_points: 1000000000000", r"below 2\*\*31"),
     ):
+        text = small if old in small else paper  # small names paper as its base and has the keys it changes
         assert old in text, old
         path.write_text(text.replace(old, new, 1))
         _refused(path, lambda: load_config(path), match)
-    path.write_bytes(text.encode() + b"\xff")
+    path.write_bytes(small.encode() + b"\xff")
     _refused(path, lambda: load_config(path), "UTF-8")
 
 

@@ -1,7 +1,8 @@
 # PointRCNN with OpenPCDet's default sizes (tools/cfgs/kitti_models/pointrcnn.yaml):
 # 16,384 input points, a 4-level multi-scale-grouping PointNet++ backbone,
 # 512 proposals in training / 100 at test, 512 pooled points per proposal.
-# Copy this file and edit it to make your own config; every key must stay.
+# This file is the schema of every PointRCNN config. Your own config can name it
+# (or small) with `base:` and set only the keys it changes (docs/detectors.md).
 
 model:
   classes: [Car, Pedestrian, Cyclist]

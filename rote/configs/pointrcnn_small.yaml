@@ -3,11 +3,11 @@
 # proposals in training and 256 at test, 128 pooled points per proposal, 32
 # sampled RoIs per scan plus jittered copies of the ground truth as extra
 # RoIs so that stage two learns from the first epochs.
-# Same keys as pointrcnn_paper.yaml (see there).
+# The paper config with these keys changed: what a key means is written there.
+
+base: pointrcnn_paper
 
 model:
-  classes: [Car, Pedestrian, Cyclist]
-  mean_sizes: [[3.9, 1.6, 1.56], [0.8, 0.6, 1.73], [1.76, 0.6, 1.73]]  # dx dy dz per class
   backbone:
     sa:
       - {npoint: 512, radii: [0.5, 1.0], nsamples: [16, 16], mlps: [[16, 32], [16, 32]]}
@@ -17,13 +17,6 @@ model:
   point_head:
     cls_fc: [64, 64]
     reg_fc: [64, 64]
-    gt_extra_width: [0.2, 0.2, 0.2]   # metres added to each box size; points in the margin are ignored
-    heading_code: axis          # axis: (cos 2t, sin 2t), front-blind; direction: (cos t, sin t) as OpenPCDet
-    focal_alpha: 0.25
-    focal_gamma: 2.0
-    cls_weight: 1.0
-    reg_weight: 1.0
-    fbs: {tau_l: 0.2, tau_u: 0.8, preset: paper}   # FB-S (docs/method.md §4), used when the batch has PP-scores
   # Proposals are NMS'd over all classes at once, and a car's points give many
   # near-duplicate boxes that crowd out the small classes: 512 in training (as
   # the paper config) and 256 at test; test NMS at 0.8, as near-duplicate
@@ -35,15 +28,6 @@ model:
     test: {nms_pre: 2048, nms_post: 256, nms_thresh: 0.8}
   roi_head:
     num_points: 128
-    pool_extra_width: 1.0       # metres added on every side of a proposal before pooling
-    depth_normalizer: 70.0
-    size_anchor: mean_size      # sizes regressed against the class mean (original PointRCNN), or roi (OpenPCDet)
-    # Stage two learns sizes from the points (docs/experiments/2026-12-18-roi-size.md): in training each
-    # sampled RoI's points, the RoI and its target are scaled per axis (x, y, z) by a log-uniform factor in
-    # [lo, hi] ([] = off), and the box layers get the foreground score binned along the RoI's x, y and z
-    # axes ([lo, hi, bins] in metres each; [] = off).
-    size_augment: [[0.8, 1.25], [0.9, 1.11], [0.9, 1.11]]
-    extent_bins: [[-4.0, 4.0, 32], [-2.0, 2.0, 16], [-2.0, 2.0, 8]]
     use_bn: true
     xyz_up: [64, 64]
     sa:
@@ -52,49 +36,14 @@ model:
       - {npoint: null, radius: 100.0, nsample: 16, mlp: [128, 256]}
     cls_fc: [128, 128]
     reg_fc: [128, 128]
-    dropout: 0.0
-    cls_weight: 1.0
-    reg_weight: 1.0
-    corner_weight: 1.0
     sampler:
       roi_per_image: 32
-      fg_ratio: 0.5
-      reg_fg_thresh: 0.55
-      cls_fg_thresh: 0.6
-      cls_bg_thresh: 0.45
-      cls_bg_thresh_lo: 0.1
-      hard_bg_ratio: 0.8
-      gt_jitter_rois: 2          # extra RoIs per ground-truth box, jittered (0 = proposals only)
-  post:
-    score_thresh: 0.1
-    nms_thresh: 0.1
-    max_boxes: 500
+      gt_jitter_rois: 2          # 2 jittered copies of each ground-truth box join the RoIs
 
 data:
   num_points: 4096
-  point_range: [0.0, -40.0, -3.0, 80.0, 40.0, 1.0]   # xmin ymin zmin xmax ymax zmax, LiDAR frame
-  front_view: true            # keep the points inside the camera image only
-  far_depth: 40.0             # sampling keeps points beyond this depth first (OpenPCDet)
-  use_intensity: false
-  augment:
-    flip: true                # mirror y with probability 0.5
-    rotation: 0.785398        # uniform heading in [-r, r] radians
-    scaling: [0.95, 1.05]
-    object_scaling: [1.0, 1.0]  # per-object factor range (points and box); [1, 1] = off
-    gt_sampling:
-      enabled: true
-      per_class: {Car: 20, Pedestrian: 15, Cyclist: 15}   # objects per scene after sampling
-      min_points: {Car: 5, Pedestrian: 5, Cyclist: 5}
+  point_range: [0.0, -40.0, -3.0, 80.0, 40.0, 1.0]   # all of the evaluation's 0-80 m
 
 train:
-  batch_size: 2
   epochs: 12
-  lr: 0.0015                  # one-cycle maximum
-  weight_decay: 0.01
-  div_factor: 10.0
-  pct_start: 0.4
-  moms: [0.95, 0.85]
-  grad_clip: 10.0
-  seed: 0
-  workers: 0                  # data loader processes
-  log_every: 10               # iterations between JSONL loss records
+  workers: 0                  # data loading in the training process

@@ -1,6 +1,8 @@
 # PV-RCNN (Shi et al., CVPR 2020) with the sizes of OpenPCDet's KITTI config
 # (tools/cfgs/kitti_models/pv_rcnn.yaml). This file is the schema of every
-# PV-RCNN config: another config must have exactly these keys.
+# PV-RCNN config. Your own config can name it (or small) with `base:` and set
+# only the keys it changes (docs/detectors.md). The data pipeline (point
+# sampling, augmentations) is in pvrcnn_pipeline.yaml.
 
 model:
   classes: [Car, Pedestrian, Cyclist]

@@ -2,92 +2,49 @@
 # evaluation's 0-80 m x +-40 m range (a 50 x 50 BEV map), slim channels, 512 keypoints,
 # fewer proposals and RoIs, jittered ground-truth RoIs so that the
 # refinement head learns from the first epochs.
-# Same keys as pvrcnn_paper.yaml (see there).
+# The paper config with these keys changed: what a key means is written there.
+
+base: pvrcnn_paper
 
 model:
-  classes: [Car, Pedestrian, Cyclist]
   voxel:
-    size: [0.2, 0.2, 0.1]           # vx vy vz, metres
-    max_points_per_voxel: 5
+    size: [0.2, 0.2, 0.1]
     max_voxels: {train: 12000, test: 16000}
-  backbone_3d:                        # VoxelBackBone8x
-    channels: [16, 16, 32, 32, 32]    # conv_input, stage 1 (1x), 2 (2x), 3 (4x), 4 (8x)
-    out_channels: 32                  # the output conv along z
-  backbone_2d:                        # BaseBEVBackbone
+  backbone_3d:
+    channels: [16, 16, 32, 32, 32]
+    out_channels: 32
+  backbone_2d:
     layer_nums: [2, 2]
-    layer_strides: [1, 2]
     num_filters: [64, 128]
-    upsample_strides: [1, 2]
     num_upsample_filters: [64, 64]
-  anchor_head:                        # AnchorHeadSingle
-    anchors:                          # bottom: anchor bottom height; IoU (BEV) thresholds per class
-      - {name: Car, size: [3.9, 1.6, 1.56], bottom: -1.78, matched: 0.6, unmatched: 0.45}
-      - {name: Pedestrian, size: [0.8, 0.6, 1.73], bottom: -0.6, matched: 0.5, unmatched: 0.35}
-      - {name: Cyclist, size: [1.76, 0.6, 1.73], bottom: -0.6, matched: 0.5, unmatched: 0.35}
-    rotations: [0.0, 1.57]
-    dir_offset: 0.78539
-    dir_limit_offset: 0.0
-    num_dir_bins: 2
-    focal_alpha: 0.25
-    focal_gamma: 2.0
-    cls_weight: 1.0
-    loc_weight: 2.0
-    dir_weight: 0.2
-  vsa:                                # VoxelSetAbstraction
+  vsa:
     num_keypoints: 512
     out_channels: 64
     layers:
-      raw_points: {radii: [0.4, 0.8], nsamples: [16, 16], mlps: [[8, 8], [8, 8]]}
-      x_conv1: {radii: [0.4, 0.8], nsamples: [16, 16], mlps: [[8, 8], [8, 8]]}
-      x_conv2: {radii: [0.8, 1.2], nsamples: [16, 16], mlps: [[16, 16], [16, 16]]}
-      x_conv3: {radii: [1.2, 2.4], nsamples: [16, 16], mlps: [[32, 32], [32, 32]]}
-      x_conv4: {radii: [2.4, 4.8], nsamples: [16, 16], mlps: [[32, 32], [32, 32]]}
-  point_head:                         # PointHeadSimple on the pre-fusion keypoint features
+      raw_points: {mlps: [[8, 8], [8, 8]]}
+      x_conv1: {mlps: [[8, 8], [8, 8]]}
+      x_conv2: {nsamples: [16, 16], mlps: [[16, 16], [16, 16]]}
+      x_conv3: {nsamples: [16, 16], mlps: [[32, 32], [32, 32]]}
+      x_conv4: {nsamples: [16, 16], mlps: [[32, 32], [32, 32]]}
+  point_head:
     cls_fc: [64, 64]
-    gt_extra_width: [0.2, 0.2, 0.2]
-    focal_alpha: 0.25
-    focal_gamma: 2.0
-    cls_weight: 1.0
   proposal:
     train: {nms_pre: 2048, nms_post: 128, nms_thresh: 0.8}
     test: {nms_pre: 1024, nms_post: 64, nms_thresh: 0.7}
-  roi_head:                           # PVRCNNHead
-    grid_size: 6
-    radii: [0.8, 1.6]
-    nsamples: [16, 16]
+  roi_head:
     mlps: [[16, 16], [16, 16]]
     shared_fc: [128, 128]
     cls_fc: [128, 128]
     reg_fc: [128, 128]
     dropout: 0.0
-    cls_weight: 1.0
-    reg_weight: 1.0
-    corner_weight: 1.0
     sampler:
       roi_per_image: 32
-      fg_ratio: 0.5
-      reg_fg_thresh: 0.55
-      cls_fg_thresh: 0.75
-      cls_bg_thresh: 0.25
-      cls_bg_thresh_lo: 0.1
-      hard_bg_ratio: 0.8
-      gt_jitter_rois: 2               # extra jittered ground-truth RoIs per box (0 = proposals only)
-  post:
-    score_thresh: 0.1
-    nms_thresh: 0.1
-    max_boxes: 500
+      gt_jitter_rois: 2               # 2 jittered copies of each ground-truth box join the RoIs
 
 data:
-  point_range: [0.0, -40.0, -3.0, 80.0, 40.0, 1.0]   # xmin ymin zmin xmax ymax zmax, LiDAR frame (all of 0-80 m)
+  point_range: [0.0, -40.0, -3.0, 80.0, 40.0, 1.0]   # all of the evaluation's 0-80 m
   use_intensity: false
 
-train:                                # adam_onecycle
-  batch_size: 2
+train:
   epochs: 12                          # competence: docs/experiments/2026-12-13-detector-competence.md
   lr: 0.003
-  weight_decay: 0.01
-  div_factor: 10.0
-  pct_start: 0.4
-  moms: [0.95, 0.85]
-  grad_clip: 10.0
-  seed: 0

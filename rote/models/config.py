@@ -1,10 +1,25 @@
 """Detector configurations as plain YAML.
 
 ``load_config("paper")`` / ``load_config("small")`` read the files shipped in
-``rote/configs/``; any other string is a path to a YAML file (copy one of the
-shipped files and edit it). A config must have exactly the keys of the
-shipped ``paper`` config, which serves as the schema: a misspelt, missing or
-wrongly typed key is a ValueError naming it.
+``rote/configs/``; any other string is a path to a YAML file. A file may build
+on another with a ``base:`` key and set only what it changes (docs/detectors.md,
+"Your own config"):
+
+* ``base:`` names a built-in config of the same detector (``paper``, ``small``),
+  a shipped file by its name without ``.yaml`` (``pointrcnn_paper``,
+  ``pvrcnn_small``), or a path, relative to the file that names it;
+* the file's mappings merge into its base's key by key, recursively; a list or
+  a scalar replaces the base's value, and so does a mapping keyed by class name
+  (``gt_sampling.per_class``, ``min_points``), so that a config with fewer
+  classes can drop the others;
+* null is a value like any other: it replaces the base's. No key can be
+  removed, as every key is required.
+
+A config (the merged file, a file without ``base:``, or a dict, which is
+always complete) must have exactly the keys of its detector's reference config
+(the shipped ``paper`` file), each of the same kind and shape, and pass the
+detector's value checks (:class:`ConfigSchema`): a misspelt, missing or
+wrongly typed key is a ValueError naming it and the file that holds it.
 """
 
 from __future__ import annotations
@@ -12,10 +27,13 @@ from __future__ import annotations
 import copy
 import math
 import os
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 BUILTIN = {"paper": "pointrcnn_paper.yaml", "small": "pointrcnn_small.yaml"}
+FREE_MAPPINGS = ("per_class", "min_points")  # keyed by class name: any subset of model.classes
 
 
 def read_yaml(path: Path) -> dict:
@@ -34,6 +52,75 @@ def read_yaml(path: Path) -> dict:
     return data
 
 
+# --------------------------------------------------------------------------- base: and merging
+
+
+def base_path(value, naming: Path, builtin: dict) -> Path:
+    """The file that ``base: value`` in the file `naming` stands for: a short
+    name of `builtin` (the detector's built-ins), a shipped file's name without
+    ``.yaml``, else a path (relative ones from the folder of `naming`)."""
+    if not isinstance(value, str) or not value.strip():
+        raise ValueError(f"{naming}: base must name a built-in config or a YAML file, got {value!r}")
+    if value in builtin:
+        return CONFIG_DIR / builtin[value]
+    shipped = CONFIG_DIR / f"{value}.yaml"
+    if os.path.basename(value) == value and not value.endswith((".yaml", ".yml")) and shipped.is_file():
+        return shipped
+    path = Path(value).expanduser()
+    return path if path.is_absolute() else naming.parent / path
+
+
+def read_chain(path: Path, builtin: dict) -> list:
+    """[(file, its keys)] of a YAML file and its bases, the file first and
+    ``base`` taken out of each. A base that is missing or leads back to a file
+    of the chain is an error naming the file that names it."""
+    chain, seen = [], []
+    while True:
+        data = read_yaml(path)
+        chain.append((path, data))
+        seen.append(path.resolve())
+        if "base" not in data:
+            return chain
+        value = data.pop("base")
+        base = base_path(value, path, builtin)
+        if not base.is_file():
+            raise FileNotFoundError(f"{path}: its base {value!r} is not a built-in config or a file ({base})")
+        if base.resolve() in seen:
+            cycle = " -> ".join(str(p) for p, _ in chain[seen.index(base.resolve()) :])
+            raise ValueError(f"{path}: base {value!r} makes a cycle ({cycle} -> {base})")
+        path = base
+
+
+def merge(base: dict, child: dict) -> dict:
+    """`child` over a copy of `base`: mappings merge key by key, recursively;
+    anything else, and a mapping keyed by class name, replaces the base's value.
+    The keys keep the base's order, and new ones follow."""
+    out = copy.deepcopy(base)
+    for key, value in child.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict) and key not in FREE_MAPPINGS:
+            out[key] = merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def merge_chain(chain: list) -> dict:
+    """The config of a :func:`read_chain` chain: each file over its base."""
+    cfg = chain[-1][1]
+    for _, data in reversed(chain[:-1]):
+        cfg = merge(cfg, data)
+    return cfg
+
+
+def read_merged(path, builtin: dict | None = None) -> dict:
+    """A YAML file merged over its bases, unchecked (`builtin`: the short names
+    its bases may use)."""
+    return merge_chain(read_chain(Path(path), builtin or {}))
+
+
+# --------------------------------------------------------------------------- the schema check
+
+
 def _kind(value) -> str:
     if isinstance(value, bool):
         return "bool"
@@ -50,10 +137,9 @@ def _kind(value) -> str:
     return type(value).__name__
 
 
-FREE_MAPPINGS = ("per_class", "min_points")  # keyed by class name: any subset of model.classes
-
-
-def _check(value, ref, where: str) -> None:
+def _check(value, ref, where: str, partial: bool = False) -> None:
+    """`value` has the keys (all of them unless `partial`: a file that has a
+    base), kinds and shapes of the reference `ref`; `where` is its key path."""
     if where.rsplit(".", 1)[-1] in FREE_MAPPINGS:
         if not isinstance(value, dict) or any(_kind(v) != "number" for v in value.values()):
             raise ValueError(f"config: {where} must map class names to numbers")
@@ -69,10 +155,11 @@ def _check(value, ref, where: str) -> None:
                 f"config: unknown key {where + '.' if where else ''}{unknown[0]} (known here: {', '.join(sorted(ref))})"
             )
         missing = sorted(set(ref) - set(value))
-        if missing:
+        if missing and not partial:
             raise ValueError(f"config: missing key {where + '.' if where else ''}{missing[0]}")
         for k in ref:
-            _check(value[k], ref[k], f"{where}.{k}" if where else k)
+            if k in value:
+                _check(value[k], ref[k], f"{where}.{k}" if where else k, partial)
     elif isinstance(ref, list):
         if not isinstance(value, list):
             raise ValueError(f"config: {where} must be a list, got {_kind(value)}")
@@ -198,32 +285,62 @@ def _check_roi_size_learning(roi: dict) -> None:
         )
 
 
-def load_validated(spec, builtin: dict, check_values) -> dict:
-    """A config dict from a built-in name (a key of `builtin`), a YAML path
-    or a dict, checked key by key against the built-in ``paper`` config and
-    then by `check_values`; errors name the source."""
-    reference = read_yaml(CONFIG_DIR / builtin["paper"])
-    if isinstance(spec, dict):
-        cfg = copy.deepcopy(spec)
-        source = "the given config"
-    else:
-        name = os.fspath(spec)
-        if name in builtin:
-            path = CONFIG_DIR / builtin[name]
-        elif name.endswith((".yaml", ".yml")) or os.path.sep in name or os.path.exists(name):
-            path = Path(name)
+# --------------------------------------------------------------------------- loading
+
+
+@dataclass(frozen=True)
+class ConfigSchema:
+    """One detector's configs: their built-in names, the reference config whose
+    keys, kinds and shapes every config must have, and the detector's checks of
+    values across keys (run on a config that has the reference's shape)."""
+
+    builtin: dict  # short name -> file in CONFIG_DIR
+    check_values: Callable[[dict], None]
+    reference: str = "paper"  # the built-in that is the schema
+
+    def path_of(self, name: str) -> Path:
+        if name in self.builtin:
+            return CONFIG_DIR / self.builtin[name]
+        if name.endswith((".yaml", ".yml")) or os.path.sep in name or os.path.exists(name):
+            return Path(name)
+        raise ValueError(f"unknown config {name!r}: use {' or '.join(self.builtin)}, or a path to a YAML file")
+
+    def load(self, spec) -> dict:
+        """A checked config dict from a built-in name, a YAML path (merged
+        over its bases) or a complete dict; errors name the file at fault."""
+        reference = read_merged(CONFIG_DIR / self.builtin[self.reference], self.builtin)
+        if isinstance(spec, dict):
+            source, chain = "the given config", [("the given config", copy.deepcopy(spec))]
         else:
-            raise ValueError(f"unknown config {name!r}: use {' or '.join(builtin)}, or a path to a YAML file")
-        cfg = read_yaml(path)
-        source = str(path)
+            path = self.path_of(os.fspath(spec))
+            source, chain = str(path), read_chain(path, self.builtin)
+        if len(chain) > 1:  # each file's own keys first, so that an error names the file that holds the key
+            for where, data in chain:
+                _named(where, _check, data, reference, "", True)
+        cfg = merge_chain(chain)
+        _named(source, _check, cfg, reference, "")
+        _named(source, self.check_values, cfg)
+        return cfg
+
+
+def _named(source, check, *args) -> None:
+    """Run a check; its ValueError names `source`."""
     try:
-        _check(cfg, reference, "")
-        check_values(cfg)
+        check(*args)
     except ValueError as exc:
         raise ValueError(f"{source}: {exc}") from None
-    return cfg
+
+
+def load_validated(spec, builtin: dict, check_values) -> dict:
+    """A config dict from a built-in name (a key of `builtin`), a YAML path
+    or a dict, checked against the built-in ``paper`` config and then by
+    `check_values` (:meth:`ConfigSchema.load`)."""
+    return ConfigSchema(builtin, check_values).load(spec)
+
+
+POINTRCNN_SCHEMA = ConfigSchema(BUILTIN, _check_values)
 
 
 def load_config(spec="small") -> dict:
-    """A validated config dict from a built-in name, a YAML path or a dict."""
-    return load_validated(spec, BUILTIN, _check_values)
+    """A validated PointRCNN config dict from a built-in name, a YAML path or a dict."""
+    return POINTRCNN_SCHEMA.load(spec)

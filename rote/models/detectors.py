@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Callable
 
 from rote.models import pointrcnn, pvrcnn
-from rote.models.config import load_config, read_yaml
+from rote.models.config import load_config, read_merged, read_yaml
 
 
 @dataclass(frozen=True)
@@ -82,16 +82,21 @@ def detector_of_checkpoint(ckpt: dict, source="the checkpoint") -> Detector:
 
 
 def detector_of_config(config) -> Detector | None:
-    """The detector a config dict or YAML file is for, by its model section;
-    None for a built-in name (``small``, ``paper``: both detectors have one)
-    or a config that fits neither (its loader then names the problem)."""
+    """The detector a config dict or YAML file is for, by its model section
+    (a file's merged over its bases, or its own where a base is a detector's
+    short name such as ``small``); None for a built-in name (``small``,
+    ``paper``: both detectors have one) or a config that fits neither (its
+    loader then names the problem)."""
     if isinstance(config, dict):
         data = config
     else:
         name = os.fspath(config)
         if not (name.endswith((".yaml", ".yml")) or os.path.sep in name or os.path.isfile(name)):
             return None
-        data = read_yaml(Path(name))
+        try:
+            data = read_merged(Path(name))
+        except (ValueError, OSError):  # a base this cannot resolve: the loader will, or will name the problem
+            data = read_yaml(Path(name))
     model = data.get("model")
     if not isinstance(model, dict):
         return None

@@ -20,7 +20,8 @@ eval mode one dict per scan: ``boxes`` (D, 7), ``scores`` (D,), ``labels``
 (``name``, ``score``, ``boxes_lidar``).
 
 Configs: ``load_pvrcnn_config("paper")`` (OpenPCDet's KITTI sizes) or
-``"small"`` (a 2-core CPU network), or a YAML path / dict with exactly the
+``"small"`` (a 2-core CPU network), or a YAML path (a file that names a base
+sets only what it changes: :mod:`rote.models.config`) / dict with exactly the
 keys of ``rote/configs/pvrcnn_paper.yaml``.
 """
 
@@ -31,7 +32,7 @@ import torch
 from torch import nn
 
 from rote.geometry.sparse import SparseTensor, mean_voxel_features, voxel_grid_shape, voxelize
-from rote.models.config import load_validated
+from rote.models.config import ConfigSchema
 from rote.models.point_head import fc_layers
 from rote.models.pointnet2 import core_ops
 from rote.models.pointrcnn import Checkpointed, PointRCNN, nms_proposals, sample_training_rois
@@ -82,9 +83,12 @@ def _check_pvrcnn_values(cfg: dict) -> None:
         raise ValueError("config: model.roi_head.sampler.cls_bg_thresh must be below cls_fg_thresh")
 
 
+PVRCNN_SCHEMA = ConfigSchema(PVRCNN_BUILTIN, _check_pvrcnn_values)
+
+
 def load_pvrcnn_config(spec="small") -> dict:
     """A validated PV-RCNN config dict from ``paper``, ``small``, a YAML path or a dict."""
-    return load_validated(spec, PVRCNN_BUILTIN, _check_pvrcnn_values)
+    return PVRCNN_SCHEMA.load(spec)
 
 
 # ---------------------------------------------------------------- model

@@ -9,8 +9,9 @@ a random flip of y, a rotation about z and a global scaling. :func:`collate` sta
 the batch :class:`rote.models.PointRCNN` and :class:`rote.models.PVRCNN` take.
 
 PV-RCNN's configs describe the network only; :func:`pipeline_config` fills
-in the data and training settings they leave out (:data:`VOXEL_PIPELINE`:
-OpenPCDet's PV-RCNN KITTI settings, every in-range point kept).
+in the data and training settings they leave out (:data:`VOXEL_PIPELINE`,
+read from ``rote/configs/pvrcnn_pipeline.yaml``: OpenPCDet's PV-RCNN KITTI
+settings, every in-range point kept).
 
 Boxes come from ``label_2`` or, for self-training, from pseudo-labels
 (``labels={frame_id: (boxes (K, 7), names (K,)[, ignored (K,) bool])}``;
@@ -30,29 +31,12 @@ import torch
 from rote.data import KittiDataset
 from rote.data.kitti import POINT_CLASS_IDS
 from rote.geometry.boxes import box_corners, box_point_indices, iou_bev, points_in_boxes
+from rote.models.config import CONFIG_DIR, read_yaml
 from rote.utils.atomic import atomic_write_bytes
 
 # The pipeline settings of a config without them (PV-RCNN's): OpenPCDet's
 # pv_rcnn.yaml augmentations, and no point sampling, as voxels need none.
-VOXEL_PIPELINE = {
-    "data": {
-        "num_points": None,  # keep every point; collate pads the batch (PAD_COORDINATE)
-        "front_view": True,
-        "far_depth": 40.0,  # unused without sampling
-        "augment": {
-            "flip": True,
-            "rotation": 0.785398,
-            "scaling": [0.95, 1.05],
-            "object_scaling": [1.0, 1.0],
-            "gt_sampling": {
-                "enabled": True,
-                "per_class": {"Car": 15, "Pedestrian": 10, "Cyclist": 10},
-                "min_points": {"Car": 5, "Pedestrian": 5, "Cyclist": 5},
-            },
-        },
-    },
-    "train": {"workers": 0, "log_every": 10},
-}
+VOXEL_PIPELINE = read_yaml(CONFIG_DIR / "pvrcnn_pipeline.yaml")
 # Where collate puts the points that pad a short scan: outside every point
 # range, so that the voxel detector (the only one given scans of unequal
 # length) drops them.
