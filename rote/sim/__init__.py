@@ -1,7 +1,11 @@
 """A procedural town driven through repeatedly, seen by a simulated LiDAR.
 
 * :mod:`rote.sim.presets` -- domains (``kitti-like``, ``lyft-like``, ``ithaca-like``).
-* :mod:`rote.sim.world` -- the town, the route and the road users of each traversal.
+* :mod:`rote.sim.world` -- :class:`World`: the town of a preset and seed, and its traversals.
+* :mod:`rote.sim.route` -- the route: a staircase along the streets with rounded corners.
+* :mod:`rote.sim.town` -- the static town: streets, parking slots, blocks, buildings, furniture.
+* :mod:`rote.sim.traffic` -- road users: parked and moving cars, pedestrians, cyclists.
+* :mod:`rote.sim.drive` -- one traversal: the ego's poses and where the road users are at each scan.
 * :mod:`rote.sim.objects` -- triangle meshes (cars, pedestrians, cyclists, trees, ...).
 * :mod:`rote.sim.lidar` -- ray casting with Open3D, noise, dropout, intensity.
 * :mod:`rote.sim.writer` -- scans and labels written as a KITTI-layout dataset.
