@@ -69,9 +69,12 @@ def test_a_split_module_still_offers_its_names(old):
         assert getattr(module, name) is getattr(importlib.import_module(home), name)
 
 
-def test_old_attribute_paths_resolve():
+def test_old_attribute_paths_resolve(monkeypatch):
     import rote.eval
 
+    # As in a fresh process: `rote.eval.io` not imported yet.
+    monkeypatch.delitem(sys.modules, "rote.eval.io", raising=False)
+    monkeypatch.delattr(rote.eval, "io", raising=False)
     with pytest.warns(DeprecationWarning):
         assert rote.eval.io is importlib.import_module("rote.eval.annotations")
 
