@@ -246,11 +246,17 @@ def import_job(base, world, fmt):
     return Job(f"import-{fmt}", rote("import", fmt, src, *extra, "--out", out, "--no-progress"), out, out / LOCK_NAME)
 
 
+# run_demo with the settings of test_demo (no preset of the CLI has them);
+# a refusal (the folder in use) ends it as the CLI would: the message, status 2.
 DEMO_SCRIPT = textwrap.dedent("""
     import json, sys
     from rote.apps.demo import run_demo
     only = sys.argv[3].split(",") if sys.argv[3] else None
-    run_demo(sys.argv[1], json.loads(open(sys.argv[2]).read()), only=only, progress=False)
+    try:
+        run_demo(sys.argv[1], json.loads(open(sys.argv[2]).read()), only=only, progress=False)
+    except ValueError as exc:
+        print(f"rote demo: error: {exc}", file=sys.stderr)
+        sys.exit(2)
 """)
 
 
@@ -286,7 +292,11 @@ def demo_job(base):
                     r"^Written \d{4}-\d\d-\d\d"
                 ),
             ),
-            Volatile("report.json", "the stages' records as in demo.json", stage_times),
+            Volatile(
+                "report.json",
+                "the stages' records as in demo.json, and each self-training round's wall time and clock time",
+                json_without("wall_s", "cpu_s", "finished", "status", "seconds", "time"),
+            ),
             Volatile("figures/stage_times.png", "a bar chart of the stages' wall times"),
             Volatile(
                 "cache/*/round.json",
