@@ -372,7 +372,7 @@ def test_simulate(base, tmp_path):
     assert run_matrix(simulate_job(base), tmp_path, concurrent=True).refused == 1
 
 
-@pytest.mark.parametrize("mode", ["window", "authors"])
+@pytest.mark.parametrize("mode", ["map", "window", "authors"])
 def test_ppscore(base, world, mode, tmp_path):
     data = base / "pp-data"
     if not data.exists():
