@@ -35,29 +35,41 @@ from __future__ import annotations
 import io
 import re
 from dataclasses import dataclass, field
+from enum import IntEnum
 from pathlib import Path
 
 import numpy as np
 
 from rote.utils.atomic import atomic_write_bytes, atomic_write_text
 
-# Class ids of point_labels (the low 16 bits). Background classes first,
-# then the three object classes of the KITTI benchmark.
-POINT_CLASSES = {
-    0: "unlabeled",
-    1: "road",
-    2: "sidewalk",
-    3: "building",
-    4: "wall",
-    5: "pole",
-    6: "vegetation",
-    7: "terrain",
-    10: "Car",
-    11: "Pedestrian",
-    12: "Cyclist",
-}
+
+class PointClass(IntEnum):
+    """Class ids of point_labels (the low 16 bits): the one definition.
+    Background classes first, then the three object classes of the KITTI
+    benchmark."""
+
+    UNLABELED = 0
+    ROAD = 1
+    SIDEWALK = 2
+    BUILDING = 3
+    WALL = 4
+    POLE = 5
+    VEGETATION = 6
+    TERRAIN = 7
+    CAR = 10
+    PEDESTRIAN = 11
+    CYCLIST = 12
+
+    @property
+    def label(self) -> str:
+        """The name point_labels files and reports use: KITTI's for the
+        object classes ("Car"), lower case for the background ("road")."""
+        return self.name.capitalize() if self >= PointClass.CAR else self.name.lower()
+
+
+POINT_CLASSES = {int(c): c.label for c in PointClass}
 POINT_CLASS_IDS = {name: cid for cid, name in POINT_CLASSES.items()}
-OBJECT_POINT_CLASSES = (10, 11, 12)  # Car, Pedestrian, Cyclist
+OBJECT_POINT_CLASSES = (int(PointClass.CAR), int(PointClass.PEDESTRIAN), int(PointClass.CYCLIST))
 
 
 # No LiDAR return is 10 km from its sensor: a larger coordinate in a scan

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rote.data.kitti import PointClass as PC
 from rote.sim import objects as obj
 from rote.sim.presets import TownSpec
 
@@ -41,9 +42,11 @@ __all__ = [
     "seeded_rng",
 ]
 
-# Point classes (see rote.data.POINT_CLASSES).
-ROAD, SIDEWALK, BUILDING, WALL, POLE, VEGETATION, TERRAIN = 1, 2, 3, 4, 5, 6, 7
-CAR, PEDESTRIAN, CYCLIST = 10, 11, 12
+# Point classes, as plain ints for the label arrays (rote.data.PointClass).
+ROAD, SIDEWALK, BUILDING, WALL, POLE, VEGETATION, TERRAIN = (
+    int(c) for c in (PC.ROAD, PC.SIDEWALK, PC.BUILDING, PC.WALL, PC.POLE, PC.VEGETATION, PC.TERRAIN)
+)
+CAR, PEDESTRIAN, CYCLIST = int(PC.CAR), int(PC.PEDESTRIAN), int(PC.CYCLIST)
 CLASS_NAMES = {CAR: "Car", PEDESTRIAN: "Pedestrian", CYCLIST: "Cyclist"}
 
 # LiDAR reflectivity per class (objects draw their own around these).
