@@ -421,6 +421,34 @@ def test_refine_options_and_missing_ppscore(world):
         refine([dict(dets[0], frame_id="999999")], ds, progress=False)
 
 
+def test_refine_takes_its_settings_as_options(world):
+    from rote.method.refine import RefineOptions
+
+    ds, dets = world
+    kw = dict(order="sequential", assignment="first", beta=0.5, percentile=30, chunk_size=9, workers=1)
+    by_kw = refine(dets, ds, progress=False, **kw)
+    opts = RefineOptions(progress=False, **kw)
+    by_opts = refine(dets, ds, options=opts)
+    assert pickle.dumps(list(by_opts)) == pickle.dumps(list(by_kw))
+    assert by_opts.report.settings == by_kw.report.settings and by_opts.report.quality == by_kw.report.quality
+    # Keyword arguments given with options replace its values.
+    both = refine(dets, ds, options=opts, order="reference", percentile=20, beta=0.333)
+    plain = refine(dets, ds, assignment="first", chunk_size=9, workers=1, progress=False)
+    assert pickle.dumps(list(both)) == pickle.dumps(list(plain))
+    # Checked once, when made; normalised.
+    assert (opts.percentile, opts.beta, RefineOptions(fbf=0).fbf) == (30.0, 0.5, False)
+    with pytest.raises(ValueError, match="order must be one of 'reference', 'sequential', got 'x'"):
+        RefineOptions(order="x")
+    with pytest.raises(ValueError, match="percentile must be in"):
+        refine(dets, ds, options=opts, percentile=101)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'betta'"):
+        refine(dets, ds, betta=0.5)
+    with pytest.raises(TypeError, match="options must be a RefineOptions, got dict"):
+        refine(dets, ds, options={"beta": 0.5})
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        opts.beta = 1.0
+
+
 def test_refine_bad_ppscore_file_and_resume(world, tmp_path):
     import shutil
 

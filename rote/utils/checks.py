@@ -66,6 +66,13 @@ def as_finite(value, name: str) -> float:
     return f
 
 
+def as_choice(value, allowed, name: str):
+    """`value` if it is one of `allowed`, or a ValueError naming `name` and the choices."""
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
+    return value
+
+
 def as_positive_number(value, name: str) -> float:
     """`value` (an int or float, not a bool or a string) as a positive
     finite float, or a ValueError naming `name`."""
