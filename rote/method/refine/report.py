@@ -18,14 +18,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from rote.eval.kitti import OVERLAPS as KITTI_OVERLAPS
 from rote.geometry.boxes import iou_3d, iou_bev
 
 __all__ = ["OVERLAPS", "RefineReport", "PseudoLabels"]
 
-# IoU thresholds of the pseudo-label quality report: KITTI's 3D / BEV sets.
-STRICT = {"car": 0.7, "pedestrian": 0.5, "cyclist": 0.5, "van": 0.7, "truck": 0.7, "person_sitting": 0.5}
-LOOSE = {"car": 0.5, "pedestrian": 0.25, "cyclist": 0.25, "van": 0.5, "truck": 0.5, "person_sitting": 0.25}
-OVERLAPS = {"strict": STRICT, "loose": LOOSE}
+# IoU thresholds of the pseudo-label quality report: KITTI's 3D / BEV sets
+# (the same for both metrics), defined once in rote.eval.kitti.
+OVERLAPS = {overlap: KITTI_OVERLAPS[overlap]["3d"] for overlap in ("strict", "loose")}
+LOOSE = OVERLAPS["loose"]
 MIN_IOU = min(LOOSE.values())
 
 
