@@ -178,8 +178,175 @@ def run_ppscore_job(
     pool by default, ``"ray"`` for a Ray cluster whose workers see the
     dataset at the same path, ``"serial"``); map mode shares one in-memory
     index between threads of this process and takes no backend."""
-    from rote.utils.checks import as_radius, as_threads
+    mode, radius_rule = _checked_mode(mode, radius_rule, backend, backend_options)
+    radius, match_distance, horizon, step = _checked_sizes(radius, match_distance, horizon, step, num_threads, output)
+    t0 = time.perf_counter()
+    ds = KittiDataset(root, split)
+    ctx = _Context(ds, match_distance)
+    frames = _selected_frames(ds, ctx, frames, split)
+    if mode == "authors":
+        from rote.method.authors_format import pick_rule
 
+        rule = pick_rule(ctx.travs, rule)
+    job = _Job(
+        ctx=ctx,
+        frames=frames,
+        out=ds.data_dir / output,
+        split=split,
+        mode=mode,
+        radius=radius,
+        radius_rule=radius_rule,
+        match_distance=match_distance,
+        horizon=horizon,
+        step=step,
+        workers=workers,
+        num_threads=num_threads,
+        progress=progress,
+        backend=backend,
+        backend_options=backend_options,
+        rule=rule,
+        neighbours=neighbours,
+        started=t0,
+    )
+    # One run at a time per output folder (a second one is refused).
+    with folder_lock(job.out):
+        _check_settings(job.out, job.params())
+        if mode == "authors":
+            result = _run_authors_mode(job)
+        else:
+            if radius_rule == "le":
+                from rote.method.authors_format import effective_radius
+
+                job.radius = effective_radius(job.radius, "le")
+            result = _run_scans(job)
+        if report and ds.has("point_labels"):
+            _write_report(result, ds, output, job.radius)
+        return result
+
+
+@dataclass
+class _Job:
+    """A PP-score job's checked settings and its dataset."""
+
+    ctx: _Context
+    frames: list  # frame ids to score
+    out: Path  # the output folder inside the dataset
+    split: str | None
+    mode: str  # "map", "window" or "authors"
+    radius: float
+    radius_rule: str
+    match_distance: float
+    horizon: float
+    step: float
+    workers: int | None
+    num_threads: int | None
+    progress: bool
+    backend: str | None
+    backend_options: dict | None
+    rule: str
+    neighbours: object
+    started: float  # time.perf_counter() when the job started
+
+    def params(self) -> dict:
+        """The settings that params.json records (a rerun with others is refused)."""
+        params = {"mode": self.mode, "radius": self.radius, "match_distance": self.match_distance}
+        if self.mode == "window":
+            params.update(horizon=self.horizon, step=self.step)
+        if self.radius_rule != "lt":
+            params.update(radius_rule=self.radius_rule)
+        if self.mode == "authors":
+            params.update(rule=self.rule, neighbours=None if self.neighbours is None else str(self.neighbours))
+        return params
+
+
+def _run_authors_mode(job: _Job) -> JobResult:
+    """Authors mode: the neighbour scans as the authors' code picks them (rote.method.authors_format)."""
+    from rote.data.importers import read_neighbours
+    from rote.method.authors_format import run_authors
+
+    res, scored, dropped = run_authors(
+        job.ctx,
+        job.frames,
+        job.out,
+        rule=job.rule,
+        radius=job.radius,
+        radius_rule=job.radius_rule,
+        match_distance=job.match_distance,
+        workers=job.workers,
+        num_threads=job.num_threads,
+        neighbours=None if job.neighbours is None else read_neighbours(job.neighbours),
+        progress=job.progress,
+    )
+    return JobResult(job.out, job.mode, scored, res.ran, dropped, time.perf_counter() - job.started)
+
+
+def _run_scans(job: _Job) -> JobResult:
+    """Map and window mode: plan every scan, drop those with fewer than 2
+    other traversals near, and score the rest that have no score file yet."""
+    plans = [job.ctx.plan(f) for f in job.frames]
+    dropped = [p.frame_id for p in plans if len(p.others) < 2]
+    usable = [p for p in plans if len(p.others) >= 2]
+    if not usable:
+        raise ValueError(
+            f"no scan has 2 other traversals with a pose within {job.match_distance} m; are the poses of "
+            "all traversals in one world frame (and is --match-distance large enough)?"
+        )
+    tasks = [Task(p.frame_id, (p,), [job.out / f"{p.frame_id}.npy"]) for p in usable]
+    timings = {}
+    todo = [t for t in tasks if not t.done()]
+    if job.mode == "map":
+        if todo:
+            res = _run_map(
+                job.ctx, tasks, todo, job.out, job.radius, job.workers, job.num_threads, job.progress, timings
+            )
+        else:
+            res = run_batch(lambda p: 0, tasks, workers=1, progress=False)
+    else:
+        res = _run_window(job, tasks, todo, timings)
+    scored = [t.key for t in tasks]
+    seconds = time.perf_counter() - job.started
+    return JobResult(job.out, job.mode, scored, res.ran, dropped, seconds, timings, nodes=res.nodes)
+
+
+def _run_window(job: _Job, tasks: list, todo: list, timings: dict):
+    """Window mode: each scan on a batch backend, against frames re-aggregated for it."""
+    ds = job.ctx.ds
+    workers = job.workers
+    if workers is None and job.backend != "ray":  # Ray sizes itself: one worker per CPU of the cluster
+        workers = os.cpu_count() or 1
+    num_threads = job.num_threads
+    threads = num_threads if num_threads is not None else (1 if workers is None or workers > 1 else None)
+    tq = time.perf_counter()
+    # What a worker reads: checked on every node of a Ray cluster first.
+    inputs = [ds.root / "traversals.json", job.out] + ([ds.path("velodyne", todo[0].key)] if todo else [])
+    res = run_batch(
+        _reference_task,
+        tasks,
+        workers=workers,
+        initializer=_init_reference,
+        initargs=(
+            str(ds.root.resolve()),
+            job.split,
+            job.match_distance,
+            job.radius,
+            job.horizon,
+            job.step,
+            str(job.out.resolve()),
+            threads,
+        ),
+        desc="ppscore (reference)",
+        progress=job.progress,
+        backend=job.backend,
+        backend_options=job.backend_options,
+        inputs=inputs,
+    )
+    timings["query_s"] = time.perf_counter() - tq
+    return res
+
+
+def _checked_mode(mode: str, radius_rule: str | None, backend, backend_options) -> tuple:
+    """The mode by its current name ("reference" is "window") and the radius
+    rule it defaults to; refuses a backend the mode cannot run on."""
     if mode not in MODES:
         raise ValueError(f"unknown PP-score mode {mode!r}; choose one of {', '.join(MODES)}")
     mode = "window" if mode == "reference" else mode
@@ -192,6 +359,14 @@ def run_ppscore_job(
             "map mode runs in this process (one shared index, scans on threads); "
             "use --mode window to run on another backend such as a Ray cluster"
         )
+    return mode, radius_rule
+
+
+def _checked_sizes(radius, match_distance, horizon, step, num_threads, output) -> tuple:
+    """(radius, match_distance, horizon, step) as checked floats; refuses a bad
+    thread count or an output that is not a plain folder name."""
+    from rote.utils.checks import as_radius, as_threads
+
     radius = as_radius(radius)
     match_distance = as_radius(match_distance, "match_distance")
     horizon = as_radius(horizon, "horizon")
@@ -199,9 +374,13 @@ def run_ppscore_job(
     as_threads(num_threads)
     if not str(output) or Path(str(output)).name != str(output):
         raise ValueError(f"output must be a plain folder name inside the dataset, got {output!r}")
-    t0 = time.perf_counter()
-    ds = KittiDataset(root, split)
-    ctx = _Context(ds, match_distance)
+    return radius, match_distance, horizon, step
+
+
+def _selected_frames(ds: KittiDataset, ctx: _Context, frames, split: str | None) -> list:
+    """The frame ids to score: `frames` (each checked to be a scan of the
+    selection and of traversals.json), else every scan of the selection
+    that traversals.json holds."""
     known = set(ctx.travs.frames)
     if frames is not None:
         frames = [str(f) for f in frames]
@@ -215,100 +394,14 @@ def run_ppscore_job(
         frames = [f for f in ds.frame_ids if f in known]
     if not frames:
         raise ValueError(f"no scan of split {split!r} is in traversals.json")
-    out = ds.data_dir / output
-    params = {"mode": mode, "radius": radius, "match_distance": match_distance}
-    if mode == "window":
-        params.update(horizon=horizon, step=step)
-    if radius_rule != "lt":
-        params.update(radius_rule=radius_rule)
-    if mode == "authors":
-        from rote.method.authors_format import pick_rule
+    return frames
 
-        rule = pick_rule(ctx.travs, rule)
-        params.update(rule=rule, neighbours=None if neighbours is None else str(neighbours))
-    # One run at a time per output folder (a second one is refused).
-    with folder_lock(out):
-        _check_settings(out, params)
 
-        if mode == "authors":
-            from rote.data.importers import read_neighbours
-            from rote.method.authors_format import run_authors
-
-            res, scored, dropped = run_authors(
-                ctx,
-                frames,
-                out,
-                rule=rule,
-                radius=radius,
-                radius_rule=radius_rule,
-                match_distance=match_distance,
-                workers=workers,
-                num_threads=num_threads,
-                neighbours=None if neighbours is None else read_neighbours(neighbours),
-                progress=progress,
-            )
-            result = JobResult(out, mode, scored, res.ran, dropped, time.perf_counter() - t0)
-            if report and ds.has("point_labels"):
-                result.report = score_report(ds, scored, output=output)
-                result.report.update(mode=mode, radius=radius, scans=len(scored), dropped=len(dropped))
-                atomic_write_text(out / "report.json", json.dumps(result.report, indent=1) + "\n")
-            return result
-        if radius_rule == "le":
-            from rote.method.authors_format import effective_radius
-
-            radius = effective_radius(radius, "le")
-        plans = [ctx.plan(f) for f in frames]
-        dropped = [p.frame_id for p in plans if len(p.others) < 2]
-        usable = [p for p in plans if len(p.others) >= 2]
-        if not usable:
-            raise ValueError(
-                f"no scan has 2 other traversals with a pose within {match_distance} m; are the poses of "
-                "all traversals in one world frame (and is --match-distance large enough)?"
-            )
-        tasks = [Task(p.frame_id, (p,), [out / f"{p.frame_id}.npy"]) for p in usable]
-        timings = {}
-        todo = [t for t in tasks if not t.done()]
-        if mode == "map":
-            if todo:
-                res = _run_map(ctx, tasks, todo, out, radius, workers, num_threads, progress, timings)
-            else:
-                res = run_batch(lambda p: 0, tasks, workers=1, progress=False)
-        else:
-            if workers is None and backend != "ray":  # Ray sizes itself: one worker per CPU of the cluster
-                workers = os.cpu_count() or 1
-            threads = num_threads if num_threads is not None else (1 if workers is None or workers > 1 else None)
-            tq = time.perf_counter()
-            # What a worker reads: checked on every node of a Ray cluster first.
-            inputs = [ds.root / "traversals.json", out] + ([ds.path("velodyne", todo[0].key)] if todo else [])
-            res = run_batch(
-                _reference_task,
-                tasks,
-                workers=workers,
-                initializer=_init_reference,
-                initargs=(
-                    str(ds.root.resolve()),
-                    split,
-                    match_distance,
-                    radius,
-                    horizon,
-                    step,
-                    str(out.resolve()),
-                    threads,
-                ),
-                desc="ppscore (reference)",
-                progress=progress,
-                backend=backend,
-                backend_options=backend_options,
-                inputs=inputs,
-            )
-            timings["query_s"] = time.perf_counter() - tq
-        scored = [t.key for t in tasks]
-        result = JobResult(out, mode, scored, res.ran, dropped, time.perf_counter() - t0, timings, nodes=res.nodes)
-        if report and ds.has("point_labels"):
-            result.report = score_report(ds, scored, output=output)
-            result.report.update(mode=mode, radius=radius, scans=len(scored), dropped=len(dropped))
-            atomic_write_text(out / "report.json", json.dumps(result.report, indent=1) + "\n")
-        return result
+def _write_report(result: JobResult, ds: KittiDataset, output: str, radius: float) -> None:
+    """Attach the AUROC report of the scored scans to `result` and write it as report.json."""
+    result.report = score_report(ds, result.scored, output=output)
+    result.report.update(mode=result.mode, radius=radius, scans=len(result.scored), dropped=len(result.dropped))
+    atomic_write_text(result.output / "report.json", json.dumps(result.report, indent=1) + "\n")
 
 
 # --------------------------------------------------------------------------- map mode
@@ -522,6 +615,14 @@ def instance_groups(ds: KittiDataset) -> dict:
     return {"groups": groups, "persistent": persistent}
 
 
+# Point classes of the objects the report scores, id -> name.
+_OBJECT_NAMES = {
+    POINT_CLASS_IDS["Car"]: "Car",
+    POINT_CLASS_IDS["Pedestrian"]: "Pedestrian",
+    POINT_CLASS_IDS["Cyclist"]: "Cyclist",
+}
+
+
 def score_report(
     ds: KittiDataset, frames, *, output: str = "ppscore", max_points: int = 4_000_000, seed: int = 0
 ) -> dict:
@@ -532,8 +633,15 @@ def score_report(
     on their own ("Car:persistent") and left out of "mobile": no
     persistency prior can find them. For speed, at most `max_points` points
     (an even random sample) enter each AUROC."""
-    car, ped, cyc = POINT_CLASS_IDS["Car"], POINT_CLASS_IDS["Pedestrian"], POINT_CLASS_IDS["Cyclist"]
-    names = {car: "Car", ped: "Pedestrian", cyc: "Cyclist"}
+    tau, cat, cat_ids, total = _sampled_categories(ds, frames, output, max_points, seed)
+    return _auroc_table(tau, cat, {v: k for k, v in cat_ids.items()}, total)
+
+
+def _sampled_categories(ds: KittiDataset, frames, output: str, max_points: int, seed: int) -> tuple:
+    """(tau, category code, category name -> code, total points) of the
+    scans' points, at most `max_points` of them (an even random sample).
+    Code 0 is background, -1 neither; the others number the categories in
+    the order they are met."""
     info = instance_groups(ds)
     taus, cats = [], []
     cat_ids = {"background": 0}
@@ -550,20 +658,7 @@ def score_report(
             raise ValueError(f"{ds.path(output, f)} has {len(tau)} scores for {len(cls)} points")
         t, _ = ds.traversals.locate(f) if ds.traversals is not None else (None, None)
         group = info["groups"][t] if t is not None and t < len(info["groups"]) else {}
-        cat = np.full(len(cls), -1, np.int32)  # -1: neither (unlabeled)
-        cat[(cls > 0) & (cls < car)] = 0
-        obj = np.isin(cls, list(names))
-        if obj.any():
-            pair = (cls[obj].astype(np.int64) << 16) | inst[obj]
-            uniq, inv = np.unique(pair, return_inverse=True)
-            codes = np.empty(len(uniq), np.int32)
-            for j, pk in enumerate(uniq.tolist()):
-                ci, ii = pk >> 16, pk & 0xFFFF
-                key = group.get(ii)
-                if key is None:
-                    key = f"{names[ci]}:persistent" if ii in info["persistent"] and ci == car else names[ci]
-                codes[j] = cat_ids.setdefault(key, len(cat_ids))
-            cat[obj] = codes[inv.ravel()]
+        cat = _scan_categories(cls, inst, group, info["persistent"], cat_ids)
         if keep is not None:
             mine = keep[np.searchsorted(keep, start) : np.searchsorted(keep, start + len(tau))] - start
             tau, cat = tau[mine], cat[mine]
@@ -572,7 +667,35 @@ def score_report(
         cats.append(cat)
     tau = np.concatenate(taus) if taus else np.zeros(0, np.float32)
     cat = np.concatenate(cats) if cats else np.zeros(0, np.int32)
-    code_name = {v: k for k, v in cat_ids.items()}
+    return tau, cat, cat_ids, total
+
+
+def _scan_categories(cls: np.ndarray, inst: np.ndarray, group: dict, persistent: set, cat_ids: dict) -> np.ndarray:
+    """Category code of each point of a scan: 0 background, -1 unlabeled,
+    else its object's kind from `group` (instance id -> "Car:moving", ...)
+    or its class; codes of new kinds are added to `cat_ids`."""
+    car = POINT_CLASS_IDS["Car"]
+    cat = np.full(len(cls), -1, np.int32)  # -1: neither (unlabeled)
+    cat[(cls > 0) & (cls < car)] = 0
+    obj = np.isin(cls, list(_OBJECT_NAMES))
+    if obj.any():
+        pair = (cls[obj].astype(np.int64) << 16) | inst[obj]
+        uniq, inv = np.unique(pair, return_inverse=True)
+        codes = np.empty(len(uniq), np.int32)
+        for j, pk in enumerate(uniq.tolist()):
+            ci, ii = pk >> 16, pk & 0xFFFF
+            key = group.get(ii)
+            if key is None:
+                key = f"{_OBJECT_NAMES[ci]}:persistent" if ii in persistent and ci == car else _OBJECT_NAMES[ci]
+            codes[j] = cat_ids.setdefault(key, len(cat_ids))
+        cat[obj] = codes[inv.ravel()]
+    return cat
+
+
+def _auroc_table(tau: np.ndarray, cat: np.ndarray, code_name: dict, total: int) -> dict:
+    """The report: each category's points, mean tau and AUROC against the
+    background; each class over its kinds but persistent; "mobile" over all
+    kinds but persistent."""
     bg = cat == 0
     out = {
         "points": int(len(tau)),
@@ -600,7 +723,7 @@ def score_report(
         if not name.endswith(":persistent"):
             mobile |= m
     # Per class over all its kinds except persistent.
-    for cname in names.values():
+    for cname in _OBJECT_NAMES.values():
         m = np.zeros(len(cat), bool)
         for code, name in code_name.items():
             if name.split(":")[0] == cname and not name.endswith(":persistent") and code != 0:

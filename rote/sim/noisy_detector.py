@@ -78,22 +78,22 @@ class NoisyDetector:
         with ``label_2``, ``calib`` and ``point_labels``)."""
         fid = ds._fid(frame_id)
         rng = np.random.default_rng(np.random.SeedSequence([int(self.seed), zlib.crc32(fid.encode())]))
-        pts = ds.points(fid)[:, :3]
-        cls, inst = ds.point_labels(fid)
-        if len(cls) != len(pts):
-            raise ValueError(f"{ds.path('point_labels', fid)}: {len(cls)} labels for {len(pts)} points")
-        calib = ds.calib(fid)
-        gt, gt_names = ds.boxes(fid, classes=("Car", "Pedestrian", "Cyclist"))
-        persistent = _persistent_ids(ds)
-        width, height = _image_size(ds)
-        in_view = _in_view(pts, calib, width, height) & (np.hypot(pts[:, 0], pts[:, 1]) < self.max_range)
-        ground = _ground_z(pts, cls)
+        scan = _read_scan(ds, fid, self.max_range)
+        found = _Detections()
+        # The random draws come in this order: true objects, static structures, road.
+        self._true_objects(rng, scan, found)
+        self._static_false_positives(rng, scan, found)
+        self._road_false_positives(rng, scan, found)
+        return found.as_openpcdet(fid, scan)
 
-        rows, names, scores, kinds, src = [], [], [], [], []
-        # ---- true objects
+    def _true_objects(self, rng, scan: _Scan, found: _Detections) -> None:
+        """Each ground-truth object found with a chance falling with range (and
+        with few points), its box jittered; persistent parked cars may bring a
+        false positive of their own."""
+        gt, pts = scan.gt, scan.pts
         owner = points_in_boxes(pts, gt) if len(gt) else np.full(len(pts), -1, np.int32)
         npts = np.bincount(owner[owner >= 0], minlength=len(gt))
-        for j, (box, name) in enumerate(zip(gt, gt_names)):
+        for j, (box, name) in enumerate(zip(gt, scan.gt_names)):
             r = float(np.hypot(box[0], box[1]))
             if r > self.max_range:
                 continue
@@ -104,10 +104,10 @@ class NoisyDetector:
                 continue
             mine = owner == j
             is_persistent = (
-                bool(len(persistent))
+                bool(len(scan.persistent))
                 and name == "Car"
                 and mine.any()
-                and np.mean(np.isin(inst[mine], persistent) & (cls[mine] == 10)) > 0.5
+                and np.mean(np.isin(scan.inst[mine], scan.persistent) & (scan.cls[mine] == 10)) > 0.5
             )
             scale = 4.0 if rng.random() < self.poor_share else 1.0
             b = box.copy()
@@ -115,47 +115,29 @@ class NoisyDetector:
             b[2] += rng.normal(0, 0.05 * scale)
             b[3:6] *= np.exp(rng.normal(0, self.size_std * scale, 3))
             b[6] += rng.normal(0, self.heading_std * scale)
-            rows.append(b)
-            names.append(str(name))
-            scores.append(rng.beta(*self.tp_score))
-            kinds.append("tp_persistent" if is_persistent else "tp")
-            src.append(j)
+            found.add(b, str(name), rng.beta(*self.tp_score), "tp_persistent" if is_persistent else "tp", j)
             if is_persistent and rng.random() < self.fp_parked:
-                fp = box.copy()
-                if rng.random() < 0.5:  # a pedestrian or cyclist "seen" on the parked car's side
-                    cname = "Pedestrian" if rng.random() < 0.6 else "Cyclist"
-                    size = _size(gt, gt_names, cname)
-                    off = rng.uniform(-0.4, 0.4) * box[3]
-                    c, s = np.cos(box[6]), np.sin(box[6])
-                    fp = np.array(
-                        [box[0] + c * off, box[1] + s * off, ground + size[2] / 2, *size, rng.uniform(-np.pi, np.pi)]
-                    )
-                else:  # a car box displaced along the parked car by half its length
-                    cname = "Car"
-                    off = rng.choice([-1, 1]) * rng.uniform(0.45, 0.7) * box[3]
-                    fp[0] += np.cos(box[6]) * off
-                    fp[1] += np.sin(box[6]) * off
-                rows.append(fp)
-                names.append(cname)
-                scores.append(rng.beta(*self.fp_score))
-                kinds.append("fp_parked")
-                src.append(-1)
+                fp, cname = _parked_false_positive(rng, box, scan)
+                found.add(fp, cname, rng.beta(*self.fp_score), "fp_parked")
 
-        # ---- false positives on static structures and on empty road
-        centres = gt[:, :2] if len(gt) else np.zeros((0, 2))
-        static = np.flatnonzero(in_view & np.isin(cls, STATIC_CLASSES))
+    def _static_false_positives(self, rng, scan: _Scan, found: _Detections) -> None:
+        """Boxes of any class on points of buildings, walls, poles and vegetation in view."""
+        pts, cls = scan.pts, scan.cls
+        static = np.flatnonzero(scan.in_view & np.isin(cls, STATIC_CLASSES))
         for _ in range(rng.poisson(self.fp_static) if len(static) else 0):
             q = pts[static[rng.integers(len(static))]]
             cname = _pick_class(rng, self.class_mix)
-            size = _size(gt, gt_names, cname)
+            size = _size(scan.gt, scan.gt_names, cname)
             heading = rng.uniform(-np.pi, np.pi)
-            g = _ground_z(pts, cls, near=q[:2], default=ground)
-            rows.append(np.array([q[0], q[1], g + size[2] / 2, *size, heading]))
-            names.append(cname)
-            scores.append(rng.beta(*self.fp_score))
-            kinds.append("fp_static")
-            src.append(-1)
-        road = np.flatnonzero(in_view & (cls == ROAD_CLASS))
+            g = _ground_z(pts, cls, near=q[:2], default=scan.ground)
+            box = np.array([q[0], q[1], g + size[2] / 2, *size, heading])
+            found.add(box, cname, rng.beta(*self.fp_score), "fp_static")
+
+    def _road_false_positives(self, rng, scan: _Scan, found: _Detections) -> None:
+        """Car boxes on road points in view, away from every object."""
+        pts, cls, gt = scan.pts, scan.cls, scan.gt
+        centres = gt[:, :2] if len(gt) else np.zeros((0, 2))
+        road = np.flatnonzero(scan.in_view & (cls == ROAD_CLASS))
         if len(road) and len(centres):
             far = np.min(np.hypot(pts[road, 0:1] - centres[:, 0], pts[road, 1:2] - centres[:, 1]), axis=1) > 5.0
             road = road[far]
@@ -164,31 +146,10 @@ class NoisyDetector:
             q = pts[road[rng.integers(len(road))]]
             if len(objects) and np.min(np.hypot(objects[:, 0] - q[0], objects[:, 1] - q[1])) < 3.0:
                 continue
-            size = _size(gt, gt_names, "Car")
-            rows.append(np.array([q[0], q[1], q[2] + size[2] / 2, *size, rng.uniform(-np.pi, np.pi)]))
-            names.append("Car")
-            scores.append(rng.beta(*self.fp_score))
-            kinds.append("fp_road")
-            src.append(-1)
-
-        boxes = np.array(rows, np.float64).reshape(-1, 7)
-        boxes[:, 6] = (boxes[:, 6] + np.pi) % (2 * np.pi) - np.pi
-        scores = np.array(scores, np.float64)
-        order = np.argsort(-scores, kind="stable")  # detectors emit boxes by descending score
-        boxes, scores = boxes[order], scores[order]
-        names = np.array(names, dtype="<U10")[order] if names else np.zeros(0, "<U10")
-        kinds = np.array(kinds, dtype="<U13")[order] if kinds else np.zeros(0, "<U13")
-        src = np.array(src, np.int64)[order] if src else np.zeros(0, np.int64)
-        det = {
-            "frame_id": fid,
-            "name": names,
-            "score": scores.astype(np.float32),
-            "boxes_lidar": boxes.astype(np.float32),
-        }
-        det.update(_camera_fields(boxes, calib, width, height))
-        det["sim_kind"] = kinds
-        det["sim_gt"] = src
-        return det
+            size = _size(gt, scan.gt_names, "Car")
+            heading = rng.uniform(-np.pi, np.pi)
+            box = np.array([q[0], q[1], q[2] + size[2] / 2, *size, heading])
+            found.add(box, "Car", rng.beta(*self.fp_score), "fp_road")
 
     def detect_all(self, ds, frame_ids=None, *, progress: bool = False) -> list:
         """Detections for `frame_ids` (default: every scan of `ds`)."""
@@ -199,6 +160,92 @@ class NoisyDetector:
 
 
 # --------------------------------------------------------------------------- helpers
+
+
+@dataclass
+class _Scan:
+    """What the detector reads of one scan: points, their labels, the ground truth."""
+
+    pts: np.ndarray  # (N, 3) x, y, z
+    cls: np.ndarray  # point class of each point
+    inst: np.ndarray  # instance id of each point
+    calib: object
+    gt: np.ndarray  # (M, 7) ground-truth boxes of Car, Pedestrian, Cyclist
+    gt_names: np.ndarray
+    persistent: np.ndarray  # instance ids of the parked cars there in every traversal
+    width: float  # image size
+    height: float
+    in_view: np.ndarray  # points in the camera image and within max_range
+    ground: float  # height of the road
+
+
+def _read_scan(ds, fid: str, max_range: float) -> _Scan:
+    pts = ds.points(fid)[:, :3]
+    cls, inst = ds.point_labels(fid)
+    if len(cls) != len(pts):
+        raise ValueError(f"{ds.path('point_labels', fid)}: {len(cls)} labels for {len(pts)} points")
+    calib = ds.calib(fid)
+    gt, gt_names = ds.boxes(fid, classes=("Car", "Pedestrian", "Cyclist"))
+    persistent = _persistent_ids(ds)
+    width, height = _image_size(ds)
+    in_view = _in_view(pts, calib, width, height) & (np.hypot(pts[:, 0], pts[:, 1]) < max_range)
+    ground = _ground_z(pts, cls)
+    return _Scan(pts, cls, inst, calib, gt, gt_names, persistent, width, height, in_view, ground)
+
+
+class _Detections:
+    """Detections as they are made, one list per field."""
+
+    def __init__(self):
+        self.rows, self.names, self.scores, self.kinds, self.src = [], [], [], [], []
+
+    def add(self, box, name: str, score: float, kind: str, gt: int = -1) -> None:
+        self.rows.append(box)
+        self.names.append(name)
+        self.scores.append(score)
+        self.kinds.append(kind)
+        self.src.append(gt)
+
+    def as_openpcdet(self, fid: str, scan: _Scan) -> dict:
+        """The detections as OpenPCDet emits them, by descending score, with
+        the camera fields and the simulator's sim_kind and sim_gt."""
+        boxes = np.array(self.rows, np.float64).reshape(-1, 7)
+        boxes[:, 6] = (boxes[:, 6] + np.pi) % (2 * np.pi) - np.pi
+        scores = np.array(self.scores, np.float64)
+        order = np.argsort(-scores, kind="stable")  # detectors emit boxes by descending score
+        boxes, scores = boxes[order], scores[order]
+        names = np.array(self.names, dtype="<U10")[order] if self.names else np.zeros(0, "<U10")
+        kinds = np.array(self.kinds, dtype="<U13")[order] if self.kinds else np.zeros(0, "<U13")
+        src = np.array(self.src, np.int64)[order] if self.src else np.zeros(0, np.int64)
+        det = {
+            "frame_id": fid,
+            "name": names,
+            "score": scores.astype(np.float32),
+            "boxes_lidar": boxes.astype(np.float32),
+        }
+        det.update(_camera_fields(boxes, scan.calib, scan.width, scan.height))
+        det["sim_kind"] = kinds
+        det["sim_gt"] = src
+        return det
+
+
+def _parked_false_positive(rng, box: np.ndarray, scan: _Scan) -> tuple:
+    """(box, class) of a false positive on a persistent parked car: a
+    pedestrian or cyclist at its side, or a car box displaced along it."""
+    fp = box.copy()
+    if rng.random() < 0.5:  # a pedestrian or cyclist "seen" on the parked car's side
+        cname = "Pedestrian" if rng.random() < 0.6 else "Cyclist"
+        size = _size(scan.gt, scan.gt_names, cname)
+        off = rng.uniform(-0.4, 0.4) * box[3]
+        c, s = np.cos(box[6]), np.sin(box[6])
+        heading = rng.uniform(-np.pi, np.pi)
+        fp = np.array([box[0] + c * off, box[1] + s * off, scan.ground + size[2] / 2, *size, heading])
+    else:  # a car box displaced along the parked car by half its length
+        cname = "Car"
+        off = rng.choice([-1, 1]) * rng.uniform(0.45, 0.7) * box[3]
+        fp[0] += np.cos(box[6]) * off
+        fp[1] += np.sin(box[6]) * off
+    return fp, cname
 
 
 def _persistent_ids(ds) -> np.ndarray:

@@ -10,6 +10,7 @@ scan), so the files are byte-identical whatever the number of workers.
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -106,7 +107,7 @@ class ScanSimulator:
             )
         dirs = self.lidar.directions(plan.azimuth_phase[k])
         hits = self.lidar.cast(layers, pose, dirs, self.nthreads)
-        rng = seeded_rng(self.world.seed, self.world._city, 2, t, k)
+        rng = seeded_rng(self.world.seed, self.world.city, 2, t, k)
         scan = self.lidar.measure(hits, dirs, rng)
 
         # Everything that could get a label: road users of this instant and
@@ -299,9 +300,24 @@ def simulate(
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     root = Path(out)
+    info = generator_info(preset, seed)
+    _check_out_folder(root, info)
+
+    t0 = time.perf_counter()
+    world = World(preset, seed)
+    plans = [world.traversal(t) for t in range(preset.traversals)]
+    frames = plan_frames(world, plans)
+    root.mkdir(parents=True, exist_ok=True)
+    _write_layout(root, world, plans, frames, info)
+    result = _write_scans(root, frames, preset, seed, workers, progress)
+    return SimulationResult(root, len(frames), len(result.ran), len(result.skipped), time.perf_counter() - t0)
+
+
+def _check_out_folder(root: Path, info: dict) -> None:
+    """Refuses an output that is a file, a rote simulate output of other
+    settings (`info` is generator_info's), or a folder holding anything else."""
     if root.exists() and not root.is_dir():
         raise ValueError(f"{root} exists and is not a folder; choose another --out")
-    info = generator_info(preset, seed)
     meta = root / "traversals.json"
     if meta.exists():
         old = read_traversals(meta).extra.get("generator")
@@ -314,27 +330,25 @@ def simulate(
     elif root.exists() and any(p.name != LOCK_NAME for p in root.iterdir()):
         raise ValueError(f"{root} exists and is not empty (and is not a rote simulate output); choose another --out")
 
-    t0 = time.perf_counter()
-    world = World(preset, seed)
-    plans = [world.traversal(t) for t in range(preset.traversals)]
-    frames = plan_frames(world, plans)
+
+def _write_layout(root: Path, world: World, plans: list, frames: list, info: dict) -> None:
+    """traversals.json (with what the simulator knows of each instance) and the ImageSets splits."""
     travs = []
-    for t in range(preset.traversals):
+    for t in range(world.preset.traversals):
         mine = [f for f in frames if f[1] == t]
         travs.append(Traversal(str(t), [f[0] for f in mine], np.array([f[3] for f in mine])))
     # Which instance ids are which kind of object, per traversal.
     instances = []
-    for t in range(preset.traversals):
-        m = plans[t].movers
+    for plan in plans:
+        m = plan.movers
         by_cat = {}
         for inst, cat, cls in zip(m.instance.tolist(), m.category, m.cls.tolist()):
             by_cat.setdefault(f"{CLASS_NAMES[cls]}:{cat}", []).append(inst)
         instances.append(by_cat)
     persistent = [c.instance for c in world.persistent]
-    root.mkdir(parents=True, exist_ok=True)
     # traversals.json first: it is what lets a resumed run recognise the folder as its own.
     write_traversals(
-        meta,
+        root / "traversals.json",
         travs,
         generator=info,
         persistent_instances=persistent,
@@ -344,16 +358,17 @@ def simulate(
     for name, ids in splits(world, frames).items():
         atomic_write_text(root / "ImageSets" / f"{name}.txt", "".join(f"{i}\n" for i in ids))
 
+
+def _write_scans(root: Path, frames: list, preset: Preset, seed: int, workers: int | None, progress: bool):
+    """Render and write every scan without all its files, one batch task each."""
     tasks = [
         Task(fid, (str(root), fid, t, k), [root / d / f"{fid}{ext}" for d, ext in FILES]) for fid, t, k, _, _ in frames
     ]
     if workers is None:
-        import os
-
         workers = min(os.cpu_count() or 1, 8)
     # With several worker processes each casts rays on one thread; alone, on all.
     nthreads = 1 if workers > 1 else 0
-    result = run_batch(
+    return run_batch(
         _write_scan,
         tasks,
         workers=workers,
@@ -362,4 +377,3 @@ def simulate(
         desc=f"simulate {preset.name}",
         progress=progress,
     )
-    return SimulationResult(root, len(frames), len(result.ran), len(result.skipped), time.perf_counter() - t0)

@@ -18,6 +18,28 @@ def register(subparsers) -> None:
         "it reports the AUROC of 1 - PP-score for mobile objects vs. background.",
     )
     p.add_argument("dataset", nargs="?", help="dataset folder (KITTI layout)")
+    # The groups in the order --help lists the options.
+    _add_mode_options(p)
+    _add_dataset_options(p)
+    _add_window_options(p)
+    add_backend_arguments(
+        p, workers_help="scans in parallel: threads in map mode, workers in reference mode (default: CPU count)"
+    )
+    _add_display_options(p)
+    _add_example_options(p)
+    p.add_argument("--radius", type=float, default=0.3, help="neighbourhood radius in metres (default 0.3)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--num-threads",
+        type=int,
+        default=None,
+        help="threads per C++ call (default: 1 per scan worker; --example: every core)",
+    )
+    p.set_defaults(func=run)
+
+
+def _add_mode_options(p) -> None:
+    """Which frames a scan is counted against, and how neighbours are counted."""
     p.add_argument(
         "--mode",
         choices=("map", "window", "authors", "reference"),
@@ -47,6 +69,10 @@ def register(subparsers) -> None:
         help="authors mode: the neighbour scans of each frame from FILE (neighbours.json, e.g. from "
         "`rote import lyft-kitti --idx-info`) instead of the rule",
     )
+
+
+def _add_dataset_options(p) -> None:
+    """Which scans are scored and where the scores go."""
     p.add_argument(
         "--export",
         nargs=2,
@@ -57,6 +83,10 @@ def register(subparsers) -> None:
     )
     p.add_argument("--split", default=None, help="only the scans of ImageSets/SPLIT.txt (default: every scan)")
     p.add_argument("--output", default="ppscore", help="folder name inside the dataset (default ppscore)")
+
+
+def _add_window_options(p) -> None:
+    """Which other traversals count for a scan, and window mode's frames."""
     p.add_argument(
         "--match-distance",
         type=float,
@@ -65,9 +95,10 @@ def register(subparsers) -> None:
     )
     p.add_argument("--horizon", type=float, default=70.0, help="reference mode: metres ahead (default 70)")
     p.add_argument("--step", type=float, default=2.0, help="reference mode: one frame every STEP metres (default 2)")
-    add_backend_arguments(
-        p, workers_help="scans in parallel: threads in map mode, workers in reference mode (default: CPU count)"
-    )
+
+
+def _add_display_options(p) -> None:
+    """The picture of one scan and the progress bars."""
     p.add_argument(
         "--plot",
         metavar="DIR",
@@ -76,21 +107,16 @@ def register(subparsers) -> None:
     )
     p.add_argument("--plot-frame", default=None, help="frame id to plot (default: a busy scan of the first traversal)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _add_example_options(p) -> None:
+    """--example: a synthetic street instead of a dataset."""
     p.add_argument(
         "--example",
         action="store_true",
         help="run on a small synthetic street made on the fly (3 traversals, cars in one)",
     )
     p.add_argument("--out", default="rote-out", help="output folder for the example's picture (default: rote-out)")
-    p.add_argument("--radius", type=float, default=0.3, help="neighbourhood radius in metres (default 0.3)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument(
-        "--num-threads",
-        type=int,
-        default=None,
-        help="threads per C++ call (default: 1 per scan worker; --example: every core)",
-    )
-    p.set_defaults(func=run)
 
 
 def run(args) -> int:
