@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rote.data.kitti import OBJECT_POINT_CLASSES, PointClass
 from rote.geometry.boxes import box_corners, points_in_boxes
 
 __all__ = ["NoisyDetector", "DEFAULT_SIZES"]
@@ -33,9 +34,10 @@ __all__ = ["NoisyDetector", "DEFAULT_SIZES"]
 # Box sizes (dx = length, dy = width, dz = height) for false positives when
 # a scan has no ground truth of the class to copy from.
 DEFAULT_SIZES = {"Car": (4.5, 1.85, 1.65), "Pedestrian": (0.8, 0.75, 1.75), "Cyclist": (1.75, 0.65, 1.72)}
-STATIC_CLASSES = (3, 4, 5, 6)  # building, wall, pole, vegetation (rote.data.POINT_CLASSES)
-ROAD_CLASS = 1
-OBJECT_CLASSES = (10, 11, 12)
+STATIC_CLASSES = tuple(int(c) for c in (PointClass.BUILDING, PointClass.WALL, PointClass.POLE, PointClass.VEGETATION))
+ROAD_CLASS = int(PointClass.ROAD)
+SIDEWALK_CLASS = int(PointClass.SIDEWALK)
+OBJECT_CLASSES = OBJECT_POINT_CLASSES
 
 
 @dataclass
@@ -273,7 +275,7 @@ def _in_view(pts, calib, width, height) -> np.ndarray:
 
 
 def _ground_z(pts, cls, near=None, default=None) -> float:
-    road = (cls == ROAD_CLASS) | (cls == 2)
+    road = (cls == ROAD_CLASS) | (cls == SIDEWALK_CLASS)
     if near is not None:
         road &= np.hypot(pts[:, 0] - near[0], pts[:, 1] - near[1]) < 8.0
     if road.sum() >= 5:

@@ -161,7 +161,9 @@ def run_dataset(args) -> int:
     if res.nodes:
         print(f"  on Ray: {len(res.nodes)} scan(s) computed on {len(set(res.nodes.values()))} node(s)")
     if res.timings:
-        print("  " + ", ".join(f"{k.replace('_s', '')} {v:.1f} s" for k, v in res.timings.items()))
+        # Timings end in "_s" (seconds); other entries are counts (map mode's tiles).
+        parts = [f"{k[:-2]} {v:.1f} s" if k.endswith("_s") else f"{k} {v}" for k, v in res.timings.items()]
+        print("  " + ", ".join(parts))
     if res.dropped and res.mode == "authors":
         print(
             f"  {len(res.dropped)} scan(s) not scored: fewer than 2 traversals qualify by the authors' rule, or "
