@@ -13,6 +13,16 @@ def register(subparsers) -> None:
         "Resumable: rerunning the same command completes an interrupted import. "
         "Details per format: docs/data-import.md.",
     )
+    _add_input_output_options(p)
+    _add_run_options(p)
+    _add_lyft_kitti_options(p)
+    _add_kitti_odometry_options(p)
+    _add_table_options(p)
+    p.set_defaults(func=run)
+
+
+def _add_input_output_options(p) -> None:
+    """What to import, from where to where, and how labels and PP-scores are taken in."""
     p.add_argument("format", choices=("lyft-kitti", "kitti-odometry", "nuscenes", "lyft", "ithaca365"))
     p.add_argument("src", help="the dataset's folder")
     p.add_argument("--out", required=True, help="output folder (rote's layout)")
@@ -36,6 +46,10 @@ def register(subparsers) -> None:
         help="PP-score files of the authors' code to take in (NNNNNN.npy for lyft-kitti, "
         "<sample_token>.npy for the table formats): stored as DST/ppscore_authors/",
     )
+
+
+def _add_run_options(p) -> None:
+    """Where the scans are written (threads or Ray) and the progress output."""
     p.add_argument(
         "--workers",
         type=int,
@@ -58,6 +72,10 @@ def register(subparsers) -> None:
         "a local Ray instance for this run",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _add_lyft_kitti_options(p) -> None:
+    """The options of lyft-kitti only."""
     g = p.add_argument_group("lyft-kitti")
     g.add_argument(
         "--track-list",
@@ -80,6 +98,10 @@ def register(subparsers) -> None:
         default="label_2",
         help="label folder under training/ (default label_2; label_2_full_range for every box)",
     )
+
+
+def _add_kitti_odometry_options(p) -> None:
+    """The options of kitti-odometry only."""
     g = p.add_argument_group("kitti-odometry")
     g.add_argument("--sequences", default=None, help="comma-separated sequence names (default: all)")
     g.add_argument(
@@ -101,6 +123,10 @@ def register(subparsers) -> None:
         default=0.5,
         help="refuse sequences with fewer of their scans within 3 m of another sequence (default 0.5)",
     )
+
+
+def _add_table_options(p) -> None:
+    """The options of the table formats (nuscenes, lyft, ithaca365)."""
     g = p.add_argument_group("nuscenes / lyft / ithaca365")
     g.add_argument(
         "--tables",
@@ -110,7 +136,6 @@ def register(subparsers) -> None:
     )
     g.add_argument("--sweeps", action="store_true", help="every LIDAR_TOP sweep, not only the keyframes")
     g.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
-    p.set_defaults(func=run)
 
 
 def run(args) -> int:

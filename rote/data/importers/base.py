@@ -347,6 +347,40 @@ def write_layout(
     metadata already read, and each worker reads, converts and writes (or
     links) the points and the outside PP-scores of its scans."""
     t0 = time.perf_counter()
+    backend, workers = _choose_backend(backend, workers)
+    root = Path(out)
+    _check_records(root, source, records)
+    _start_import(root, fmt, source, options, records)
+
+    # Scans skipped as bad have no pose file, so a rerun tries them again
+    # (the file may have been fixed meanwhile). `skipped`: what the importer
+    # already left out while reading the metadata.
+    skipped = [tuple(x) for x in skipped]
+    write_scan = _scan_writer(root, copy, skip_bad, ppscores, ppscore_name)
+    tasks = [Task(r.frame_id, (r,), [root / "poses" / f"{r.frame_id}.txt"]) for r in records]
+    inputs = _labels_made_here(tasks, root) if backend == "ray" else ()
+    res = _run_scans(write_scan, tasks, fmt, workers, backend, backend_options, progress, inputs)
+    bad = _record_skipped(root, res, skipped)
+    travs = _write_traversals(root, fmt, source, records, bad, traversal_order, extras)
+    kept = [f for t in travs for f in t.frames]
+    atomic_write_text(root / "ImageSets" / "all.txt", "".join(f"{f}\n" for f in kept))
+    return ImportResult(
+        root,
+        fmt,
+        len(kept),
+        len(travs),
+        len(res.ran) - sum(1 for s in res.results.values() if s.startswith("skip:")),
+        len(res.skipped),
+        skipped,
+        time.perf_counter() - t0,
+        list(notes or []),
+        dict(res.nodes),
+    )
+
+
+def _choose_backend(backend: str | None, workers: int | None) -> tuple:
+    """(backend, workers) of an import: threads of this process by default,
+    one worker unless told otherwise (Ray: None, one per CPU of the cluster)."""
     if backend is None:
         backend = "serial" if workers in (None, 1) else "thread"
     if backend not in ("serial", "thread", "ray"):
@@ -356,7 +390,10 @@ def write_layout(
         )
     if workers is None and backend != "ray":
         workers = 1
-    root = Path(out)
+    return backend, workers
+
+
+def _check_records(root: Path, source, records: list) -> None:
     if root.exists() and not root.is_dir():
         raise ImportDataError(f"{root} exists and is not a folder; choose another --out")
     if not records:
@@ -365,6 +402,11 @@ def write_layout(
     if len(set(ids)) != len(ids):
         dup = next(f for f in ids if ids.count(f) > 1)
         raise ImportDataError(f"{source}: frame id {dup} occurs twice")
+
+
+def _start_import(root: Path, fmt: str, source, options: dict, records: list) -> None:
+    """Create `root` and write import.json there (or check the one already there)."""
+    # Through JSON and back, so that it compares equal to the manifest a resumed run reads.
     manifest = json.loads(
         json.dumps(
             {
@@ -379,13 +421,14 @@ def write_layout(
     root.mkdir(parents=True, exist_ok=True)
     _settings_check(root, manifest)
 
-    # Scans skipped as bad have no pose file, so a rerun tries them again
-    # (the file may have been fixed meanwhile). `skipped`: what the importer
-    # already left out while reading the metadata.
-    skipped = [tuple(x) for x in skipped]
-    bad_path = root / "import_skipped.json"
 
-    def do(rec: ScanRecord, labels_made: bool = False, made=None) -> str:
+def _scan_writer(root: Path, copy: bool, skip_bad: bool, ppscores, ppscore_name: str) -> Callable:
+    """The task that writes one scan: ``write_scan(record, labels_made=False,
+    made=None)`` returns "ok", or "skip:REASON" for a bad scan with
+    `skip_bad`. `labels_made`: the labels were made in the driver (Ray), and
+    `made` holds them (or the ImportDataError that making them raised)."""
+
+    def write_scan(rec: ScanRecord, labels_made: bool = False, made=None) -> str:
         vel = root / "velodyne" / f"{rec.frame_id}.bin"
         try:
             if rec.link is not None:
@@ -396,7 +439,7 @@ def write_layout(
                 n = len(pts)
                 write_velodyne(vel, pts.astype(np.float32))
             if labels_made and isinstance(made, ImportDataError):
-                raise made  # reading the labels failed in the driver (see below)
+                raise made  # reading the labels failed in the driver (see _labels_made_here)
             labels = made if labels_made else (rec.labels() if rec.labels is not None else None)
             if ppscores is not None:
                 src = ppscores(rec)
@@ -417,24 +460,32 @@ def write_layout(
         write_pose(root / "poses" / f"{rec.frame_id}.txt", rec.pose)
         return "ok"
 
-    tasks = [Task(r.frame_id, (r,), [root / "poses" / f"{r.frame_id}.txt"]) for r in records]
-    inputs = ()
-    if backend == "ray":
-        # A label reader may close over every table of the source: run it
-        # here and send the labels, not the tables, with each scan.
-        for t in tasks:
-            rec = t.args[0]
-            if not t.done():
-                try:
-                    made = rec.labels() if rec.labels is not None else None
-                except ImportDataError as exc:  # raised by the scan's task, as on the local backends
-                    made = exc
-                t.args = (replace(rec, labels=None), True, made)
-        first = next((t.args[0] for t in tasks if not t.done()), None)
-        inputs = [root] + ([first.link or first.source] if first is not None else [])
+    return write_scan
+
+
+def _labels_made_here(tasks: list, root: Path) -> list:
+    """For Ray: make the labels of the scans still to write here and send
+    them with the tasks; returns the paths every Ray worker must see."""
+    # A label reader may close over every table of the source: run it
+    # here and send the labels, not the tables, with each scan.
+    for t in tasks:
+        rec = t.args[0]
+        if not t.done():
+            try:
+                made = rec.labels() if rec.labels is not None else None
+            except ImportDataError as exc:  # raised by the scan's task, as on the local backends
+                made = exc
+            t.args = (replace(rec, labels=None), True, made)
+    first = next((t.args[0] for t in tasks if not t.done()), None)
+    return [root] + ([first.link or first.source] if first is not None else [])
+
+
+def _run_scans(write_scan, tasks, fmt, workers, backend, backend_options, progress, inputs):
+    """run_batch over the scans; an input error of a scan is raised again
+    with how to resume."""
     try:
-        res = run_batch(
-            do,
+        return run_batch(
+            write_scan,
             tasks,
             workers=workers,
             backend=backend,
@@ -453,6 +504,12 @@ def write_layout(
                 "run the same command again to resume)"
             ) from None
         raise
+
+
+def _record_skipped(root: Path, res, skipped: list) -> set:
+    """Add the scans this run skipped to `skipped`, write (or remove)
+    import_skipped.json, and return the ids of everything left out."""
+    bad_path = root / "import_skipped.json"
     for key, status in res.results.items():
         if status.startswith("skip:"):
             skipped.append((key, status[5:]))
@@ -460,9 +517,12 @@ def write_layout(
         atomic_write_text(bad_path, json.dumps(skipped, indent=1) + "\n")
     elif bad_path.is_file():
         bad_path.unlink()
-    bad = {f for f, _ in skipped}
+    return {f for f, _ in skipped}
 
-    # traversals.json: frames in driving order, sensor positions, ego extras.
+
+def _write_traversals(root: Path, fmt: str, source, records, bad: set, traversal_order, extras) -> list:
+    """traversals.json: frames in driving order, sensor positions, ego extras;
+    returns the traversals written (those left with a scan)."""
     order = traversal_order or list(dict.fromkeys(r.traversal for r in records))
     by_trav = {name: [] for name in order}
     for r in records:
@@ -484,20 +544,7 @@ def write_layout(
         extra["frame_info"] = info
     extra.update(extras or {})
     write_traversals(root / "traversals.json", travs, **extra)
-    kept = [f for t in travs for f in t.frames]
-    atomic_write_text(root / "ImageSets" / "all.txt", "".join(f"{f}\n" for f in kept))
-    return ImportResult(
-        root,
-        fmt,
-        len(kept),
-        len(travs),
-        len(res.ran) - sum(1 for s in res.results.values() if s.startswith("skip:")),
-        len(res.skipped),
-        skipped,
-        time.perf_counter() - t0,
-        list(notes or []),
-        dict(res.nodes),
-    )
+    return travs
 
 
 def write_neighbours(path, frames: dict, *, source: str, rule: str) -> Path:

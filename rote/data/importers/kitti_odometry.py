@@ -158,6 +158,149 @@ def icp_align(source_files, source_poses, target_files, target_poses, *, voxel: 
     return t, float(res.fitness), float(res.inlier_rmse)
 
 
+def _check_options(src: Path, poses_frame: str, align: str) -> None:
+    if not src.is_dir():
+        raise ImportDataError(f"source folder not found: {src}")
+    if poses_frame not in ("camera", "lidar"):
+        raise ImportDataError(
+            f"poses_frame must be 'camera' (KITTI: camera 0 -> world) or 'lidar', got {poses_frame!r}"
+        )
+    if align not in ("none", "icp"):
+        raise ImportDataError(f"align must be 'none' or 'icp', got {align!r}")
+
+
+def _sequence_names(seqdir: Path, sequences) -> list:
+    """The sequences to import: those named, or every one with a velodyne/ folder."""
+    names = sorted(d.name for d in seqdir.iterdir() if d.is_dir() and (d / "velodyne").is_dir())
+    if sequences is not None:
+        want = [str(s) for s in sequences]
+        missing = [s for s in want if s not in names]
+        if missing:
+            raise ImportDataError(
+                f"sequence(s) {', '.join(missing)} not found in {seqdir} (found: {', '.join(names) or 'none'})"
+            )
+        names = want
+    if not names:
+        raise ImportDataError(f"{seqdir}: no sequence with a velodyne/ folder")
+    return names
+
+
+def _read_sequence(seqdir: Path, name: str, poses_frame: str) -> dict:
+    """A sequence's scan files, LiDAR poses and calibration, checked."""
+    files = sorted((seqdir / name / "velodyne").glob("*.bin"))
+    if len(files) < 2:
+        raise ImportDataError(
+            f"sequence {name}: {len(files)} scan(s) in {seqdir / name / 'velodyne'}; a traversal needs at least 2"
+        )
+    bad_names = [f.name for i, f in enumerate(files) if not re.fullmatch(rf"0*{i}\.bin", f.name)]
+    if bad_names:
+        raise ImportDataError(
+            f"sequence {name}: scans must be numbered 0, 1, 2, ... in "
+            f"{seqdir / name / 'velodyne'} (the poses are matched by line number); "
+            f"first off: {bad_names[0]}"
+        )
+    ppath = _poses_path(seqdir, name)
+    raw = read_poses_file(ppath)
+    if len(raw) != len(files):
+        raise ImportDataError(f"{ppath}: {len(raw)} poses for {len(files)} scans of sequence {name}")
+    cal = read_odometry_calib(seqdir / name / "calib.txt")
+    if poses_frame == "camera":
+        poses = CAMERA_TO_ROTE @ raw @ cal["Tr"]
+    else:
+        poses = raw
+    return {
+        "name": name,
+        "files": files,
+        "poses": poses,
+        "calib": cal,
+        "poses_file": ppath,
+        "starts_at_identity": bool(np.abs(raw[0] - np.eye(4)).max() < 1e-6),
+    }
+
+
+def _align_by_icp(seqs: list, min_fitness: float, max_rmse: float, progress: bool, notes: list) -> dict:
+    """Move every sequence after the first onto the first's world frame (ICP);
+    refuses a poor fit. Returns each moved sequence's alignment record."""
+    alignment = {}
+    first = seqs[0]
+    for s in tqdm(seqs[1:], desc="kitti-odometry: ICP", unit="seq", disable=not progress):
+        t, fit, rmse = icp_align(s["files"], s["poses"], first["files"], first["poses"])
+        alignment[s["name"]] = {
+            "to": first["name"],
+            "transform": np.round(t, 9).tolist(),
+            "fitness": round(fit, 4),
+            "rmse_m": round(rmse, 4),
+        }
+        notes.append(
+            f"ICP {s['name']} -> {first['name']}: fitness {fit:.3f} (share of points with a match "
+            f"within 0.5 m), RMSE {rmse:.3f} m, shift {np.linalg.norm(t[:3, 3]):.2f} m"
+        )
+        if fit < min_fitness or rmse > max_rmse:
+            raise ImportDataError(
+                f"sequence {s['name']}: ICP onto sequence {first['name']} fits poorly (fitness {fit:.3f}, "
+                f"needs >= {min_fitness}; RMSE {rmse:.3f} m, needs <= {max_rmse}); the drives may not cover the "
+                "same place or may start too far apart for ICP from the given poses"
+            )
+        s["poses"] = t @ s["poses"]
+    return alignment
+
+
+def _check_one_world_frame(seqs: list, align: str, match_distance: float, min_overlap: float, notes: list) -> None:
+    """Refuse sequences that are not in one world frame: several that start
+    at the identity (unaligned), or too little overlap between them."""
+    ident = [s["name"] for s in seqs if s["starts_at_identity"]]
+    if align == "none" and len(ident) > 1:
+        raise ImportDataError(
+            f"sequences {', '.join(ident)} each start at the identity, as KITTI odometry's own poses do: their poses "
+            "are in a frame per sequence, not one world frame, so they do not overlap in one world frame. "
+            "Traversals of one place need poses in one world frame (GNSS/INS or a map); --align icp registers "
+            "each sequence to the first."
+        )
+    if len(seqs) <= 1:
+        notes.append("one sequence only: PP-scores need at least 3 traversals of the same place")
+        return
+    shares = overlap_shares([s["poses"][:, :3, 3] for s in seqs], match_distance)
+    poor = [(s["name"], sh) for s, sh in zip(seqs, shares) if sh < min_overlap]
+    if poor:
+        hint = ""
+        if align == "none" and ident:
+            hint = f" Sequence {ident[0]} starts at the identity (KITTI odometry's frame per sequence)."
+        raise ImportDataError(
+            "the sequences do not overlap in one world frame: "
+            + ", ".join(
+                f"{n} has {100 * sh:.0f}% of its scans within {match_distance:g} m of another sequence"
+                for n, sh in poor
+            )
+            + f" (need {100 * min_overlap:.0f}%)."
+            + hint
+            + " Traversals of one place need poses in one world frame (GNSS/INS or a map); "
+            "--align icp registers each sequence to the first."
+        )
+
+
+def _scan_records(seqs: list) -> list:
+    """One record per scan, sequences in order, scans in file order; the
+    point files are linked (they already are rote's format)."""
+    records = []
+    for s in seqs:
+        cal = s["calib"]
+        calib = Calibration(cal["P2"], np.eye(3), cal["Tr"][:3])
+        for f, pose in zip(s["files"], s["poses"]):
+            records.append(
+                ScanRecord(
+                    f"{len(records):06d}",
+                    s["name"],
+                    pose,
+                    calib,
+                    str(f),
+                    link=str(f),
+                    ego=(float(pose[0, 3]), float(pose[1, 3]), yaw_of(pose)),
+                    info={"sequence": s["name"], "scan": f.stem},
+                )
+            )
+    return records
+
+
 @holds_folder_lock("out")
 def import_kitti_odometry(
     src,
@@ -178,133 +321,14 @@ def import_kitti_odometry(
     backend_options: dict | None = None,
 ):
     src = Path(src)
-    if not src.is_dir():
-        raise ImportDataError(f"source folder not found: {src}")
-    if poses_frame not in ("camera", "lidar"):
-        raise ImportDataError(
-            f"poses_frame must be 'camera' (KITTI: camera 0 -> world) or 'lidar', got {poses_frame!r}"
-        )
-    if align not in ("none", "icp"):
-        raise ImportDataError(f"align must be 'none' or 'icp', got {align!r}")
+    _check_options(src, poses_frame, align)
     seqdir = _sequences_dir(src)
-    names = sorted(d.name for d in seqdir.iterdir() if d.is_dir() and (d / "velodyne").is_dir())
-    if sequences is not None:
-        want = [str(s) for s in sequences]
-        missing = [s for s in want if s not in names]
-        if missing:
-            raise ImportDataError(
-                f"sequence(s) {', '.join(missing)} not found in {seqdir} (found: {', '.join(names) or 'none'})"
-            )
-        names = want
-    if not names:
-        raise ImportDataError(f"{seqdir}: no sequence with a velodyne/ folder")
-
-    seqs = []
-    for name in names:
-        files = sorted((seqdir / name / "velodyne").glob("*.bin"))
-        if len(files) < 2:
-            raise ImportDataError(
-                f"sequence {name}: {len(files)} scan(s) in {seqdir / name / 'velodyne'}; a traversal needs at least 2"
-            )
-        bad_names = [f.name for i, f in enumerate(files) if not re.fullmatch(rf"0*{i}\.bin", f.name)]
-        if bad_names:
-            raise ImportDataError(
-                f"sequence {name}: scans must be numbered 0, 1, 2, ... in "
-                f"{seqdir / name / 'velodyne'} (the poses are matched by line number); "
-                f"first off: {bad_names[0]}"
-            )
-        ppath = _poses_path(seqdir, name)
-        raw = read_poses_file(ppath)
-        if len(raw) != len(files):
-            raise ImportDataError(f"{ppath}: {len(raw)} poses for {len(files)} scans of sequence {name}")
-        cal = read_odometry_calib(seqdir / name / "calib.txt")
-        if poses_frame == "camera":
-            poses = CAMERA_TO_ROTE @ raw @ cal["Tr"]
-        else:
-            poses = raw
-        seqs.append(
-            {
-                "name": name,
-                "files": files,
-                "poses": poses,
-                "calib": cal,
-                "poses_file": ppath,
-                "starts_at_identity": bool(np.abs(raw[0] - np.eye(4)).max() < 1e-6),
-            }
-        )
-
+    names = _sequence_names(seqdir, sequences)
+    seqs = [_read_sequence(seqdir, name, poses_frame) for name in names]
     notes = []
-    alignment = {}
-    if align == "icp":
-        first = seqs[0]
-        for s in tqdm(seqs[1:], desc="kitti-odometry: ICP", unit="seq", disable=not progress):
-            t, fit, rmse = icp_align(s["files"], s["poses"], first["files"], first["poses"])
-            alignment[s["name"]] = {
-                "to": first["name"],
-                "transform": np.round(t, 9).tolist(),
-                "fitness": round(fit, 4),
-                "rmse_m": round(rmse, 4),
-            }
-            notes.append(
-                f"ICP {s['name']} -> {first['name']}: fitness {fit:.3f} (share of points with a match "
-                f"within 0.5 m), RMSE {rmse:.3f} m, shift {np.linalg.norm(t[:3, 3]):.2f} m"
-            )
-            if fit < min_fitness or rmse > max_rmse:
-                raise ImportDataError(
-                    f"sequence {s['name']}: ICP onto sequence {first['name']} fits poorly (fitness {fit:.3f}, "
-                    f"needs >= {min_fitness}; RMSE {rmse:.3f} m, needs <= {max_rmse}); the drives may not cover the "
-                    "same place or may start too far apart for ICP from the given poses"
-                )
-            s["poses"] = t @ s["poses"]
-    ident = [s["name"] for s in seqs if s["starts_at_identity"]]
-    if align == "none" and len(ident) > 1:
-        raise ImportDataError(
-            f"sequences {', '.join(ident)} each start at the identity, as KITTI odometry's own poses do: their poses "
-            "are in a frame per sequence, not one world frame, so they do not overlap in one world frame. "
-            "Traversals of one place need poses in one world frame (GNSS/INS or a map); --align icp registers "
-            "each sequence to the first."
-        )
-    if len(seqs) > 1:
-        shares = overlap_shares([s["poses"][:, :3, 3] for s in seqs], match_distance)
-        poor = [(s["name"], sh) for s, sh in zip(seqs, shares) if sh < min_overlap]
-        if poor:
-            hint = ""
-            if align == "none" and ident:
-                hint = f" Sequence {ident[0]} starts at the identity (KITTI odometry's frame per sequence)."
-            raise ImportDataError(
-                "the sequences do not overlap in one world frame: "
-                + ", ".join(
-                    f"{n} has {100 * sh:.0f}% of its scans within {match_distance:g} m of another sequence"
-                    for n, sh in poor
-                )
-                + f" (need {100 * min_overlap:.0f}%)."
-                + hint
-                + " Traversals of one place need poses in one world frame (GNSS/INS or a map); "
-                "--align icp registers each sequence to the first."
-            )
-    else:
-        notes.append("one sequence only: PP-scores need at least 3 traversals of the same place")
-
-    records = []
-    n = 0
-    for s in seqs:
-        cal = s["calib"]
-        calib = Calibration(cal["P2"], np.eye(3), cal["Tr"][:3])
-        for i, (f, pose) in enumerate(zip(s["files"], s["poses"])):
-            fid = f"{n:06d}"
-            n += 1
-            records.append(
-                ScanRecord(
-                    fid,
-                    s["name"],
-                    pose,
-                    calib,
-                    str(f),
-                    link=str(f),
-                    ego=(float(pose[0, 3]), float(pose[1, 3]), yaw_of(pose)),
-                    info={"sequence": s["name"], "scan": f.stem},
-                )
-            )
+    alignment = _align_by_icp(seqs, min_fitness, max_rmse, progress, notes) if align == "icp" else {}
+    _check_one_world_frame(seqs, align, match_distance, min_overlap, notes)
+    records = _scan_records(seqs)
     options = {
         "sequences": names,
         "poses_frame": poses_frame,

@@ -223,6 +223,143 @@ def _training_dir(src: Path) -> Path:
     )
 
 
+def _read_scan(train: Path, fid: str, seq: int, k: np.ndarray, other_k: np.ndarray, kitti2nu: bool) -> tuple:
+    """(oxts, calibration, ego pose E, LiDAR pose E . L . K, cross-checked)
+    of one frame; a BadScanError for a missing or defective file."""
+    vel = train / "velodyne" / f"{fid}.bin"
+    if not vel.is_file():
+        raise BadScanError(f"missing point file: {vel} (frame {fid} of track {seq})")
+    oxts = read_oxts(train / "oxts" / f"{fid}.txt")
+    l2e = read_l2e(train / "l2e" / f"{fid}.npy")
+    calib_path = train / "calib" / f"{fid}.txt"
+    if not calib_path.is_file():
+        raise BadScanError(f"missing calibration file: {calib_path}")
+    try:
+        calib = read_calib(calib_path)
+    except ValueError as exc:
+        raise BadScanError(str(exc)) from None
+    e = ego_pose(oxts)
+    pose = e @ l2e @ k
+    imu = calib.extra.get("Tr_imu_to_velo")
+    if imu is None or imu.size != 12:
+        return oxts, calib, e, pose, False
+    _cross_check_pose(fid, pose, e, l2e, imu, calib_path, other_k, kitti2nu)
+    return oxts, calib, e, pose, True
+
+
+def _cross_check_pose(fid, pose, e, l2e, imu, calib_path, other_k, kitti2nu: bool) -> None:
+    """The pose E . L . K must match E . inv(Tr_imu_to_velo) of the
+    calibration; a mismatch says whether the other turn (--kitti2nu) fits."""
+    m = np.vstack([imu.reshape(3, 4), [0, 0, 0, 1]])
+    check = e @ np.linalg.inv(m)
+    dr, dt = _pose_gap(pose, check)
+    if dr > POSE_TOL_ROT or dt > POSE_TOL_M:
+        hint = ""
+        if max(np.array(_pose_gap(e @ l2e @ other_k, check)) / [POSE_TOL_ROT, POSE_TOL_M]) <= 1:
+            hint = (
+                " -- it matches without --kitti2nu (Lyft's 180-degree turn)"
+                if kitti2nu
+                else " -- it matches with --kitti2nu (MODEST's nuScenes variant, a 90-degree turn)"
+            )
+        raise ImportDataError(
+            f"frame {fid}: the pose from oxts and l2e (E . L . K) disagrees with the one from "
+            f"{calib_path} (E . inv(Tr_imu_to_velo)) by {dr:.2g} in rotation and {dt:.2g} m{hint}"
+        )
+
+
+def _read_tracks(train, tracks, track_list, kitti2nu, label_dir, cmap, skip_bad, progress) -> tuple:
+    """The scan records of the tracks, one traversal per track; returns
+    (records, traversal order, left out as (id, reason), scans whose pose was
+    cross-checked)."""
+    k = K_NUSCENES if kitti2nu else K_LYFT
+    other_k = K_LYFT if kitti2nu else K_NUSCENES
+    records, bad, order = [], [], []
+    n_checked = 0
+    for seq, track in enumerate(tqdm(tracks, desc="lyft-kitti: read poses", unit="trav", disable=not progress)):
+        name = str(seq)
+        if left_out_as_too_short(f"{track_list}: track {seq}", len(track), name, skip_bad, bad):
+            continue
+        order.append(name)
+        for num in track:
+            fid = f"{num:06d}"
+            try:
+                oxts, calib, e, pose, checked = _read_scan(train, fid, seq, k, other_k, kitti2nu)
+            except BadScanError as exc:
+                if not skip_bad:
+                    raise ImportDataError(f"{exc} (--skip-bad leaves such scans out)") from None
+                bad.append((fid, str(exc)))
+                continue
+            n_checked += int(checked)
+            vel = train / "velodyne" / f"{fid}.bin"
+            lab = label_dir / f"{fid}.txt"
+            records.append(
+                ScanRecord(
+                    fid,
+                    name,
+                    pose,
+                    calib,
+                    str(vel),
+                    link=str(vel),
+                    labels=(lambda p=lab: cmap.apply(read_labels(p)) if p.is_file() else None),
+                    ego=(float(oxts[0]), float(oxts[1]), yaw_of(e)),
+                )
+            )
+    return records, order, bad, n_checked
+
+
+def _drop_short_traversals(records: list, bad: list) -> list:
+    """A traversal that lost scans to --skip-bad may be too short now: leave
+    it out (recorded in `bad`)."""
+    counts = {}
+    for r in records:
+        counts[r.traversal] = counts.get(r.traversal, 0) + 1
+    short = [t for t, c in counts.items() if c < 2]
+    if short:
+        records = [r for r in records if r.traversal not in short]
+        bad += [(t, "fewer than 2 scans left after skipping bad ones") for t in short]
+    return records
+
+
+def _known_neighbours(idx_info, tracks: list, records: list) -> dict:
+    """The idx-info's neighbour lists of the imported frames, without entries
+    that name a frame left out."""
+    neigh = read_idx_info(idx_info, tracks)
+    known = {r.frame_id for r in records}
+    return {f: [e for e in v if all(x in known for x in e[1])] for f, v in neigh.items() if f in known}
+
+
+def _open_source(src: Path, track_list, class_map, labels: str, ppscores) -> tuple:
+    """The inputs of an import, checked: (training folder, tracks, class map,
+    label folder, PP-score folder or None)."""
+    if not src.is_dir():
+        raise ImportDataError(f"source folder not found: {src}")
+    if track_list is None:
+        raise ImportDataError(
+            "lyft-kitti needs the track list (--track-list FILE: the authors' "
+            "lyft_2019_train_sample_tracks.pkl or a JSON list of lists of frame numbers)"
+        )
+    train = _training_dir(src)
+    tracks = read_track_list(track_list)
+    cmap = ClassMap.load(class_map, LYFT_CLASSES)
+    label_dir = train / labels
+    if labels != "label_2" and not label_dir.is_dir():
+        raise ImportDataError(f"label folder not found: {label_dir}")
+    pp_dir = Path(ppscores) if ppscores is not None else None
+    if pp_dir is not None and not pp_dir.is_dir():
+        raise ImportDataError(f"PP-score folder not found: {pp_dir}")
+    return train, tracks, cmap, label_dir, pp_dir
+
+
+def _ppscore_finder(pp_dir: Path):
+    """The outside PP-score file of a frame (``NNNNNN.npy``), if any."""
+
+    def pp_file(r: ScanRecord):
+        path = pp_dir / f"{r.frame_id}.npy"
+        return path if path.is_file() else None
+
+    return pp_file
+
+
 @holds_folder_lock("out")
 def import_lyft_kitti(
     src,
@@ -242,106 +379,19 @@ def import_lyft_kitti(
     backend_options: dict | None = None,
 ):
     src = Path(src)
-    if not src.is_dir():
-        raise ImportDataError(f"source folder not found: {src}")
-    if track_list is None:
-        raise ImportDataError(
-            "lyft-kitti needs the track list (--track-list FILE: the authors' "
-            "lyft_2019_train_sample_tracks.pkl or a JSON list of lists of frame numbers)"
-        )
-    train = _training_dir(src)
-    tracks = read_track_list(track_list)
-    cmap = ClassMap.load(class_map, LYFT_CLASSES)
-    k = K_NUSCENES if kitti2nu else K_LYFT
-    other_k = K_LYFT if kitti2nu else K_NUSCENES
-    label_dir = train / labels
-    if labels != "label_2" and not label_dir.is_dir():
-        raise ImportDataError(f"label folder not found: {label_dir}")
-    pp_dir = Path(ppscores) if ppscores is not None else None
-    if pp_dir is not None and not pp_dir.is_dir():
-        raise ImportDataError(f"PP-score folder not found: {pp_dir}")
-
-    notes, records, bad = [], [], []
-    order = []
-    n_checked = 0
-    for seq, track in enumerate(tqdm(tracks, desc="lyft-kitti: read poses", unit="trav", disable=not progress)):
-        name = str(seq)
-        if left_out_as_too_short(f"{track_list}: track {seq}", len(track), name, skip_bad, bad):
-            continue
-        order.append(name)
-        for num in track:
-            fid = f"{num:06d}"
-            vel = train / "velodyne" / f"{fid}.bin"
-            try:
-                if not vel.is_file():
-                    raise BadScanError(f"missing point file: {vel} (frame {fid} of track {seq})")
-                oxts = read_oxts(train / "oxts" / f"{fid}.txt")
-                l2e = read_l2e(train / "l2e" / f"{fid}.npy")
-                calib_path = train / "calib" / f"{fid}.txt"
-                if not calib_path.is_file():
-                    raise BadScanError(f"missing calibration file: {calib_path}")
-                try:
-                    calib = read_calib(calib_path)
-                except ValueError as exc:
-                    raise BadScanError(str(exc)) from None
-                e = ego_pose(oxts)
-                pose = e @ l2e @ k
-                imu = calib.extra.get("Tr_imu_to_velo")
-                if imu is not None and imu.size == 12:
-                    m = np.vstack([imu.reshape(3, 4), [0, 0, 0, 1]])
-                    check = e @ np.linalg.inv(m)
-                    dr, dt = _pose_gap(pose, check)
-                    if dr > POSE_TOL_ROT or dt > POSE_TOL_M:
-                        hint = ""
-                        if max(np.array(_pose_gap(e @ l2e @ other_k, check)) / [POSE_TOL_ROT, POSE_TOL_M]) <= 1:
-                            hint = (
-                                " -- it matches without --kitti2nu (Lyft's 180-degree turn)"
-                                if kitti2nu
-                                else " -- it matches with --kitti2nu (MODEST's nuScenes variant, a 90-degree turn)"
-                            )
-                        raise ImportDataError(
-                            f"frame {fid}: the pose from oxts and l2e (E . L . K) disagrees with the one from "
-                            f"{calib_path} (E . inv(Tr_imu_to_velo)) by {dr:.2g} in rotation and {dt:.2g} m{hint}"
-                        )
-                    n_checked += 1
-            except BadScanError as exc:
-                if not skip_bad:
-                    raise ImportDataError(f"{exc} (--skip-bad leaves such scans out)") from None
-                bad.append((fid, str(exc)))
-                continue
-            lab = label_dir / f"{fid}.txt"
-            records.append(
-                ScanRecord(
-                    fid,
-                    name,
-                    pose,
-                    calib,
-                    str(vel),
-                    link=str(vel),
-                    labels=(lambda p=lab: cmap.apply(read_labels(p)) if p.is_file() else None),
-                    ego=(float(oxts[0]), float(oxts[1]), yaw_of(e)),
-                )
-            )
-    # A traversal that lost scans to --skip-bad may be too short now.
-    counts = {}
-    for r in records:
-        counts[r.traversal] = counts.get(r.traversal, 0) + 1
-    short = [t for t, c in counts.items() if c < 2]
-    if short:
-        records = [r for r in records if r.traversal not in short]
-        bad += [(t, "fewer than 2 scans left after skipping bad ones") for t in short]
+    train, tracks, cmap, label_dir, pp_dir = _open_source(src, track_list, class_map, labels, ppscores)
+    records, order, bad, n_checked = _read_tracks(
+        train, tracks, track_list, kitti2nu, label_dir, cmap, skip_bad, progress
+    )
+    records = _drop_short_traversals(records, bad)
+    notes = []
     if n_checked < len(records):
         notes.append(f"{len(records) - n_checked} pose(s) not cross-checked (no Tr_imu_to_velo in the calibration)")
-
     extras = {
         "frame_numbering": "lyft-kitti (the conversion's frame ids, kept)",
         "lyft_kitti": {"kitti2nu": bool(kitti2nu), "track_list": str(track_list)},
     }
-    neigh = None
-    if idx_info is not None:
-        neigh = read_idx_info(idx_info, tracks)
-        known = {r.frame_id for r in records}
-        neigh = {f: [e for e in v if all(x in known for x in e[1])] for f, v in neigh.items() if f in known}
+    neigh = None if idx_info is None else _known_neighbours(idx_info, tracks, records)
     options = {
         "track_list": str(track_list),
         "idx_info": None if idx_info is None else str(idx_info),
@@ -365,9 +415,7 @@ def import_lyft_kitti(
         workers=workers,
         backend=backend,
         backend_options=backend_options,
-        ppscores=None
-        if pp_dir is None
-        else (lambda r: (pp_dir / f"{r.frame_id}.npy") if (pp_dir / f"{r.frame_id}.npy").is_file() else None),
+        ppscores=None if pp_dir is None else _ppscore_finder(pp_dir),
         notes=notes,
         skipped=bad,
     )

@@ -27,6 +27,7 @@ degrees, with 2-D boxes only for those in front of the camera.
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -252,6 +253,224 @@ def _resolve_file(root: Path, filename: str) -> Path:
     return p
 
 
+@dataclass
+class _TableSource:
+    """What the scan records of a table import are made from."""
+
+    flavour: str
+    src: Path  # the dataset's folder (file names are relative to it)
+    folder: Path  # the folder of the JSON tables
+    tb: Tables
+    channel: str
+    cmap: ClassMap
+    have_labels: bool
+    notes: list
+    k: np.ndarray  # native LiDAR coordinates = K . rote coordinates
+    kinv: np.ndarray
+    columns: int  # float32 values per point in the native files
+    calib: Calibration = field(default_factory=virtual_calibration)
+    anns: dict = field(default_factory=dict)  # sample token -> its sample_annotations
+
+    @property
+    def sd_path(self) -> Path:
+        return self.folder / "sample_data.json"
+
+
+def _open_tables(flavour: str, src, tables, class_map, channel: str) -> _TableSource:
+    """The tables of `src` (or of `tables`), checked: the core tables and,
+    for labels, the annotation tables (nuScenes needs them; without them the
+    other flavours import no labels, with a note)."""
+    if flavour not in FLAVOURS:
+        raise ImportDataError(f"unknown table flavour {flavour!r}; known: {', '.join(FLAVOURS)}")
+    fl = FLAVOURS[flavour]
+    src = Path(src)
+    if not src.is_dir():
+        raise ImportDataError(f"source folder not found: {src}")
+    folder = find_tables(src, tables)
+    optional = LABEL_TABLES + (("location", "locations") if flavour == "ithaca365" else ())
+    tb = Tables(folder, CORE_TABLES, optional)
+    have_labels = all(t in tb for t in LABEL_TABLES)
+    notes = []
+    if not have_labels:
+        missing = [f"{t}.json" for t in LABEL_TABLES if t not in tb]
+        if fl["labels_required"]:
+            raise ImportDataError(f"{folder}: missing table(s) {', '.join(missing)} (nuScenes needs them for labels)")
+        notes.append(f"no labels: {', '.join(missing)} not in {folder}")
+    cmap = ClassMap.load(class_map, fl["classes"])
+    k = fl["K"]
+    return _TableSource(flavour, src, folder, tb, channel, cmap, have_labels, notes, k, np.linalg.inv(k), fl["columns"])
+
+
+def _keyframes_by_sample(ts: _TableSource) -> dict:
+    """sample token -> its keyframe sample_data of the source's channel."""
+    tb = ts.tb
+    # The channel of every sample_data, through calibrated_sensor -> sensor.
+    sensor_channel = {}
+    for tok, cs in tb.rows["calibrated_sensor"].items():
+        sen = tb.get("sensor", tb.field("calibrated_sensor", cs, "sensor_token"), f"calibrated_sensor {tok}")
+        sensor_channel[tok] = sen.get("channel")
+    key_sd = {}
+    for tok, sd in tb.rows["sample_data"].items():
+        cs_tok = tb.field("sample_data", sd, "calibrated_sensor_token")
+        if cs_tok not in sensor_channel:
+            tb.get("calibrated_sensor", cs_tok, f"{ts.sd_path}: sample_data {tok}")
+        if sensor_channel[cs_tok] == ts.channel and sd.get("is_key_frame", False):
+            key_sd[tb.field("sample_data", sd, "sample_token")] = sd
+    return key_sd
+
+
+def _selected_scenes(ts: _TableSource, scenes) -> list:
+    """The scene records to import, in table order (all, or those named)."""
+    scene_list = list(ts.tb.rows["scene"].values())
+    if scenes is not None:
+        names = {s.get("name") for s in scene_list}
+        missing = [s for s in scenes if s not in names]
+        if missing:
+            raise ImportDataError(f"scene(s) {', '.join(missing)} not in {ts.folder / 'scene.json'}")
+        scene_list = [s for s in scene_list if s.get("name") in set(scenes)]
+    return scene_list
+
+
+def _read_scenes(ts: _TableSource, scene_list: list, key_sd: dict, sweeps: bool, skip_bad: bool, progress: bool):
+    """The scan records of the scenes, one traversal per scene; returns
+    (records, traversal order, skipped, sensor_to_ego)."""
+    records, order, skipped = [], [], []
+    sensor_to_ego = {}  # calibrated_sensor token -> C . K (rote's LiDAR frame -> ego)
+    for scene in tqdm(scene_list, desc=f"{ts.flavour}: read tables", unit="scene", disable=not progress):
+        name = str(scene.get("name", scene["token"]))
+        where = f"{ts.folder / 'scene.json'}: scene {name}"
+        sds = _scene_sample_data(ts, scene, name, where, key_sd, sweeps)
+        if left_out_as_too_short(where, len(sds), name, skip_bad, skipped):
+            continue
+        order.append(name)
+        for sd in sds:
+            # Frame ids number the scans of all scenes in order.
+            records.append(_scan_record(ts, sd, f"{len(records):06d}", name, sensor_to_ego))
+    return records, order, skipped, sensor_to_ego
+
+
+def _scene_sample_data(ts: _TableSource, scene: dict, name: str, where: str, key_sd: dict, sweeps: bool) -> list:
+    """The sample_data of a scene in driving order: its keyframes (the sample
+    chain), or with `sweeps` every sample_data of the sensor's chain."""
+    tb = ts.tb
+    samples = _chain(
+        tb,
+        "sample",
+        tb.field("scene", scene, "first_sample_token"),
+        where,
+        scene_of=lambda r: r.get("scene_token"),
+        scene=scene["token"],
+    )
+    if not samples:
+        raise ImportDataError(f"{where}: no sample")
+    keys = []
+    for s in samples:
+        if s["token"] not in key_sd:
+            raise ImportDataError(
+                f"{ts.folder / 'sample.json'}: sample {s['token']} of scene {name} has no "
+                f"{ts.channel} keyframe in sample_data.json"
+            )
+        keys.append(key_sd[s["token"]])
+    if not sweeps:
+        return keys
+    sample_scene = {t: r.get("scene_token") for t, r in tb.rows["sample"].items()}
+    return _chain(
+        tb,
+        "sample_data",
+        keys[0]["token"],
+        f"{ts.sd_path}: scene {name}",
+        scene_of=lambda r: sample_scene.get(r.get("sample_token")),
+        scene=scene["token"],
+    )
+
+
+def _scan_record(ts: _TableSource, sd: dict, fid: str, name: str, sensor_to_ego: dict) -> ScanRecord:
+    """The record of one sample_data: pose E . C . K, frame info, and readers
+    of its points and (keyframes) labels."""
+    tb = ts.tb
+    tok = sd["token"]
+    w = f"{ts.sd_path}: sample_data {tok}"
+    ego = tb.get("ego_pose", tb.field("sample_data", sd, "ego_pose_token"), w)
+    cs = tb.get("calibrated_sensor", sd["calibrated_sensor_token"], w)
+    try:
+        e = rigid(quat_to_matrix(ego["rotation"]), ego["translation"])
+        c = rigid(quat_to_matrix(cs["rotation"]), cs["translation"])
+    except (KeyError, ValueError) as exc:
+        raise ImportDataError(f"{w}: bad ego_pose or calibrated_sensor ({exc})") from None
+    pose = e @ c @ ts.k
+    sensor_to_ego.setdefault(cs["token"], np.round(c @ ts.k, 12).tolist())
+    path = _resolve_file(ts.src, tb.field("sample_data", sd, "filename"))
+    is_key = bool(sd.get("is_key_frame", False))
+    info = {
+        "sample_data_token": tok,
+        "sample_token": sd.get("sample_token", "") if is_key else "",
+        "timestamp": sd.get("timestamp"),
+        "keyframe": is_key,
+        "calibrated_sensor": cs["token"],
+    }
+    if ts.flavour == "ithaca365":
+        pt, hs = _bestpos(sd)
+        loc = sd.get("location_token", "")
+        if loc and "location" in tb:
+            tb.get("location", loc, w)
+        info.update(location_token=loc, pos_type=pt, hgt_stdev=hs, scene=name)
+    labels = _label_reader(ts, sd.get("sample_token"), pose, w) if ts.have_labels and is_key else None
+    linked = ts.columns == 4 and np.allclose(ts.k, np.eye(4))  # the file already is rote's format
+    return ScanRecord(
+        fid,
+        name,
+        pose,
+        ts.calib,
+        str(path),
+        points=None if linked else _point_reader(path, ts.columns, ts.flavour, ts.kinv),
+        link=str(path) if linked else None,
+        labels=labels,
+        ego=(float(e[0, 3]), float(e[1, 3]), yaw_of(e)),
+        info=info,
+    )
+
+
+def _label_reader(ts: _TableSource, sample, pose: np.ndarray, w: str):
+    """The labels of a keyframe: its sample's annotated boxes in the scan's frame."""
+
+    def labels():
+        boxes, cls = [], []
+        for a in ts.anns.get(sample, []):
+            inst = ts.tb.get("instance", a.get("instance_token"), f"{w}: sample_annotation {a['token']}")
+            cat = ts.tb.get("category", inst.get("category_token"), f"instance {inst['token']}")
+            mapped = ts.cmap(str(cat.get("name")))
+            if mapped is None:
+                continue
+            boxes.append(world_box_to_lidar(a, pose))
+            cls.append(mapped)
+        return boxes_to_labels(np.array(boxes).reshape(-1, 7), cls, ts.calib)
+
+    return labels
+
+
+def _point_reader(path: Path, columns: int, flavour: str, kinv: np.ndarray):
+    """The points of a native file in rote's frame. It closes over these few
+    values only, not the tables: on Ray it travels to the worker."""
+
+    def points():
+        p = read_native_points(path, columns, flavour)
+        p[:, :3] = p[:, :3] @ kinv[:3, :3].T.astype(np.float32)
+        return p
+
+    return points
+
+
+def _ppscore_finder(pp_dir: Path):
+    """The outside PP-score file of a keyframe (``<sample_token>.npy``), if any."""
+
+    def pp_file(r: ScanRecord):
+        tok = r.info.get("sample_token")
+        p = pp_dir / f"{tok}.npy" if tok else None
+        return p if p is not None and p.is_file() else None
+
+    return pp_file
+
+
 @holds_folder_lock("out")
 def import_tables(
     flavour: str,
@@ -271,181 +490,21 @@ def import_tables(
     backend: str | None = None,
     backend_options: dict | None = None,
 ):
-    if flavour not in FLAVOURS:
-        raise ImportDataError(f"unknown table flavour {flavour!r}; known: {', '.join(FLAVOURS)}")
-    fl = FLAVOURS[flavour]
-    src = Path(src)
-    if not src.is_dir():
-        raise ImportDataError(f"source folder not found: {src}")
-    folder = find_tables(src, tables)
-    optional = LABEL_TABLES + (("location", "locations") if flavour == "ithaca365" else ())
-    tb = Tables(folder, CORE_TABLES, optional)
-    have_labels = all(t in tb for t in LABEL_TABLES)
-    notes = []
-    if not have_labels:
-        missing = [f"{t}.json" for t in LABEL_TABLES if t not in tb]
-        if fl["labels_required"]:
-            raise ImportDataError(f"{folder}: missing table(s) {', '.join(missing)} (nuScenes needs them for labels)")
-        notes.append(f"no labels: {', '.join(missing)} not in {folder}")
-    cmap = ClassMap.load(class_map, fl["classes"])
-    k = fl["K"]
-    kinv = np.linalg.inv(k)
-    calib = virtual_calibration()
+    ts = _open_tables(flavour, src, tables, class_map, channel)
     pp_dir = Path(ppscores) if ppscores is not None else None
     if pp_dir is not None and not pp_dir.is_dir():
         raise ImportDataError(f"PP-score folder not found: {pp_dir}")
-    sd_path = folder / "sample_data.json"
-
-    # The channel of every sample_data, through calibrated_sensor -> sensor.
-    sensor_channel = {}
-    for tok, cs in tb.rows["calibrated_sensor"].items():
-        sen = tb.get("sensor", tb.field("calibrated_sensor", cs, "sensor_token"), f"calibrated_sensor {tok}")
-        sensor_channel[tok] = sen.get("channel")
-    key_sd = {}  # sample token -> its LIDAR_TOP keyframe sample_data
-    for tok, sd in tb.rows["sample_data"].items():
-        cs_tok = tb.field("sample_data", sd, "calibrated_sensor_token")
-        if cs_tok not in sensor_channel:
-            tb.get("calibrated_sensor", cs_tok, f"{sd_path}: sample_data {tok}")
-        if sensor_channel[cs_tok] == channel and sd.get("is_key_frame", False):
-            key_sd[tb.field("sample_data", sd, "sample_token")] = sd
-    anns = {}
-    if have_labels:
-        for a in tb.rows["sample_annotation"].values():
-            anns.setdefault(a.get("sample_token"), []).append(a)
-
-    scene_list = list(tb.rows["scene"].values())
-    if scenes is not None:
-        names = {s.get("name") for s in scene_list}
-        missing = [s for s in scenes if s not in names]
-        if missing:
-            raise ImportDataError(f"scene(s) {', '.join(missing)} not in {folder / 'scene.json'}")
-        scene_list = [s for s in scene_list if s.get("name") in set(scenes)]
-    if flavour == "ithaca365" and "location" not in tb and "locations" in tb:
-        tb.rows["location"] = tb.rows["locations"]
-
-    records, order, skipped = [], [], []
-    sensor_to_ego = {}  # calibrated_sensor token -> C . K (rote's LiDAR frame -> ego)
-    n = 0
-    for scene in tqdm(scene_list, desc=f"{flavour}: read tables", unit="scene", disable=not progress):
-        name = str(scene.get("name", scene["token"]))
-        where = f"{folder / 'scene.json'}: scene {name}"
-        samples = _chain(
-            tb,
-            "sample",
-            tb.field("scene", scene, "first_sample_token"),
-            where,
-            scene_of=lambda r: r.get("scene_token"),
-            scene=scene["token"],
-        )
-        if not samples:
-            raise ImportDataError(f"{where}: no sample")
-        keys = []
-        for s in samples:
-            if s["token"] not in key_sd:
-                raise ImportDataError(
-                    f"{folder / 'sample.json'}: sample {s['token']} of scene {name} has no "
-                    f"{channel} keyframe in sample_data.json"
-                )
-            keys.append(key_sd[s["token"]])
-        if sweeps:
-            sample_scene = {t: r.get("scene_token") for t, r in tb.rows["sample"].items()}
-            sds = _chain(
-                tb,
-                "sample_data",
-                keys[0]["token"],
-                f"{sd_path}: scene {name}",
-                scene_of=lambda r: sample_scene.get(r.get("sample_token")),
-                scene=scene["token"],
-            )
-        else:
-            sds = keys
-        if left_out_as_too_short(where, len(sds), name, skip_bad, skipped):
-            continue
-        order.append(name)
-        for sd in sds:
-            tok = sd["token"]
-            w = f"{sd_path}: sample_data {tok}"
-            ego = tb.get("ego_pose", tb.field("sample_data", sd, "ego_pose_token"), w)
-            cs = tb.get("calibrated_sensor", sd["calibrated_sensor_token"], w)
-            try:
-                e = rigid(quat_to_matrix(ego["rotation"]), ego["translation"])
-                c = rigid(quat_to_matrix(cs["rotation"]), cs["translation"])
-            except (KeyError, ValueError) as exc:
-                raise ImportDataError(f"{w}: bad ego_pose or calibrated_sensor ({exc})") from None
-            pose = e @ c @ k
-            sensor_to_ego.setdefault(cs["token"], np.round(c @ k, 12).tolist())
-            fid = f"{n:06d}"
-            n += 1
-            path = _resolve_file(src, tb.field("sample_data", sd, "filename"))
-            is_key = bool(sd.get("is_key_frame", False))
-            sample_tok = sd.get("sample_token", "") if is_key else ""
-            info = {
-                "sample_data_token": tok,
-                "sample_token": sample_tok,
-                "timestamp": sd.get("timestamp"),
-                "keyframe": is_key,
-                "calibrated_sensor": cs["token"],
-            }
-            if flavour == "ithaca365":
-                pt, hs = _bestpos(sd)
-                loc = sd.get("location_token", "")
-                if loc and "location" in tb:
-                    tb.get("location", loc, w)
-                info.update(location_token=loc, pos_type=pt, hgt_stdev=hs, scene=name)
-            labels = None
-            if have_labels and is_key:
-
-                def labels(sample=sd.get("sample_token"), pose=pose, w=w):
-                    boxes, cls = [], []
-                    for a in anns.get(sample, []):
-                        inst = tb.get("instance", a.get("instance_token"), f"{w}: sample_annotation {a['token']}")
-                        cat = tb.get("category", inst.get("category_token"), f"instance {inst['token']}")
-                        mapped = cmap(str(cat.get("name")))
-                        if mapped is None:
-                            continue
-                        boxes.append(world_box_to_lidar(a, pose))
-                        cls.append(mapped)
-                    return boxes_to_labels(np.array(boxes).reshape(-1, 7), cls, calib)
-
-            if fl["columns"] == 4 and np.allclose(k, np.eye(4)):
-                rec = ScanRecord(
-                    fid,
-                    name,
-                    pose,
-                    calib,
-                    str(path),
-                    link=str(path),
-                    labels=labels,
-                    ego=(float(e[0, 3]), float(e[1, 3]), yaw_of(e)),
-                    info=info,
-                )
-            else:
-
-                def points(path=path, cols=fl["columns"]):
-                    p = read_native_points(path, cols, flavour)
-                    p[:, :3] = p[:, :3] @ kinv[:3, :3].T.astype(np.float32)
-                    return p
-
-                rec = ScanRecord(
-                    fid,
-                    name,
-                    pose,
-                    calib,
-                    str(path),
-                    points=points,
-                    labels=labels,
-                    ego=(float(e[0, 3]), float(e[1, 3]), yaw_of(e)),
-                    info=info,
-                )
-            records.append(rec)
-
-    def pp_file(r: ScanRecord):
-        tok = r.info.get("sample_token")
-        p = pp_dir / f"{tok}.npy" if tok else None
-        return p if p is not None and p.is_file() else None
+    key_sd = _keyframes_by_sample(ts)
+    if ts.have_labels:
+        for a in ts.tb.rows["sample_annotation"].values():
+            ts.anns.setdefault(a.get("sample_token"), []).append(a)
+    scene_list = _selected_scenes(ts, scenes)
+    if flavour == "ithaca365" and "location" not in ts.tb and "locations" in ts.tb:
+        ts.tb.rows["location"] = ts.tb.rows["locations"]
+    records, order, skipped, sensor_to_ego = _read_scenes(ts, scene_list, key_sd, sweeps, skip_bad, progress)
 
     options = {
-        "tables": str(folder),
+        "tables": str(ts.folder),
         "sweeps": bool(sweeps),
         "scenes": scenes,
         "channel": channel,
@@ -456,13 +515,13 @@ def import_tables(
     extras = {
         "frame_numbering": f"{flavour}: scenes in table order, {channel} "
         f"{'sample_data (sweeps included)' if sweeps else 'keyframes'} in driving order",
-        "tables": {"flavour": flavour, "folder": str(folder), "sweeps": bool(sweeps), "channel": channel},
+        "tables": {"flavour": flavour, "folder": str(ts.folder), "sweeps": bool(sweeps), "channel": channel},
         "sensor_to_ego": sensor_to_ego,
     }
     return write_layout(
         out,
         flavour,
-        src,
+        ts.src,
         options,
         records,
         traversal_order=order,
@@ -473,8 +532,8 @@ def import_tables(
         workers=workers,
         backend=backend,
         backend_options=backend_options,
-        ppscores=None if pp_dir is None else pp_file,
-        notes=notes,
+        ppscores=None if pp_dir is None else _ppscore_finder(pp_dir),
+        notes=ts.notes,
         skipped=skipped,
     )
 
