@@ -18,7 +18,7 @@ starts from the source checkpoint every round (the authors'
 code: only the pseudo-labels carry progress) or, with ``continue_weights``,
 from the previous round's model.
 
-Run folder (``out``)::
+Run folder (``out``; :class:`AdaptRun` knows the paths)::
 
     adapt.json                 the settings (a rerun must match them)
     round_00/                  the source model on the target val scans (no adaptation)
@@ -42,8 +42,10 @@ writes the round's files while the others wait at a barrier.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -53,43 +55,179 @@ from rote.utils.checks import as_positive_number
 from rote.utils.lockfile import holds_folder_lock
 
 METHODS = ("rote-da", "vanilla", "st3d")
+# A round is evaluated on those of these classes that the val labels have.
+EVAL_CLASSES = ("Car", "Pedestrian", "Cyclist")
+RANGES = ("0-30", "30-50", "50-80", "0-80")
 
 
-def _eval_round(model_path, target, split, out_dir: Path, *, device, progress, batch_size=4, trust=False) -> dict:
-    from rote.data import KittiDataset
+# --------------------------------------------------------------------------- the run folder
+
+
+@dataclass(frozen=True)
+class EvalFolder:
+    """A folder with one model's evaluation on a val split: its detections
+    (``val_result.pkl``) and their AP by depth range (``eval.json``, and the
+    text table ``eval.txt``). Each round of an adaptation run is one, and so
+    is each evaluated stage of ``rote demo``."""
+
+    folder: Path
+
+    def __post_init__(self):
+        object.__setattr__(self, "folder", Path(self.folder))
+
+    @property
+    def val_result(self) -> Path:
+        return self.folder / "val_result.pkl"
+
+    @property
+    def eval_json(self) -> Path:
+        return self.folder / "eval.json"
+
+    @property
+    def eval_txt(self) -> Path:
+        return self.folder / "eval.txt"
+
+
+@dataclass(frozen=True)
+class AdaptRound(EvalFolder):
+    """``round_RR/`` of an adaptation run (the module docstring lists its files)."""
+
+    number: int
+
+    @property
+    def detections(self) -> Path:
+        """The previous round's model on the target train scans."""
+        return self.folder / "detections.pkl"
+
+    @property
+    def pseudo(self) -> Path:
+        return self.folder / "pseudo.pkl"
+
+    @property
+    def filters(self) -> Path:
+        """Which detections FB-F and PO-F kept (Rote-DA only; :func:`save_decisions`)."""
+        return self.folder / "filters.npz"
+
+    @property
+    def refine_report(self) -> Path:
+        return self.folder / "refine_report.txt"
+
+    @property
+    def train(self) -> Path:
+        """The fine-tuning run (the layout of ``rote train``)."""
+        return self.folder / "train"
+
+    @property
+    def model(self) -> Path:
+        return self.train / "model.pt"
+
+    @property
+    def done(self) -> Path:
+        """round.json, the round's record, written last: the round is done."""
+        return self.folder / "round.json"
+
+    def record(self) -> dict:
+        return json.loads(self.done.read_text())
+
+
+class AdaptRun:
+    """The layout of an adaptation run folder (the module docstring):
+    ``AdaptRun(out).round(2).pseudo`` is ``out/round_02/pseudo.pkl``."""
+
+    def __init__(self, folder):
+        self.folder = Path(folder)
+
+    def __repr__(self) -> str:
+        return f"AdaptRun({str(self.folder)!r})"
+
+    @property
+    def settings(self) -> Path:
+        return self.folder / "adapt.json"
+
+    @property
+    def log(self) -> Path:
+        return self.folder / "log.jsonl"
+
+    @property
+    def plot(self) -> Path:
+        return self.folder / "rounds.png"
+
+    def round(self, number: int) -> AdaptRound:
+        return AdaptRound(self.folder / f"round_{number:02d}", number)
+
+    def records(self) -> list[dict]:
+        """round.json of every finished round, in order."""
+        return [json.loads(p.read_text()) for p in sorted(self.folder.glob("round_*/round.json"))]
+
+
+# --------------------------------------------------------------------------- predict and evaluate
+
+
+def predict_once(model_path, dataset, path, *, frame_ids=None, device=None, progress=True, batch_size=4, trust=False):
+    """The detections of the checkpoint `model_path` on `dataset` (a
+    :class:`rote.data.KittiDataset`; `frame_ids`: some of its scans),
+    predicted into `path`, or read from it where an earlier run left it.
+    Under torchrun every rank predicts its share and the ranks other than 0
+    get None (:func:`rote.training.predict_to_file`)."""
     from rote.data.detections import load_detections
+    from rote.models import load_model
+    from rote.training import predict_to_file
+
+    path = Path(path)
+    if path.is_file():
+        return load_detections(path)
+    model = load_model(model_path, map_location=device or "cpu", trust=trust)  # PointRCNN or PV-RCNN
+    return predict_to_file(
+        model, dataset, path, frame_ids=frame_ids, batch_size=batch_size, device=device, progress=progress
+    )
+
+
+def evaluate_to(dets, dataset, folder: EvalFolder, classes=None):
+    """The AP by depth range (:func:`rote.eval.kitti.evaluate_by_range`) of
+    `dets` against the labels of `dataset`, written to the folder's
+    eval.json and eval.txt; returns the RangeResult. `classes`: by default
+    those of EVAL_CLASSES that the labels of the scans have (Car if none)."""
     from rote.eval import annotations as eval_io
     from rote.eval.kitti import evaluate_by_range
-    from rote.models import load_model
-    from rote.training import distributed, predict_to_file
 
-    res_path = out_dir / "val_result.pkl"
-    ds = KittiDataset(target, split)
-    if res_path.is_file():
-        dets = load_detections(res_path)
-    else:
-        model = load_model(model_path, map_location=device or "cpu", trust=trust)
-        dets = predict_to_file(model, ds, res_path, batch_size=batch_size, device=device, progress=progress)
-    if not distributed.current_world().is_main:
-        return {}  # rank 0 evaluates
-    gt = eval_io.read_label_dir(ds.data_dir / "label_2", [str(d["frame_id"]) for d in dets])
-    classes = sorted(
-        {str(n) for a in gt for n in a["name"]} & {"Car", "Pedestrian", "Cyclist"},
-        key=["Car", "Pedestrian", "Cyclist"].index,
-    ) or ["Car"]
+    gt = eval_io.read_label_dir(dataset.data_dir / "label_2", [str(d["frame_id"]) for d in dets])
+    if classes is None:
+        labelled = {str(n) for a in gt for n in a["name"]}
+        classes = sorted(labelled & set(EVAL_CLASSES), key=EVAL_CLASSES.index) or ["Car"]
     result = evaluate_by_range(gt, dets, classes)
-    table = result.table(recall_points=(40,))
-    atomic_write_text(out_dir / "eval.json", json.dumps(result.to_dict(), indent=1))
-    atomic_write_text(out_dir / "eval.txt", table + "\n")
+    atomic_write_text(folder.eval_json, json.dumps(result.to_dict(), indent=1))
+    atomic_write_text(folder.eval_txt, result.table(recall_points=(40,)) + "\n")
+    return result
+
+
+def predict_and_evaluate(
+    model_path, dataset, folder: EvalFolder, *, classes=None, device=None, progress=True, batch_size=4, trust=False
+):
+    """:func:`predict_once` into the folder's val_result.pkl, then
+    :func:`evaluate_to` the folder: the RangeResult. Under torchrun rank 0
+    evaluates; the other ranks get None."""
+    from rote.training import distributed
+
+    dets = predict_once(
+        model_path, dataset, folder.val_result, device=device, progress=progress, batch_size=batch_size, trust=trust
+    )
+    if not distributed.current_world().is_main:
+        return None
+    return evaluate_to(dets, dataset, folder, classes)
+
+
+def _ap_fields(result) -> dict:
+    """A round record's AP fields: the text table and AP_BEV (R40, strict)
+    by class and depth range; none without a result (another rank)."""
+    if result is None:
+        return {}
     summary = {
-        c: {
-            r: result.ap(m, c, r, recall_points=40, overlap="strict")
-            for r in ("0-30", "30-50", "50-80", "0-80")
-            for m in ("bev",)
-        }
-        for c in classes
+        c: {r: result.ap("bev", c, r, recall_points=40, overlap="strict") for r in RANGES} for c in result.classes
     }
-    return {"table": table, "ap_bev_r40_strict": summary}
+    return {"table": result.table(recall_points=(40,)), "ap_bev_r40_strict": summary}
+
+
+# --------------------------------------------------------------------------- the loop
 
 
 def _labels_dict(pseudo) -> dict:
@@ -105,6 +243,75 @@ def _labels_dict(pseudo) -> dict:
 
 def _settings(**kw) -> dict:
     return {k: (str(v) if isinstance(v, Path) else v) for k, v in kw.items()}
+
+
+@dataclass(frozen=True)
+class _Loop:
+    """What the rounds of one :func:`adapt` call read: its arguments, checked,
+    and what they resolve to."""
+
+    run: AdaptRun
+    source_ckpt: Path
+    target: object  # the target folder as given
+    train_split: str
+    val_split: str
+    train_set: object  # the KittiDataset of train_split
+    val_set: object  # and of val_split
+    detector: str
+    method: str
+    fbf: bool
+    pof: bool
+    use_fbs: bool
+    rounds: int
+    continue_weights: bool
+    epochs_per_round: int
+    beta: float
+    percentile: float
+    threshold: float
+    score_threshold: float
+    max_scans: int | None
+    device: object
+    progress: bool
+    batch_size: int
+    source_counts: dict | None
+    source_scenes: int | None
+    lr: float | None
+    trust: bool
+    eval_rounds: str
+
+    @property
+    def train_ids(self) -> list:
+        """The target train scans that the rounds use (the first max_scans)."""
+        ids = self.train_set.frame_ids
+        return ids[: self.max_scans] if self.max_scans else list(ids)
+
+    def settings(self) -> dict:
+        """adapt.json: what a rerun in the same folder must match."""
+        settings = _settings(
+            source_ckpt=self.source_ckpt.resolve(),
+            target=Path(self.target).resolve(),
+            detector=self.detector,
+            method=self.method,
+            fbf=bool(self.fbf),
+            pof=bool(self.pof),
+            fbs=self.use_fbs,
+            continue_weights=bool(self.continue_weights),
+            epochs_per_round=int(self.epochs_per_round),
+            train_split=self.train_split,
+            val_split=self.val_split,
+            beta=self.beta,
+            percentile=self.percentile,
+            threshold=self.threshold,
+            score_threshold=self.score_threshold,
+            max_scans=self.max_scans,
+        )
+        if self.lr is not None:
+            settings["lr"] = self.lr
+        if self.eval_rounds != "all":  # absent when "all": runs from before the option resume
+            settings["eval_rounds"] = self.eval_rounds
+        if self.source_counts is not None or self.source_scenes is not None:
+            settings.update(source_counts=dict(self.source_counts or {}), source_scenes=self.source_scenes)
+        return settings
 
 
 @holds_folder_lock("out")  # one run per folder
@@ -164,205 +371,265 @@ def adapt(
     `trust_checkpoint`: load the source checkpoint (and the rounds' models)
     even if ``torch.load(weights_only=True)`` refuses it, which may run code
     it holds (``rote adapt --trust-checkpoint``)."""
-    from rote.data import KittiDataset
-    from rote.data.detections import load_detections, save_detections
-    from rote.models import load_model
-    from rote.models.detectors import load_checkpoint, resolve_detector
-    from rote.training import distributed, predict_to_file, train
+    from rote.training import distributed
 
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
-    if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1:
-        raise ValueError(f"rounds must be a positive integer, got {rounds!r}")
-    if lr is not None:
-        lr = as_positive_number(lr, "lr")  # refused before any work
-    if eval_rounds not in ("all", "last"):
-        raise ValueError(f"eval_rounds must be 'all' or 'last', got {eval_rounds!r}")
-    source_ckpt = Path(source_ckpt)
-    # Read now: a clear error before any work, and the detector it holds.
-    det = resolve_detector(detector, ckpt=load_checkpoint(source_ckpt, trust=trust_checkpoint))
-    if fbs and not det.has_fbs:
-        raise ValueError(
-            f"FB-S needs PointRCNN's point classification stage; {det.label()} has none "
-            "(rote-da adapts it with PO-F and FB-F only: leave FB-S out)"
-        )
-    out = Path(out)
-    use_fbs = method == "rote-da" and (det.has_fbs if fbs is None else bool(fbs))
-    tgt = KittiDataset(target, train_split)
-    KittiDataset(target, val_split).check(("velodyne", "calib", "label_2"))
-    train_ids = tgt.frame_ids[:max_scans] if max_scans else list(tgt.frame_ids)
-    if method == "rote-da" and (fbf or use_fbs) and not tgt.has("ppscore"):
-        raise FileNotFoundError(
-            f"{tgt.data_dir / 'ppscore'} not found: rote-da needs the target's PP-scores "
-            f"(run `rote ppscore {target}` first, or turn FB-F and FB-S off)"
-        )
-    settings = _settings(
-        source_ckpt=source_ckpt.resolve(),
-        target=Path(target).resolve(),
-        detector=det.name,
-        method=method,
-        fbf=bool(fbf),
-        pof=bool(pof),
-        fbs=use_fbs,
-        continue_weights=bool(continue_weights),
-        epochs_per_round=int(epochs_per_round),
+    lr = _check_options(method, rounds, lr, eval_rounds)
+    loop = _Loop(
+        **_resolve(source_ckpt, target, train_split, val_split, method, fbf, fbs, detector, trust_checkpoint),
+        run=AdaptRun(out),
         train_split=train_split,
         val_split=val_split,
+        method=method,
+        fbf=fbf,
+        pof=pof,
+        rounds=rounds,
+        continue_weights=continue_weights,
+        epochs_per_round=epochs_per_round,
         beta=beta,
         percentile=percentile,
         threshold=threshold,
         score_threshold=score_threshold,
         max_scans=max_scans,
+        device=device,
+        progress=progress,
+        batch_size=batch_size,
+        source_counts=source_counts,
+        source_scenes=source_scenes,
+        lr=lr,
+        trust=trust_checkpoint,
+        eval_rounds=eval_rounds,
     )
-    if lr is not None:
-        settings["lr"] = lr
-    if eval_rounds != "all":  # absent when "all": runs from before the option resume
-        settings["eval_rounds"] = eval_rounds
-    if source_counts is not None or source_scenes is not None:
-        settings.update(source_counts=dict(source_counts or {}), source_scenes=source_scenes)
-    out.mkdir(parents=True, exist_ok=True)
-    spath = out / "adapt.json"
-    if spath.is_file():
-        old = json.loads(spath.read_text())
-        old.setdefault("detector", "pointrcnn")  # runs from before PV-RCNN could be adapted
-        if old != settings:
-            diff = sorted(k for k in settings if old.get(k) != settings[k])
-            raise ValueError(
-                f"{out} holds an adaptation run with other settings ({', '.join(diff)}); use another --out"
-            )
-    else:
-        atomic_write_text(spath, json.dumps(settings, indent=1))
-
+    _keep_settings(loop.run, loop.settings())
     world, _ = distributed.start(device)  # under torchrun: rank 0 writes, all ranks predict and train
-    progress = progress and world.is_main
-    records = []
-    r0 = out / "round_00"
-    r0.mkdir(exist_ok=True)
-    done = r0 / "round.json"
-    if not done.is_file():
-        ev = _eval_round(
-            source_ckpt,
-            target,
-            val_split,
-            r0,
-            device=device,
-            progress=progress,
-            batch_size=batch_size,
-            trust=trust_checkpoint,
-        )
-        if world.is_main:
-            rec = {"round": 0, "model": str(source_ckpt), **ev, "time": time.time()}
-            atomic_write_text(done, json.dumps(rec, indent=1))
-            _log(out, rec)
-    distributed.barrier()
-    records.append(json.loads(done.read_text()))
-    if progress:
-        print(f"round 0 (source model):\n{records[-1]['table']}")
-
+    loop = dataclasses.replace(loop, progress=progress and world.is_main)
+    records = [_round_zero(loop, world)]
     for r in range(1, rounds + 1):
-        rdir = out / f"round_{r:02d}"
-        done = rdir / "round.json"
-        if done.is_file():
-            records.append(json.loads(done.read_text()))
-            continue
-        rdir.mkdir(exist_ok=True)
-        t0 = time.perf_counter()
-        prev = Path(records[-1]["model"])
-        det_path = rdir / "detections.pkl"
-        if det_path.is_file():
-            dets = load_detections(det_path)
-        else:
-            model = load_model(prev, map_location=device or "cpu", trust=trust_checkpoint)
-            dets = predict_to_file(
-                model, tgt, det_path, frame_ids=train_ids, batch_size=batch_size, device=device, progress=progress
-            )
-        pseudo_path = rdir / "pseudo.pkl"
-        pseudo = None
-        if pseudo_path.is_file():
-            pseudo = load_detections(pseudo_path)
-        elif world.is_main:
-            report = ""
-            if method == "rote-da":
-                from rote.method.refine import refine
-
-                pseudo = refine(
-                    dets,
-                    tgt,
-                    fbf=fbf,
-                    pof=pof,
-                    beta=beta,
-                    percentile=percentile,
-                    threshold=threshold,
-                    source_counts=source_counts,
-                    source_scenes=source_scenes,
-                    progress=progress,
-                )
-                report = str(pseudo.report)
-                save_decisions(pseudo.decisions, rdir / "filters.npz")
-                pseudo = list(pseudo)
-            elif method == "vanilla":
-                from rote.method.baselines import vanilla_pseudo_labels
-
-                pseudo = vanilla_pseudo_labels(dets, score_threshold)
-            else:
-                pseudo = _st3d_round(out, r)
-            save_detections(pseudo, pseudo_path)
-            atomic_write_text(rdir / "refine_report.txt", report + "\n")
-        distributed.barrier()
-        if pseudo is None:  # another rank: rank 0's pseudo-labels
-            pseudo = load_detections(pseudo_path)
-        labels = _labels_dict(pseudo)
-        ids = [f for f in train_ids if f in labels and (not use_fbs or tgt.path("ppscore", f).is_file())]
-        if not ids:
-            raise ValueError(f"round {r}: no target scan has pseudo-labels")
-        init = prev if continue_weights else source_ckpt
-        model_path = train(
-            None,
-            target,
-            rdir / "train",
-            split=train_split,
-            labels=labels,
-            init=init,
-            use_ppscore=use_fbs,
-            epochs=epochs_per_round,
-            device=device,
-            progress=progress,
-            frame_ids=ids,
-            detector=det.name,
-            lr=lr,
-            trust_checkpoint=trust_checkpoint,
-        )
-        ev = {}
-        if eval_rounds == "all" or r == rounds:
-            ev = _eval_round(
-                model_path, target, val_split, rdir, device=device, progress=progress, batch_size=batch_size
-            )
-        n_pseudo = int(sum(len(d["name"]) for d in pseudo))
-        if world.is_main:
-            rec = {
-                "round": r,
-                "model": str(model_path),
-                "detections": int(sum(len(d["name"]) for d in dets)),
-                "pseudo_labels": n_pseudo,
-                "seconds": time.perf_counter() - t0,
-                **ev,
-                "time": time.time(),
-            }
-            atomic_write_text(done, json.dumps(rec, indent=1))
-            _log(out, rec)
-        distributed.barrier()
-        records.append(rec if world.is_main else json.loads(done.read_text()))
-        if progress:
-            print(f"round {r}: {n_pseudo} pseudo-labels\n{ev.get('table', '(not evaluated)')}")
+        records.append(_round(loop, r, Path(records[-1]["model"]), world))
     if world.is_main:
         try:
-            plot_rounds(records, out / "rounds.png", title=f"{method} on {Path(target).name}")
+            plot_rounds(records, loop.run.plot, title=f"{method} on {Path(target).name}")
         except Exception as exc:
             print(f"(no plot: {exc})")
     return records
 
 
-def _st3d_round(out: Path, r: int) -> list:
+def _check_options(method, rounds, lr, eval_rounds):
+    """A clear error before any work; returns `lr` as a number (or None)."""
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1:
+        raise ValueError(f"rounds must be a positive integer, got {rounds!r}")
+    if lr is not None:
+        lr = as_positive_number(lr, "lr")
+    if eval_rounds not in ("all", "last"):
+        raise ValueError(f"eval_rounds must be 'all' or 'last', got {eval_rounds!r}")
+    return lr
+
+
+def _resolve(source_ckpt, target, train_split, val_split, method, fbf, fbs, detector, trust) -> dict:
+    """The detector of the source checkpoint, the target's splits and whether
+    FB-S is on, with a clear error for what does not fit."""
+    from rote.data import KittiDataset
+    from rote.models.detectors import load_checkpoint, resolve_detector
+
+    source_ckpt = Path(source_ckpt)
+    # Read now: a clear error before any work, and the detector it holds.
+    det = resolve_detector(detector, ckpt=load_checkpoint(source_ckpt, trust=trust))
+    if fbs and not det.has_fbs:
+        raise ValueError(
+            f"FB-S needs PointRCNN's point classification stage; {det.label()} has none "
+            "(rote-da adapts it with PO-F and FB-F only: leave FB-S out)"
+        )
+    use_fbs = method == "rote-da" and (det.has_fbs if fbs is None else bool(fbs))
+    tgt = KittiDataset(target, train_split)
+    val = KittiDataset(target, val_split)
+    val.check(("velodyne", "calib", "label_2"))
+    if method == "rote-da" and (fbf or use_fbs) and not tgt.has("ppscore"):
+        raise FileNotFoundError(
+            f"{tgt.data_dir / 'ppscore'} not found: rote-da needs the target's PP-scores "
+            f"(run `rote ppscore {target}` first, or turn FB-F and FB-S off)"
+        )
+    return {
+        "source_ckpt": source_ckpt,
+        "target": target,
+        "train_set": tgt,
+        "val_set": val,
+        "detector": det.name,
+        "use_fbs": use_fbs,
+    }
+
+
+def _keep_settings(run: AdaptRun, settings: dict) -> None:
+    """adapt.json: written by the first run; a rerun must have the same settings."""
+    run.folder.mkdir(parents=True, exist_ok=True)
+    if run.settings.is_file():
+        old = json.loads(run.settings.read_text())
+        old.setdefault("detector", "pointrcnn")  # runs from before PV-RCNN could be adapted
+        if old != settings:
+            diff = sorted(k for k in settings if old.get(k) != settings[k])
+            raise ValueError(
+                f"{run.folder} holds an adaptation run with other settings ({', '.join(diff)}); use another --out"
+            )
+    else:
+        atomic_write_text(run.settings, json.dumps(settings, indent=1))
+
+
+def _round_zero(loop: _Loop, world) -> dict:
+    """Round 0: the source model on the target val scans."""
+    from rote.training import distributed
+
+    rnd = loop.run.round(0)
+    rnd.folder.mkdir(exist_ok=True)
+    if not rnd.done.is_file():
+        result = predict_and_evaluate(
+            loop.source_ckpt,
+            loop.val_set,
+            rnd,
+            device=loop.device,
+            progress=loop.progress,
+            batch_size=loop.batch_size,
+            trust=loop.trust,
+        )
+        if world.is_main:
+            rec = {"round": 0, "model": str(loop.source_ckpt), **_ap_fields(result), "time": time.time()}
+            atomic_write_text(rnd.done, json.dumps(rec, indent=1))
+            _log(loop.run, rec)
+    distributed.barrier()
+    rec = rnd.record()
+    if loop.progress:
+        print(f"round 0 (source model):\n{rec['table']}")
+    return rec
+
+
+def _round(loop: _Loop, r: int, prev: Path, world) -> dict:
+    """Round `r` from the model `prev` of the round before (a finished round
+    is read back; an unfinished one resumes from its finished steps):
+    detections, pseudo-labels, fine-tuning, evaluation."""
+    from rote.training import distributed
+
+    rnd = loop.run.round(r)
+    if rnd.done.is_file():
+        return rnd.record()
+    rnd.folder.mkdir(exist_ok=True)
+    t0 = time.perf_counter()
+    dets = predict_once(
+        prev,
+        loop.train_set,
+        rnd.detections,
+        frame_ids=loop.train_ids,
+        device=loop.device,
+        progress=loop.progress,
+        batch_size=loop.batch_size,
+        trust=loop.trust,
+    )
+    pseudo = _pseudo_labels(loop, rnd, dets, world)
+    model_path = _fine_tune(loop, rnd, pseudo, prev)
+    result = None
+    if loop.eval_rounds == "all" or r == loop.rounds:
+        result = predict_and_evaluate(
+            model_path, loop.val_set, rnd, device=loop.device, progress=loop.progress, batch_size=loop.batch_size
+        )
+    ev = _ap_fields(result)
+    n_pseudo = int(sum(len(d["name"]) for d in pseudo))
+    if world.is_main:
+        rec = {
+            "round": r,
+            "model": str(model_path),
+            "detections": int(sum(len(d["name"]) for d in dets)),
+            "pseudo_labels": n_pseudo,
+            "seconds": time.perf_counter() - t0,
+            **ev,
+            "time": time.time(),
+        }
+        atomic_write_text(rnd.done, json.dumps(rec, indent=1))
+        _log(loop.run, rec)
+    distributed.barrier()
+    rec = rec if world.is_main else rnd.record()
+    if loop.progress:
+        print(f"round {r}: {n_pseudo} pseudo-labels\n{ev.get('table', '(not evaluated)')}")
+    return rec
+
+
+def _pseudo_labels(loop: _Loop, rnd: AdaptRound, dets, world) -> list:
+    """The round's pseudo-labels: read back where a run left them, else made
+    by rank 0 while the other ranks wait."""
+    from rote.data.detections import load_detections, save_detections
+    from rote.training import distributed
+
+    pseudo = None
+    if rnd.pseudo.is_file():
+        pseudo = load_detections(rnd.pseudo)
+    elif world.is_main:
+        pseudo, report = _make_pseudo_labels(loop, rnd, dets)
+        save_detections(pseudo, rnd.pseudo)
+        atomic_write_text(rnd.refine_report, report + "\n")
+    distributed.barrier()
+    if pseudo is None:  # another rank: rank 0's pseudo-labels
+        pseudo = load_detections(rnd.pseudo)
+    return pseudo
+
+
+def _make_pseudo_labels(loop: _Loop, rnd: AdaptRound, dets) -> tuple[list, str]:
+    """The pseudo-labels of the loop's method from the round's detections,
+    and the refinement report (Rote-DA's; empty for the others)."""
+    if loop.method == "rote-da":
+        from rote.method.refine import refine
+
+        refined = refine(
+            dets,
+            loop.train_set,
+            fbf=loop.fbf,
+            pof=loop.pof,
+            beta=loop.beta,
+            percentile=loop.percentile,
+            threshold=loop.threshold,
+            source_counts=loop.source_counts,
+            source_scenes=loop.source_scenes,
+            progress=loop.progress,
+        )
+        report = str(refined.report)
+        save_decisions(refined.decisions, rnd.filters)
+        return list(refined), report
+    if loop.method == "vanilla":
+        from rote.method.baselines import vanilla_pseudo_labels
+
+        return vanilla_pseudo_labels(dets, loop.score_threshold), ""
+    return _st3d_round(loop.run, rnd.number), ""
+
+
+def _fine_tune(loop: _Loop, rnd: AdaptRound, pseudo: list, prev: Path) -> Path:
+    """Fine-tune on the pseudo-labels (from the source model, or from `prev`
+    with ``continue_weights``); the model's path."""
+    from rote.training import train
+
+    labels = _labels_dict(pseudo)
+    # FB-S reads the PP-scores of the scan.
+    ids = [f for f in loop.train_ids if f in labels and (not loop.use_fbs or _has_ppscore(loop.train_set, f))]
+    if not ids:
+        raise ValueError(f"round {rnd.number}: no target scan has pseudo-labels")
+    return train(
+        None,
+        loop.target,
+        rnd.train,
+        split=loop.train_split,
+        labels=labels,
+        init=prev if loop.continue_weights else loop.source_ckpt,
+        use_ppscore=loop.use_fbs,
+        epochs=loop.epochs_per_round,
+        device=loop.device,
+        progress=loop.progress,
+        frame_ids=ids,
+        detector=loop.detector,
+        lr=loop.lr,
+        trust_checkpoint=loop.trust,
+    )
+
+
+def _has_ppscore(dataset, frame_id) -> bool:
+    return dataset.path("ppscore", frame_id).is_file()
+
+
+def _st3d_round(run: AdaptRun, r: int) -> list:
     """ST3D's pseudo-labels of round r: the memory bank after the detections
     of rounds 1..r (replayed from their detections.pkl, so a resumed run
     rebuilds the same bank without storing it)."""
@@ -372,7 +639,7 @@ def _st3d_round(out: Path, r: int) -> list:
     bank = ST3DMemoryBank()
     pseudo = []
     for k in range(1, r + 1):
-        pseudo = bank.update(load_detections(out / f"round_{k:02d}" / "detections.pkl"))
+        pseudo = bank.update(load_detections(run.round(k).detections))
     return pseudo
 
 
@@ -408,9 +675,9 @@ def evaluated(records: list[dict]) -> list[dict]:
     return [rec for rec in records if "ap_bev_r40_strict" in rec]
 
 
-def _log(out: Path, rec: dict) -> None:
+def _log(run: AdaptRun, rec: dict) -> None:
     line = {k: v for k, v in rec.items() if k != "table"}
-    with open(out / "log.jsonl", "a", encoding="utf-8") as f:
+    with open(run.log, "a", encoding="utf-8") as f:
         f.write(json.dumps(line) + "\n")
 
 

@@ -316,7 +316,7 @@ def test_pvrcnn_rows(demo, tmp_path):
 def test_git_commit_only_of_a_rote_checkout(tmp_path):
     import subprocess
 
-    from rote.apps.report import _git_commit
+    from rote.apps.report import git_commit
 
     def git(*args):
         subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
@@ -327,5 +327,5 @@ def test_git_commit_only_of_a_rote_checkout(tmp_path):
         (tmp_path / d / "__init__.py").write_text("")
     git("add", ".")
     git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "x")
-    assert _git_commit((tmp_path / "rote").resolve())  # the checkout's own package
-    assert _git_commit((tmp_path / "lib" / "site-packages" / "rote").resolve()) is None  # installed elsewhere
+    assert git_commit((tmp_path / "rote").resolve())  # the checkout's own package
+    assert git_commit((tmp_path / "lib" / "site-packages" / "rote").resolve()) is None  # installed elsewhere
