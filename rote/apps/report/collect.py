@@ -19,6 +19,7 @@ import numpy as np
 
 from rote.adapt import EvalFolder
 from rote.apps.demo.stages import adapt_run
+from rote.eval.kitti import OVERLAPS
 
 CLASSES = ("Car", "Pedestrian", "Cyclist")
 RANGES = ("0-30", "30-50", "50-80", "0-80")
@@ -45,7 +46,8 @@ RUN_LABELS = {
     "pof_fbs": "PO-F + FB-S",
     "pof_fbf": "PO-F + FB-F",
 }
-STRICT_BEV = {"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5}
+# The pseudo-labels' quality is judged at KITTI's strict BEV thresholds (defined in rote.eval.kitti).
+STRICT_BEV = {name: OVERLAPS["strict"]["bev"][name.lower()] for name in ("Car", "Pedestrian", "Cyclist")}
 # The targets' intervals: bootstrap resamples, and scans per block (8 scans,
 # about 40 m of driving: the scans that see the same objects are drawn together).
 BOOTSTRAP_N = 1000
