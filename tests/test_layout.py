@@ -98,3 +98,31 @@ def test_the_private_name_scan_sees_one(tmp_path):
     bad = tmp_path / "bad.py"
     bad.write_text("from rote.eval.kitti import _hidden\n")
     assert list(_private_imports(bad)) == ["bad.py:1 imports _hidden from rote.eval.kitti"]
+
+
+MAX_BODY_LINES = 80
+
+
+def _long_functions(path: Path, limit: int):
+    """Functions whose body, without its docstring, spans more than `limit` lines."""
+    for node in ast.walk(ast.parse(path.read_text())):
+        if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            continue
+        body = node.body
+        if ast.get_docstring(node, clean=False) is not None:
+            body = body[1:]
+        if body and body[-1].end_lineno - body[0].lineno + 1 > limit:
+            yield f"{path.name}:{node.lineno} {node.name}"
+
+
+def test_no_function_body_is_longer_than_80_lines():
+    package = Path(rote.__file__).parent
+    found = [hit for p in sorted(package.rglob("*.py")) for hit in _long_functions(p, MAX_BODY_LINES)]
+    assert not found, found
+
+
+def test_the_length_scan_sees_a_long_function(tmp_path):
+    long = tmp_path / "long.py"
+    long.write_text('def f():\n    """Doc."""\n' + "    x = 1\n" * 81)
+    assert list(_long_functions(long, MAX_BODY_LINES)) == ["long.py:1 f"]
+    assert not list(_long_functions(long, 81))
