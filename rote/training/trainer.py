@@ -23,6 +23,7 @@ and every rank resumes from rank 0's last checkpoint.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import random
 import time
@@ -31,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rote.models.detectors import get_detector, load_checkpoint, resolve_detector
+from rote.models.detectors import Detector, get_detector, load_checkpoint, resolve_detector
 from rote.training import distributed
 from rote.training.data import DetectionDataset, GTDatabase, collate, pipeline_config, to_device
 from rote.utils.atomic import atomic_open, atomic_write_text
@@ -120,12 +121,95 @@ def train(
     ``train.workers`` / ``train.log_every`` settings come from
     :data:`rote.training.data.VOXEL_PIPELINE`.
     """
-    from tqdm import tqdm
-
     out = Path(out)
     init_ckpt = (
         load_checkpoint(init, trust=trust_checkpoint) if init is not None and not isinstance(init, dict) else init
     )
+    det, cfg, pipe = _resolve_config(config, init_ckpt, detector, use_ppscore, epochs, lr)
+    run = _join_run(out, det, cfg, pipe, device, sync_bn)
+    if run.final.is_file():
+        return run.final
+
+    seed_everything(run.seed)
+    # Which scans train, with which labels: the ground-truth database is drawn from the same.
+    samples = dict(labels=labels, use_ppscore=use_ppscore, frame_ids=frame_ids, transform=transform)
+    gt_db = None
+    if pipe["data"]["augment"]["gt_sampling"]["enabled"]:
+        gt_db = _gt_database(run, dataset, split, progress=progress, **samples)
+    data = _training_data(run, dataset, split, gt_db, **samples)
+    optim = _optimisation(run, len(data), init_ckpt, sync_bn)
+    start = _resume(run, optim, trust_checkpoint)
+    log_path = _train_epochs(run, optim, data, start, progress=progress and run.world.is_main)
+    if run.world.is_main:
+        _save_final_model(run, optim.model, log_path)
+    distributed.barrier()  # the other ranks return once model.pt is there
+    return run.final
+
+
+@dataclasses.dataclass
+class TrainRun:
+    """What :func:`train`'s steps share: the run folder, the detector and its
+    resolved config, and this process's place in the run."""
+
+    out: Path
+    det: Detector
+    cfg: dict  # the detector's config, as config.yaml and the checkpoints record it
+    t: dict  # its train settings (for PV-RCNN, with the pipeline's workers and log_every)
+    world: distributed.World
+    device: torch.device
+
+    @property
+    def final(self) -> Path:
+        return self.out / "model.pt"
+
+    @property
+    def seed(self) -> int:
+        return int(self.t["seed"])
+
+    @property
+    def global_batch(self) -> int:
+        """Scans per optimisation step over all the processes."""
+        return self.t["batch_size"] * self.world.world_size
+
+
+@dataclasses.dataclass
+class Optimisation:
+    """The model being trained and what steps it: AdamW, the one-cycle
+    schedule over the run's steps and the count of skipped (non-finite) batches."""
+
+    model: torch.nn.Module  # what the checkpoints hold
+    net: torch.nn.Module  # what runs the batches: `model`, or its DistributedDataParallel wrapper
+    opt: torch.optim.Optimizer
+    sched: torch.optim.lr_scheduler.OneCycleLR
+    steps_per_epoch: int
+    total: int  # steps in the whole run
+    skipped: int = 0
+
+
+class RunLog:
+    """The run's log.jsonl, open for appending on rank 0 (after dropping the
+    records of epochs past `finished_epochs`); the other ranks write nothing."""
+
+    def __init__(self, path: Path, world, finished_epochs: int):
+        self.path = path
+        self.file = None
+        if world.is_main:
+            keep_log_of_finished_epochs(path, finished_epochs)
+            self.file = open(path, "a", encoding="utf-8")
+
+    def write(self, record: dict) -> None:
+        if self.file is not None:
+            self.file.write(json.dumps(record) + "\n")
+            self.file.flush()
+
+    def close(self) -> None:
+        if self.file is not None:
+            self.file.close()
+
+
+def _resolve_config(config, init_ckpt, detector, use_ppscore, epochs, lr):
+    """The detector, its config (with `epochs` and `lr` applied) and the
+    pipeline config (the data/train settings a PV-RCNN config leaves out)."""
     if config is None:
         if init_ckpt is None:
             raise ValueError("train: give a config or a checkpoint to start from")
@@ -143,7 +227,12 @@ def train(
         cfg["train"]["epochs"] = int(epochs)
     if lr is not None:
         cfg["train"]["lr"] = as_positive_number(lr, "lr")
-    pipe = pipeline_config(cfg)  # cfg plus the data/train settings a PV-RCNN config leaves out
+    return det, cfg, pipeline_config(cfg)
+
+
+def _join_run(out: Path, det, cfg: dict, pipe: dict, device, sync_bn: bool) -> TrainRun:
+    """Join the run's processes and record its config in ``out/config.yaml``
+    (rank 0 writes it; a folder that holds another run is refused)."""
     t = pipe["train"]
     world, device = distributed.start(device)
     if sync_bn and world.distributed and device.type != "cuda":
@@ -163,64 +252,73 @@ def train(
             f"rank {world.rank} does not see {cfg_path}, which rank 0 wrote: the run folder must be "
             "on a filesystem that every node shares"
         )
-    final = out / "model.pt"
-    if final.is_file():
-        return final
+    return TrainRun(out=out, det=det, cfg=cfg, t=t, world=world, device=device)
 
-    seed = int(t["seed"])
-    seed_everything(seed)
+
+def _gt_database(run: TrainRun, dataset, split, *, labels, use_ppscore, frame_ids, transform, progress) -> GTDatabase:
+    """The run's ground-truth sampling database, ``gt_database.pkl``: built
+    by rank 0 alone when it is not there yet, read by the others."""
+    db_path = run.out / "gt_database.pkl"
     gt_db = None
-    if pipe["data"]["augment"]["gt_sampling"]["enabled"]:
-        db_path = out / "gt_database.pkl"
-        if world.is_main and not db_path.is_file():  # built by rank 0 alone, read by the others
-            from rote.data import KittiDataset
+    if run.world.is_main and not db_path.is_file():
+        from rote.data import KittiDataset
 
-            ds = KittiDataset(dataset, split)
-            gt_db = GTDatabase.build(
-                ds,
-                cfg["model"]["classes"],
-                labels=labels,
-                with_ppscore=use_ppscore,
-                frame_ids=frame_ids,
-                transform=transform,
-                progress=progress,
+        ds = KittiDataset(dataset, split)
+        gt_db = GTDatabase.build(
+            ds,
+            run.cfg["model"]["classes"],
+            labels=labels,
+            with_ppscore=use_ppscore,
+            frame_ids=frame_ids,
+            transform=transform,
+            progress=progress,
+        )
+        gt_db.save(db_path)
+    distributed.barrier()
+    if gt_db is None:
+        gt_db = GTDatabase.load(db_path)
+        if gt_db.with_ppscore != bool(use_ppscore):  # pragma: no cover - a hand-edited run folder
+            raise ValueError(
+                f"{db_path} was built {'with' if gt_db.with_ppscore else 'without'} PP-scores; "
+                "delete it or use another --out"
             )
-            gt_db.save(db_path)
-        distributed.barrier()
-        if gt_db is None:
-            gt_db = GTDatabase.load(db_path)
-            if gt_db.with_ppscore != bool(use_ppscore):  # pragma: no cover - a hand-edited run folder
-                raise ValueError(
-                    f"{db_path} was built {'with' if gt_db.with_ppscore else 'without'} PP-scores; "
-                    "delete it or use another --out"
-                )
+    return gt_db
+
+
+def _training_data(run: TrainRun, dataset, split, gt_db, *, labels, use_ppscore, frame_ids, transform):
+    """The training samples; refused when they do not fill one global batch."""
     data = DetectionDataset(
         dataset,
-        cfg,
+        run.cfg,
         split=split,
         train=True,
         labels=labels,
         use_ppscore=use_ppscore,
         gt_database=gt_db,
-        seed=seed,
+        seed=run.seed,
         transform=transform,
         frame_ids=frame_ids,
     )
-    global_batch = t["batch_size"] * world.world_size
-    if len(data) < global_batch:
+    if len(data) < run.global_batch:
         raise ValueError(
-            f"{len(data)} training scans is fewer than one batch of {t['batch_size']}"
-            + (f" on each of {world.world_size} processes" if world.distributed else "")
+            f"{len(data)} training scans is fewer than one batch of {run.t['batch_size']}"
+            + (f" on each of {run.world.world_size} processes" if run.world.distributed else "")
         )
+    return data
 
-    model = det.model_class(cfg).to(device)
+
+def _optimisation(run: TrainRun, scans: int, init_ckpt, sync_bn: bool) -> Optimisation:
+    """The model (`init_ckpt`'s weights, when given; wrapped for data
+    parallelism under torchrun), AdamW and the one-cycle schedule."""
+    t = run.t
+    model = run.det.model_class(run.cfg).to(run.device)
     if init_ckpt is not None:
         model.load_state_dict(init_ckpt["model"])
     net = model
-    if world.distributed:
-        net = _data_parallel(model, device, sync_bn)
+    if run.world.distributed:
+        net = _data_parallel(model, run.device, sync_bn)
         model = net.module  # the SyncBatchNorm copy, when converted
-    steps_per_epoch = len(data) // global_batch
+    steps_per_epoch = scans // run.global_batch
     total = steps_per_epoch * t["epochs"]
     opt = torch.optim.AdamW(model.parameters(), lr=t["lr"], betas=(t["moms"][0], 0.99), weight_decay=t["weight_decay"])
     sched = torch.optim.lr_scheduler.OneCycleLR(
@@ -233,118 +331,146 @@ def train(
         max_momentum=t["moms"][0],
         cycle_momentum=True,
     )
-    start = 0
-    last = distributed.broadcast(latest_checkpoint(out))  # every rank resumes from rank 0's last checkpoint
-    if last is not None:
-        state = load_checkpoint_file(last, device, trust=trust_checkpoint)  # tensors and plain data only
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        start = state["epoch"]
-    log_path = out / "log.jsonl"
-    log = None
-    if world.is_main:
-        keep_log_of_finished_epochs(log_path, start)
-        log = open(log_path, "a", encoding="utf-8")
+    return Optimisation(model=model, net=net, opt=opt, sched=sched, steps_per_epoch=steps_per_epoch, total=total)
 
-    def write(record):
-        if log is not None:
-            log.write(json.dumps(record) + "\n")
-            log.flush()
 
-    loss_keys = det.loss_keys
-    write(
-        {
-            "event": "start",
-            "epoch": start,
-            "detector": det.name,
-            "device": str(device),
-            "scans": len(data),
-            "world_size": world.world_size,
-            "global_batch": global_batch,
-            "time": time.time(),
-        }
-    )
-    progress = progress and world.is_main
-    skipped = 0
+def _resume(run: TrainRun, optim: Optimisation, trust_checkpoint: bool) -> int:
+    """Load the run's last epoch checkpoint, if any, into `optim`; returns
+    the epochs it has finished. Every rank resumes from rank 0's last checkpoint."""
+    last = distributed.broadcast(latest_checkpoint(run.out))
+    if last is None:
+        return 0
+    state = load_checkpoint_file(last, run.device, trust=trust_checkpoint)  # tensors and plain data only
+    optim.model.load_state_dict(state["model"])
+    optim.opt.load_state_dict(state["optimizer"])
+    optim.sched.load_state_dict(state["scheduler"])
+    return state["epoch"]
+
+
+def _start_record(run: TrainRun, start: int, scans: int) -> dict:
+    return {
+        "event": "start",
+        "epoch": start,
+        "detector": run.det.name,
+        "device": str(run.device),
+        "scans": scans,
+        "world_size": run.world.world_size,
+        "global_batch": run.global_batch,
+        "time": time.time(),
+    }
+
+
+def _train_epochs(run: TrainRun, optim: Optimisation, data, start: int, progress: bool) -> Path:
+    """The epochs after the `start` finished ones, each logged and then
+    checkpointed, in log.jsonl after a start record; returns the log's path."""
+    log = RunLog(run.out / "log.jsonl", run.world, start)
+    log.write(_start_record(run, start, len(data)))
     try:
-        for epoch in range(start, t["epochs"]):
-            seed_everything(seed + 1000 * epoch + 1_000_000 * world.rank)  # the model's draws: a stream per rank
-            data.set_epoch(epoch)
-            loader = _loader(data, t, epoch, seed, world)
-            net.train()
-            sums = {k: 0.0 for k in loss_keys}
-            t0 = time.perf_counter()
-            bar = tqdm(loader, desc=f"epoch {epoch + 1}/{t['epochs']}", disable=not progress, unit="batch")
-            for it, batch in enumerate(bar):
-                losses = net(to_device(batch, device))
-                loss = losses["loss"]
-                if not distributed.all_true(torch.isfinite(loss)):  # every rank skips the step, or none
-                    skipped += 1
-                    opt.zero_grad(set_to_none=True)
-                    if skipped > max(3, total // 10):
-                        raise RuntimeError(f"training diverged: {skipped} batches with a non-finite loss")
-                    sched.step()
-                    continue
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                grad = torch.nn.utils.clip_grad_norm_(model.parameters(), t["grad_clip"])
-                opt.step()
-                sched.step()
-                vals = distributed.mean_over_ranks({k: float(losses[k].detach()) for k in loss_keys})
-                for k in loss_keys:
-                    sums[k] += vals[k]
-                bar.set_postfix(loss=f"{vals['loss']:.3f}")
-                if it % t["log_every"] == 0:
-                    # The model's other outputs are foreground counts (point_fg, roi_fg, ...).
-                    counts = distributed.mean_over_ranks({k: float(v) for k, v in losses.items() if k not in loss_keys})
-                    write(
-                        {
-                            "event": "iter",
-                            "epoch": epoch + 1,
-                            "iter": it,
-                            "step": epoch * steps_per_epoch + it,
-                            "lr": sched.get_last_lr()[0],
-                            "grad_norm": float(grad),
-                            **counts,
-                            **vals,
-                        }
-                    )
-            n = max(1, steps_per_epoch)
-            record = {
-                "event": "epoch",
-                "epoch": epoch + 1,
-                "seconds": time.perf_counter() - t0,
-                "scans_per_s": steps_per_epoch * global_batch / max(time.perf_counter() - t0, 1e-9),
-                **{k: sums[k] / n for k in loss_keys},
-            }
+        for epoch in range(start, run.t["epochs"]):
+            record = _train_epoch(run, optim, data, epoch, log, progress)
             # The record before the checkpoint: a run killed between the two
             # redoes the epoch, and the resume drops the record with the rest of it.
-            write(record)
-            if world.is_main:
-                save_checkpoint(
-                    out / "checkpoints" / f"epoch_{epoch + 1:03d}.pt",
-                    {
-                        "model": model.state_dict(),
-                        "optimizer": opt.state_dict(),
-                        "scheduler": sched.state_dict(),
-                        "epoch": epoch + 1,
-                        "config": cfg,
-                        "format": det.checkpoint_format,
-                    },
-                )  # `rote predict` takes these too
+            log.write(record)
+            if run.world.is_main:
+                _save_epoch(run, optim, epoch)
     finally:
-        if log is not None:
-            log.close()
-    if world.is_main:
-        # The plot before model.pt: a finished run (model.pt there) is never entered again.
-        try:
-            plot_losses(log_path, out / "losses.png", loss_keys)
-        except Exception as exc:  # a plot is a convenience, never a reason to lose a run
-            print(f"(no loss plot: {exc})")
-        save_checkpoint(final, model.checkpoint())
-    distributed.barrier()  # the other ranks return once model.pt is there
-    return final
+        log.close()
+    return log.path
+
+
+def _train_epoch(run: TrainRun, optim: Optimisation, data, epoch: int, log: RunLog, progress: bool) -> dict:
+    """Train epoch `epoch` (from 0), logging every ``log_every``-th step;
+    returns the epoch's record (its time and mean losses)."""
+    from tqdm import tqdm
+
+    t, loss_keys = run.t, run.det.loss_keys
+    seed_everything(run.seed + 1000 * epoch + 1_000_000 * run.world.rank)  # the model's draws: a stream per rank
+    data.set_epoch(epoch)
+    loader = _loader(data, t, epoch, run.seed, run.world)
+    optim.net.train()
+    sums = {k: 0.0 for k in loss_keys}
+    t0 = time.perf_counter()
+    bar = tqdm(loader, desc=f"epoch {epoch + 1}/{t['epochs']}", disable=not progress, unit="batch")
+    for it, batch in enumerate(bar):
+        done = _step(run, optim, batch)
+        if done is None:
+            continue
+        losses, vals, grad = done
+        for k in loss_keys:
+            sums[k] += vals[k]
+        bar.set_postfix(loss=f"{vals['loss']:.3f}")
+        if it % t["log_every"] == 0:
+            # The model's other outputs are foreground counts (point_fg, roi_fg, ...).
+            counts = distributed.mean_over_ranks({k: float(v) for k, v in losses.items() if k not in loss_keys})
+            log.write(
+                {
+                    "event": "iter",
+                    "epoch": epoch + 1,
+                    "iter": it,
+                    "step": epoch * optim.steps_per_epoch + it,
+                    "lr": optim.sched.get_last_lr()[0],
+                    "grad_norm": float(grad),
+                    **counts,
+                    **vals,
+                }
+            )
+    n = max(1, optim.steps_per_epoch)
+    return {
+        "event": "epoch",
+        "epoch": epoch + 1,
+        "seconds": time.perf_counter() - t0,
+        "scans_per_s": optim.steps_per_epoch * run.global_batch / max(time.perf_counter() - t0, 1e-9),
+        **{k: sums[k] / n for k in loss_keys},
+    }
+
+
+def _step(run: TrainRun, optim: Optimisation, batch):
+    """One optimisation step on `batch`: its losses, their means over the
+    ranks and the gradient norm before clipping. None for a batch whose loss
+    is not finite on some rank: every rank then skips it (the schedule still
+    advances), and too many of them end the run."""
+    losses = optim.net(to_device(batch, run.device))
+    loss = losses["loss"]
+    if not distributed.all_true(torch.isfinite(loss)):  # every rank skips the step, or none
+        optim.skipped += 1
+        optim.opt.zero_grad(set_to_none=True)
+        if optim.skipped > max(3, optim.total // 10):
+            raise RuntimeError(f"training diverged: {optim.skipped} batches with a non-finite loss")
+        optim.sched.step()
+        return None
+    optim.opt.zero_grad(set_to_none=True)
+    loss.backward()
+    grad = torch.nn.utils.clip_grad_norm_(optim.model.parameters(), run.t["grad_clip"])
+    optim.opt.step()
+    optim.sched.step()
+    vals = distributed.mean_over_ranks({k: float(losses[k].detach()) for k in run.det.loss_keys})
+    return losses, vals, grad
+
+
+def _save_epoch(run: TrainRun, optim: Optimisation, epoch: int) -> Path:
+    """``checkpoints/epoch_NNN.pt`` after epoch `epoch` (from 0): what a
+    resume needs (`rote predict` takes these too)."""
+    return save_checkpoint(
+        run.out / "checkpoints" / f"epoch_{epoch + 1:03d}.pt",
+        {
+            "model": optim.model.state_dict(),
+            "optimizer": optim.opt.state_dict(),
+            "scheduler": optim.sched.state_dict(),
+            "epoch": epoch + 1,
+            "config": run.cfg,
+            "format": run.det.checkpoint_format,
+        },
+    )
+
+
+def _save_final_model(run: TrainRun, model, log_path: Path) -> None:
+    """``losses.png``, then ``model.pt``: the plot first, since a finished
+    run (model.pt there) is never entered again."""
+    try:
+        plot_losses(log_path, run.out / "losses.png", run.det.loss_keys)
+    except Exception as exc:  # a plot is a convenience, never a reason to lose a run
+        print(f"(no loss plot: {exc})")
+    save_checkpoint(run.final, model.checkpoint())
 
 
 def _distributed_section(world, batch_size: int, sync_bn: bool) -> str:
