@@ -56,6 +56,17 @@ def world_ppscores(root, mode="map"):
     return _CACHE[key]
 
 
+def linked_copy(src: Path, dst: Path, ppscores: bool = False) -> Path:
+    """`src`'s files and folders linked into the new folder `dst`, without its
+    PP-score folders unless `ppscores` (a job writes its own). A new file or
+    folder in `dst` stays there; a file written inside a linked folder lands in `src`."""
+    dst.mkdir(parents=True)
+    for entry in src.iterdir():
+        if ppscores or not entry.name.startswith("ppscore"):
+            (dst / entry.name).symlink_to(entry.resolve(), target_is_directory=entry.is_dir())
+    return dst
+
+
 def rz(a):
     m = np.eye(4)
     m[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]

@@ -7,12 +7,16 @@ that stopping the cluster signals exactly the processes started here (Ray
 binds every process of a node to its ``ray start``); ``ray stop`` is never
 used, as it would stop every Ray instance on the machine. The processes
 inherit this process's environment, so the Ray workers import rote from
-where this process does.
+where this process does. Ray 2.61 and later require a token on every
+cluster: the nodes get a fresh one in RAY_AUTH_TOKEN, and while the cluster
+runs so does this process's environment (the drivers: this process and the
+commands it starts).
 """
 
 from __future__ import annotations
 
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -68,6 +72,8 @@ class LoopbackCluster:
         self.procs: list = []
         self.port = _free_port()
         self.address = f"127.0.0.1:{self.port}"
+        self.token = secrets.token_hex(16)
+        self._saved_token = None
 
     def _launch(self, name: str, args: list) -> None:
         cmd = [
@@ -89,7 +95,7 @@ class LoopbackCluster:
         ]
         if self.nice:
             cmd = ["nice", "-n", str(self.nice), *cmd]
-        env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0")
+        env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0", RAY_AUTH_TOKEN=self.token)
         with open(self.tmp / f"{name}.log", "w") as log:
             proc = subprocess.Popen(
                 cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, start_new_session=True
@@ -183,7 +189,22 @@ class LoopbackCluster:
         shutil.rmtree(self.tmp, ignore_errors=True)
 
     def __enter__(self) -> LoopbackCluster:
-        return self.start()
+        self._saved_token = os.environ.get("RAY_AUTH_TOKEN")
+        os.environ["RAY_AUTH_TOKEN"] = self.token
+        try:
+            return self.start()
+        except BaseException:
+            self._restore_token()
+            raise
 
     def __exit__(self, *exc) -> None:
-        self.stop()
+        try:
+            self.stop()
+        finally:
+            self._restore_token()
+
+    def _restore_token(self) -> None:
+        if self._saved_token is None:
+            os.environ.pop("RAY_AUTH_TOKEN", None)
+        else:
+            os.environ["RAY_AUTH_TOKEN"] = self._saved_token

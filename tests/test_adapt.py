@@ -8,17 +8,18 @@ import shutil
 import numpy as np
 import pytest
 import yaml
+from _import_layouts import linked_copy
 from test_models import tiny_config
-from test_train import tiny_world
 
 from rote.apps.cli import main
 from rote.data.detections import load_detections
-from rote.method.ppscore_job import run_ppscore_job
 
 
 @pytest.fixture(scope="module")
-def source_world(tmp_path_factory):
-    return tiny_world(tmp_path_factory.mktemp("adapt_src") / "kitti")
+def source_world(kitti_world, tmp_path_factory):
+    """The shared kitti-like world linked into a folder of this module's (its
+    parent holds the source model's config and run)."""
+    return linked_copy(kitti_world, tmp_path_factory.mktemp("adapt_src") / "kitti")
 
 
 @pytest.fixture(scope="module")
@@ -50,10 +51,8 @@ def source_ckpt(source_world):
 
 
 @pytest.fixture(scope="module")
-def target(tmp_path_factory):
-    root = tiny_world(tmp_path_factory.mktemp("adapt_tgt") / "lyft", preset="lyft-like", seed=2, traversals=3)
-    run_ppscore_job(root, mode="map", progress=False, report=False)
-    return root
+def target(lyft_scored):
+    return lyft_scored  # lyft-like, three traversals, map-mode PP-scores; read-only, shared (tests/conftest.py)
 
 
 def adapt_args(ckpt, target, out, *extra):

@@ -26,7 +26,6 @@ import torch
 import yaml
 from _distributed_worker import ToyNet, toy_config, train_toy
 from test_models import tiny_config
-from test_train import tiny_world
 
 from rote.apps.cli import main
 from rote.data.detections import load_detections
@@ -91,8 +90,8 @@ def test_scans_are_shared_in_whole_batches_that_join_in_order():
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    return tiny_world(tmp_path_factory.mktemp("dist") / "kitti")
+def world(kitti_world):
+    return kitti_world  # read-only, shared (tests/conftest.py)
 
 
 @pytest.fixture(scope="module")

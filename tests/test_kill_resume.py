@@ -25,8 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from _import_layouts import world as import_world
-from _import_layouts import write_kitti_odometry, write_lyft_kitti
+from _import_layouts import linked_copy, write_kitti_odometry, write_lyft_kitti
 from _kill_resume import (
     Figures,
     Job,
@@ -53,39 +52,27 @@ SEED = int(os.environ.get("ROTE_KILL_SEED", "0"))
 # --------------------------------------------------------------------------- inputs
 
 
-def linked_copy(src: Path, dst: Path) -> Path:
-    """`src`'s files linked into `dst`, without its PP-score folders (a job writes its own)."""
-    dst.mkdir(parents=True)
-    for entry in src.iterdir():
-        if not entry.name.startswith("ppscore"):
-            (dst / entry.name).symlink_to(entry.resolve(), target_is_directory=entry.is_dir())
-    return dst
-
-
 @pytest.fixture(scope="module")
 def base(tmp_path_factory):
     return tmp_path_factory.mktemp("kill")
 
 
 @pytest.fixture(scope="module")
-def world():
-    return import_world()  # lyft-like, 3 traversals of 120 m, shared with the import tests
+def world(lyft_world):
+    return lyft_world  # lyft-like, 3 traversals of 120 m, shared with the import tests (tests/conftest.py)
 
 
 @pytest.fixture(scope="module")
-def scored(world, base):
-    """The world with map-mode PP-scores and a 4-scan val split (for adapt)."""
-    from rote.method.ppscore_job import run_ppscore_job
-
+def scored(lyft_scored, base):
+    """The world with map-mode PP-scores (shared: tests/conftest.py) and a 4-scan val split (for adapt)."""
     root = base / "scored"
-    linked_copy(world, root)
+    linked_copy(lyft_scored, root, ppscores=True)
     (root / "ImageSets").unlink()
     (root / "ImageSets").mkdir()
-    for f in (world / "ImageSets").iterdir():
+    for f in (lyft_scored / "ImageSets").iterdir():
         (root / "ImageSets" / f.name).write_bytes(f.read_bytes())
-    val = (world / "ImageSets" / "val.txt").read_text().split()
+    val = (lyft_scored / "ImageSets" / "val.txt").read_text().split()
     (root / "ImageSets" / "val4.txt").write_text("".join(f"{v}\n" for v in val[:4]))
-    run_ppscore_job(root, mode="map", progress=False, report=False)
     return root
 
 

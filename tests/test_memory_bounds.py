@@ -3,23 +3,19 @@ the PP-score job's map mode scored tile by tile gives the same bytes as one
 map of everything, and its report samples points scan by scan as if it had
 joined every scan's scores first."""
 
-import dataclasses
-
 import numpy as np
 import pytest
+from _import_layouts import linked_copy
 
 from rote.data import KittiDataset
 from rote.method import ppscore_job as job
-from rote.sim import get_preset, simulate
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    p = get_preset("lyft-like")
-    preset = get_preset(p, route_length=80.0, traversals=3, lidar=dataclasses.replace(p.lidar, azimuth_steps=300))
-    root = tmp_path_factory.mktemp("mem") / "world"
-    simulate(root, preset, seed=2, workers=1, progress=False)
-    return root
+def world(lyft_world, tmp_path_factory):
+    """The shared lyft-like world (tests/conftest.py) linked into a folder of
+    this module's, where the tests write their PP-score folders."""
+    return linked_copy(lyft_world, tmp_path_factory.mktemp("mem") / "world")
 
 
 def test_map_mode_in_tiles_gives_the_bytes_of_one_map(world, monkeypatch):

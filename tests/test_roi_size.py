@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import torch
 from test_models import tiny_config
-from test_train import tiny_world
 
 from rote.apps.cli import main
 from rote.apps.diagnose import _stretched, collect_sizes, format_size_table, summarize_sizes
@@ -165,8 +164,8 @@ def test_training_step_runs_with_size_learning_on_and_off():
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    return tiny_world(tmp_path_factory.mktemp("size") / "kitti")
+def world(kitti_world):
+    return kitti_world  # read-only, shared (tests/conftest.py)
 
 
 def test_boxes_in_view_against_the_corner_points(world):

@@ -2,7 +2,6 @@
 simulated world: samples, augmentation, ground-truth sampling, the trainer's
 artefacts, resume after a crash, and the result format `rote eval` reads."""
 
-import dataclasses
 import json
 import shutil
 
@@ -16,28 +15,13 @@ from rote.apps.cli import main
 from rote.data import KittiDataset
 from rote.data.detections import load_detections
 from rote.geometry.boxes import iou_bev, points_in_boxes
-from rote.sim import get_preset, simulate
 from rote.training import DetectionDataset, GTDatabase, augment, collate
 from rote.training.data import front_view_mask, scale_objects
 
 
-def tiny_world(root, preset="kitti-like", seed=0, traversals=2):
-    p = get_preset(preset)
-    p = get_preset(
-        p,
-        route_length=100.0,
-        traversals=traversals,
-        lidar=dataclasses.replace(p.lidar, azimuth_steps=500),
-        val_fraction=0.3,
-        split_gap=20.0,
-    )
-    simulate(root, p, seed=seed, workers=1, progress=False)
-    return root
-
-
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    return tiny_world(tmp_path_factory.mktemp("train") / "kitti")
+def world(kitti_world):
+    return kitti_world  # read-only, shared (tests/conftest.py)
 
 
 @pytest.fixture(scope="module")
