@@ -11,7 +11,7 @@ import pytest
 from test_models import tiny_config
 
 from rote.apps.cli import main
-from rote.apps.demo import ADAPT_RUNS, demo_settings, run_demo, stage_keys, stages_of
+from rote.apps.demo import ADAPT_RUNS, demo_settings, model_config, run_demo, stage_keys, stages_of
 
 WORLD = {"traversals": 2, "route_length": 100.0, "azimuth_steps": 500, "val_fraction": 0.3, "split_gap": 20.0}
 
@@ -329,3 +329,60 @@ def test_git_commit_only_of_a_rote_checkout(tmp_path):
     git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "x")
     assert git_commit((tmp_path / "rote").resolve())  # the checkout's own package
     assert git_commit((tmp_path / "lib" / "site-packages" / "rote").resolve()) is None  # installed elsewhere
+
+
+def test_presets_are_yaml_files_and_a_file_of_ones_own_builds_on_them(tmp_path):
+    from rote.apps.demo import DEMO_PRESETS, read_preset
+    from rote.models.config import CONFIG_DIR, read_yaml
+
+    full, small = read_preset("full"), read_preset("small")
+    assert set(full) == set(small) and "preset" not in full
+    own = read_yaml(CONFIG_DIR / DEMO_PRESETS["small"])
+    assert own.pop("base") == "full"
+    for key in full:  # small is full with its own file's keys over it, mappings key by key
+        want = {**full[key], **own[key]} if isinstance(full[key], dict) and key in own else own.get(key, full[key])
+        assert small[key] == want, key
+    (tmp_path / "cfg").mkdir()
+    (tmp_path / "cfg" / "mine.yaml").write_text("base: small\ntrain: {epochs: 2}\n")
+    (tmp_path / "mine.yaml").write_text(
+        "base: small\ntarget: {route_length: 600.0}\nrounds: 3\nconfig: cfg/mine.yaml\nruns: [rote-da]\n"
+    )
+    s = demo_settings(tmp_path / "mine.yaml")
+    assert s["rounds"] == 3 and s["runs"] == ["rote-da"] and s["preset"] == str(tmp_path / "mine.yaml")
+    assert s["target"] == {**small["target"], "route_length": 600.0}
+    assert s["config"] == str(tmp_path / "cfg" / "mine.yaml")  # relative to the preset file
+    assert model_config(s)["train"]["epochs"] == 2
+    # Its stages are small's but those that read what it changed.
+    keys, small_keys = (stage_keys(stages_of(x)) for x in (s, demo_settings("small")))
+    assert keys["source"] == small_keys["source"] and keys["target"] != small_keys["target"]
+
+
+@pytest.mark.parametrize(
+    "text, error",
+    [
+        ("base: small\nround: 3\n", "unknown demo setting round"),
+        ("base: small\ntarget: {route_lenght: 600.0}\n", "unknown key target.route_lenght"),
+        ("base: small\nppscore: {mode: map, radious: 0.3}\n", "unknown key ppscore.radious"),
+        ("base: small\nsource: lyft-like\n", "source must be a mapping"),
+        ("seed: 0\nrounds: 3\n", "missing demo setting"),
+        ("base: medium\n", "is not a built-in config or a file"),
+        ("base: small\nrounds: 0\n", "rounds must be a positive integer"),
+        ("base: small\ntarget: {preset: waymo-like}\n", "waymo-like"),
+        ("base: small\n[", "not valid YAML"),
+    ],
+)
+def test_a_bad_preset_file_names_itself_and_the_key(tmp_path, text, error):
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    with pytest.raises((ValueError, FileNotFoundError), match=error) as exc:
+        demo_settings(path)
+    if "must be a positive" not in error and "waymo" not in error:
+        assert "bad.yaml" in str(exc.value)
+
+
+def test_the_old_presets_name_still_works_with_a_warning():
+    import rote.apps.demo as demo
+
+    with pytest.warns(DeprecationWarning, match="PRESETS is deprecated"):
+        old = demo.PRESETS
+    assert old["small"] == demo.read_preset("small") and set(old) == set(demo.DEMO_PRESETS)

@@ -6,7 +6,7 @@ import argparse
 
 
 def register(subparsers) -> None:
-    from rote.apps.demo import ADAPT_RUNS, PRESETS
+    from rote.apps.demo import ADAPT_RUNS, DEMO_PRESETS
 
     p = subparsers.add_parser(
         "demo",
@@ -21,10 +21,11 @@ def register(subparsers) -> None:
     )
     p.add_argument(
         "--preset",
-        choices=list(PRESETS),
         default="small",
+        metavar="|".join(DEMO_PRESETS) + "|FILE",
         help="small: a 2-core CPU in about 20 minutes (default); full: the paper's detector and the "
-        "presets' default worlds (a GPU)",
+        "presets' default worlds (a GPU); or a YAML file of one's own (base: small or full, and the "
+        "settings it changes; docs/demo.md)",
     )
     p.add_argument("--out", default="rote-out", help="output folder (default rote-out)")
     p.add_argument("--rounds", type=int, default=None, help="self-training rounds (default: the preset's)")

@@ -49,8 +49,8 @@ from rote.apps.demo.runner import Context, Stage, run_stages, say, stage_keys
 from rote.apps.demo.settings import (
     ABLATION_RUNS,
     ADAPT_RUNS,
+    DEMO_PRESETS,
     MAIN_RUNS,
-    PRESETS,
     PVRCNN_RUNS,
     SIZE_SCANS,
     SOURCE_VAL_SEED,
@@ -58,6 +58,7 @@ from rote.apps.demo.settings import (
     demo_settings,
     model_config,
     pvrcnn_config,
+    read_preset,
 )
 from rote.apps.demo.stages import CLASSES, stages_of
 from rote.utils.atomic import atomic_write_text
@@ -67,8 +68,8 @@ __all__ = [
     "ABLATION_RUNS",
     "ADAPT_RUNS",
     "CLASSES",
+    "DEMO_PRESETS",
     "MAIN_RUNS",
-    "PRESETS",
     "PVRCNN_RUNS",
     "SIZE_SCANS",
     "SOURCE_VAL_SEED",
@@ -76,6 +77,7 @@ __all__ = [
     "Stage",
     "check_settings",
     "demo_settings",
+    "read_preset",
     "model_config",
     "pvrcnn_config",
     "run_demo",
@@ -114,3 +116,11 @@ def run_demo(out, settings: dict, *, only=None, redo=(), device=None, progress=T
     elif report:
         say("(report not written: not every stage ran; run without --stages for the report)")
     return {"stages": records, "report": path}
+
+
+def __getattr__(name):
+    if name == "PRESETS":  # the old name (deprecated): rote.apps.demo.settings says so
+        from rote.apps.demo import settings
+
+        return settings.PRESETS
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,5 +1,6 @@
-"""The settings of `rote demo`: the presets (``small``, ``full``), their
-checks, and the world and detector configs that they name.
+"""The settings of `rote demo`: the presets (``small``, ``full``: YAML files
+in rote/configs/), their checks, and the world and detector configs that
+they name.
 
 A setting is part of the key of every stage that reads it
 (:mod:`rote.apps.demo.runner`), so a changed value recomputes only those.
@@ -9,8 +10,12 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import os
+import warnings
+from pathlib import Path
 
 from rote.apps.demo.runner import digest
+from rote.models.config import CONFIG_DIR, merge_chain, read_chain, read_merged
 from rote.utils.checks import as_positive_number
 
 # Self-training runs: rote.adapt.adapt arguments. The ablation rows of the
@@ -37,82 +42,101 @@ PVRCNN_RUNS = ("rote-da", "vanilla", "st3d")
 SIZE_SCANS = 80
 ABLATION_RUNS = ("pof", "fbf_fbs", "pof_fbs", "pof_fbf")
 
-# Demo sizes. `small`: a 2-core CPU in about 20 minutes; `full`: the
-# paper's detector and the presets' default worlds (a GPU).
-PRESETS = {
-    "small": {
-        "seed": 0,
-        "source": {"preset": "kitti-like", "traversals": 3, "route_length": 500.0, "split": "trainval"},
-        # 165 m of each drive for train (112 scans) and 215 m for val
-        # (146 scans): the intervals of a difference shrink with the number
-        # of val objects (docs/experiments/2026-12-18-roi-size.md).
-        "target": {"preset": "lyft-like", "traversals": 3, "route_length": 440.0, "val_fraction": 0.557},
-        # The held-out source-domain world has the target's traffic, so that
-        # the gap of a class is measured at the target's prevalence (AP
-        # rises with the share of true objects among the candidates).
-        "source_val": {"preset": "kitti-like", "traversals": 3, "route_length": 300.0, "traffic_of": "lyft-like"},
-        "ppscore": {"mode": "map", "radius": 0.3},
-        "config": "small",
-        "config_overrides": {},
-        "source_epochs": 8,
-        "max_source_scans": None,
-        "in_domain_epochs": 4,
-        "in_domain_init": "source",
-        "sn_epochs": 1,
-        "rounds": 2,
-        "epochs_per_round": 1,
-        # One round over 112 target scans is a few dozen steps; at the
-        # configs' learning rates (docs/method.md §5) such a round degrades
-        # the source model even on its own filtered detections (docs/demo.md,
-        # "Presets"). Both detectors.
-        "self_training_lr": 1e-4,
-        "max_target_scans": None,
-        # The ablation rows (Table 3) would take the preset past its 20
-        # minutes on 2 cores: `rote demo --ablation` runs them.
-        "runs": list(MAIN_RUNS),
-        # PV-RCNN rows: off here (its source training alone is most of the
-        # preset's time on 2 cores); `rote demo --pvrcnn` adds rote-da and vanilla.
-        "pvrcnn_runs": [],
-        "pvrcnn_config": "small",
-        "pvrcnn_epochs": None,
-    },
-    "full": {
-        "seed": 0,
-        "source": {"preset": "kitti-like", "traversals": 5, "route_length": 500.0, "split": "trainval"},
-        "target": {"preset": "lyft-like", "traversals": 5, "route_length": 500.0},
-        "source_val": {"preset": "kitti-like", "traversals": 3, "route_length": 500.0, "traffic_of": "lyft-like"},
-        "ppscore": {"mode": "map", "radius": 0.3},
-        "config": "paper",
-        "config_overrides": {},
-        "source_epochs": None,
-        "max_source_scans": None,
-        "in_domain_epochs": None,
-        "in_domain_init": "scratch",
-        "sn_epochs": 2,
-        "rounds": 10,
-        "epochs_per_round": 1,
-        "self_training_lr": None,  # the config's: 1.5e-3, as the paper
-        "max_target_scans": None,
-        "runs": list(ADAPT_RUNS),
-        "pvrcnn_runs": ["rote-da", "vanilla"],
-        "pvrcnn_config": "paper",
-        "pvrcnn_epochs": None,
-    },
-}
+# The demo's presets: YAML files in rote/configs/, each a `full` with what
+# it changes (`base:`, as the detector configs). `rote demo --preset FILE`
+# takes a file of one's own in the same form.
+DEMO_PRESETS = {"small": "demo_small.yaml", "full": "demo_full.yaml"}
+REFERENCE_PRESET = "full"  # the preset that has every key
+# What a world of the settings may say (docs/demo.md, "Presets").
+WORLD_KEYS = (
+    "preset",
+    "traversals",
+    "route_length",
+    "split",
+    "val_fraction",
+    "split_gap",
+    "azimuth_steps",
+    "traffic_of",
+)
+PPSCORE_KEYS = ("mode", "radius")
+
+
+def preset_path(preset) -> Path:
+    """The YAML file of a demo preset: a built-in name or a path."""
+    name = os.fspath(preset)
+    if name in DEMO_PRESETS:
+        return CONFIG_DIR / DEMO_PRESETS[name]
+    if name.endswith((".yaml", ".yml")) or os.path.sep in name or os.path.exists(name):
+        return Path(name)
+    raise ValueError(f"unknown demo preset {name!r}; choose from {', '.join(DEMO_PRESETS)}, or give a YAML file")
+
+
+def read_preset(preset) -> dict:
+    """A demo preset's settings, its file merged over its bases; the keys are checked, the values not yet."""
+    path = preset_path(preset)
+    chain = read_chain(path, DEMO_PRESETS)
+    reference = read_merged(CONFIG_DIR / DEMO_PRESETS[REFERENCE_PRESET], DEMO_PRESETS)
+    for where, data in chain:
+        _check_keys(data, reference, where, complete=where == chain[-1][0])
+    s = merge_chain(chain)
+    _check_keys(s, reference, path, complete=True)
+    if path != CONFIG_DIR / DEMO_PRESETS.get(os.fspath(preset), ""):  # a file of one's own
+        for key in ("config", "pvrcnn_config"):
+            s[key] = _relative_to(s[key], path)
+    return s
+
+
+def _check_keys(data: dict, reference: dict, where, complete: bool) -> None:
+    """A preset file's keys: those of the reference preset (all of them where
+    `complete`), its worlds' and ppscore's the known ones."""
+    unknown = sorted(set(data) - set(reference))
+    if unknown:
+        raise ValueError(f"{where}: unknown demo setting {unknown[0]} (settings: {', '.join(sorted(reference))})")
+    missing = sorted(set(reference) - set(data))
+    if complete and missing:
+        raise ValueError(f"{where}: missing demo setting {missing[0]}")
+    sections = {"source": WORLD_KEYS, "target": WORLD_KEYS, "source_val": WORLD_KEYS, "ppscore": PPSCORE_KEYS}
+    for key, known in sections.items():
+        if key not in data:
+            continue
+        if not isinstance(data[key], dict):
+            raise ValueError(f"{where}: {key} must be a mapping, got {data[key]!r}")
+        bad = sorted(set(data[key]) - set(known))
+        if bad:
+            raise ValueError(f"{where}: unknown key {key}.{bad[0]} (known: {', '.join(known)})")
+
+
+def _relative_to(config, preset_file: Path):
+    """A detector config named by a relative path in a preset file of one's own: relative to that file."""
+    if not isinstance(config, str) or config in ("paper", "small") or os.path.isabs(config):
+        return config
+    if not config.endswith((".yaml", ".yml")) and os.path.sep not in config:
+        return config  # a shipped file's name: the config loader knows it
+    return str((preset_file.parent / config).resolve())
 
 
 def demo_settings(preset: str = "small", **overrides) -> dict:
-    """The settings of a demo preset with top-level fields replaced."""
-    if preset not in PRESETS:
-        raise ValueError(f"unknown demo preset {preset!r}; choose from {', '.join(PRESETS)}")
-    s = copy.deepcopy(PRESETS[preset])
+    """The settings of a demo preset (a built-in name or a YAML file) with
+    top-level fields replaced."""
+    s = read_preset(preset)
     bad = sorted(set(overrides) - set(s))
     if bad:
         raise ValueError(f"unknown demo setting(s) {', '.join(bad)}; settings: {', '.join(sorted(s))}")
     s.update(copy.deepcopy(overrides))
-    s["preset"] = preset
+    s["preset"] = os.fspath(preset)
     check_settings(s)
     return s
+
+
+def __getattr__(name):
+    if name == "PRESETS":  # the old name of the presets, as dicts
+        warnings.warn(
+            "rote.apps.demo.PRESETS is deprecated: demo_settings(name) reads a preset, DEMO_PRESETS names their files",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return {n: read_preset(n) for n in DEMO_PRESETS}
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def check_settings(s: dict) -> None:
