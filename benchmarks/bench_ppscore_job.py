@@ -82,9 +82,9 @@ def main() -> int:
         )
 
         results = {}
-        for mode, output in (("map", "bench_map"), ("reference", "bench_ref")):
+        for mode, output in (("map", "bench_map"), ("window", "bench_ref")):
             frames = None
-            if mode == "reference":
+            if mode == "window":
                 if args.reference_scans == 0:
                     continue
                 if args.reference_scans is not None and args.reference_scans < sim.frames:
@@ -111,13 +111,13 @@ def main() -> int:
             print(line)
             print(f"  mean tau: mobile {rep['mobile']['mean_tau']:.3f}, background {rep['background_mean_tau']:.3f}")
 
-        if "reference" in results:
-            common = sorted(set(results["map"].scored) & set(results["reference"].scored))
+        if "window" in results:
+            common = sorted(set(results["map"].scored) & set(results["window"].scored))
             a = np.concatenate([ds.ppscore(f, "bench_map") for f in common])
             b = np.concatenate([ds.ppscore(f, "bench_ref") for f in common])
             d = a - b
             t_map = results["map"].seconds / max(1, len(results["map"].scored))
-            t_ref = results["reference"].seconds / max(1, len(results["reference"].scored))
+            t_ref = results["window"].seconds / max(1, len(results["window"].scored))
             print(
                 f"map vs. reference on {len(common)} common scans ({len(a):,} points): mean tau {a.mean():.3f} vs "
                 f"{b.mean():.3f}; mean |diff| {np.abs(d).mean():.3f}; |diff| > 0.2 for {np.mean(np.abs(d) > 0.2):.1%} "

@@ -182,9 +182,9 @@ def test_world_preset_contents_are_part_of_the_keys(monkeypatch):
     from rote.sim import presets
 
     base = stage_keys(stages_of(tiny_settings()))
-    kitti = presets.PRESETS["kitti-like"]
+    kitti = presets.WORLD_PRESETS["kitti-like"]
     monkeypatch.setitem(
-        presets.PRESETS,
+        presets.WORLD_PRESETS,
         "kitti-like",
         dataclasses.replace(kitti, car=dataclasses.replace(kitti.car, std=(0.5, 0.2, 0.2))),
     )

@@ -62,7 +62,7 @@ def map_run(world):
 
 @pytest.fixture(scope="module")
 def ref_run(world):
-    return run_ppscore_job(world, mode="reference", output="ppscore_ref", workers=2, progress=False)
+    return run_ppscore_job(world, mode="window", output="ppscore_ref", workers=2, progress=False)
 
 
 def _plan(ds, fid, match=3.0):
@@ -161,7 +161,7 @@ def test_resume_and_settings_check(world, map_run):
     with pytest.raises(ValueError, match=r"other settings \(radius: 0.3 -> 0.5\)"):
         run_ppscore_job(world, mode="map", radius=0.5, progress=False)
     with pytest.raises(ValueError, match="other settings"):
-        run_ppscore_job(world, mode="reference", progress=False)
+        run_ppscore_job(world, mode="window", progress=False)
     assert len(KittiDataset(world, "val")) < len(ds)
     part = run_ppscore_job(world, mode="map", split="val", output="pp_val", progress=False, report=False)
     assert set(part.scored) <= set(KittiDataset(world, "val").frame_ids)
@@ -232,7 +232,7 @@ def make_street(root, *, far=False, drop_pose=False):
     return root
 
 
-@pytest.mark.parametrize("mode", ["map", "reference"])
+@pytest.mark.parametrize("mode", ["map", "window"])
 def test_exact_scores_on_a_hand_made_street(tmp_path, mode):
     root = make_street(tmp_path / "street")
     res = run_ppscore_job(root, mode=mode, workers=1, progress=False)
@@ -268,3 +268,10 @@ def test_cli(world, map_run, tmp_path, capsys):
         main(["ppscore", str(world), "--mode", "nearest"])
     assert main(["ppscore", "--example", "--out", str(tmp_path / "ex")]) == 0
     assert (tmp_path / "ex" / "ppscore_example.png").exists()
+
+
+def test_reference_is_the_old_name_of_window_mode():
+    from rote.method.ppscore_job import _checked_mode
+
+    with pytest.warns(DeprecationWarning, match="PP-score mode 'reference' is deprecated.*'window'"):
+        assert _checked_mode("reference", None, None, None) == _checked_mode("window", None, None, None)

@@ -202,7 +202,7 @@ def _po_direct(dets, caps, rule):
     return [np.array([keep[(i, j)] for j in range(len(d["name"]))], bool) for i, d in enumerate(dets)]
 
 
-@pytest.mark.parametrize("rule", ["top-k", "reference"])
+@pytest.mark.parametrize("rule", ["top-k", "threshold"])
 @pytest.mark.parametrize("quantise", [False, True])
 def test_po_filter_against_direct(rule, quantise):
     rng = np.random.default_rng(2)
@@ -244,12 +244,15 @@ def test_po_filter_ties_at_the_cap():
     # top-k, k = 2: 0.9 and the first 0.5 in scan order (scan a, box 0).
     m = po_masks(dets, {"Car": 2})
     assert m[0].tolist() == [True, True] and m[1].tolist() == [False, False, False]
-    # reference: score > the 3rd highest (0.5) -> only 0.9: boxes tied at the cap all go.
-    m = po_masks(dets, {"Car": 2}, rule="reference")
+    # threshold: score > the 3rd highest (0.5) -> only 0.9: boxes tied at the cap all go.
+    m = po_masks(dets, {"Car": 2}, rule="threshold")
     assert m[0].tolist() == [False, True] and m[1].tolist() == [False, False, False]
-    # k >= n: top-k keeps all; the reference rule drops the lowest box.
+    # k >= n: top-k keeps all; the threshold rule drops the lowest box.
     assert sum(x.sum() for x in po_masks(dets, {"Car": 9})) == 5
-    assert sum(x.sum() for x in po_masks(dets, {"Car": 9}, rule="reference")) == 4
+    assert sum(x.sum() for x in po_masks(dets, {"Car": 9}, rule="threshold")) == 4
+    # The rule's old name, with a warning.
+    with pytest.warns(DeprecationWarning, match="'reference' is deprecated.*'threshold'"):
+        assert sum(x.sum() for x in po_masks(dets, {"Car": 9}, rule="reference")) == 4
 
 
 def test_po_filter_edge_cases():
@@ -343,11 +346,11 @@ def _refine_direct(dets, ds, caps, order, assignment="all"):
         m[o] = fb_filter(ds.points(d["frame_id"]), np.load(path), b[o], assignment=assignment)
         out_d.append(d)
         fb.append(m)
-    po = po_masks(out_d, caps, eligible=None if order == "reference" else fb)
+    po = po_masks(out_d, caps, eligible=None if order == "independent" else fb)
     return {d["frame_id"]: f & p for d, f, p in zip(out_d, fb, po)}
 
 
-@pytest.mark.parametrize("order, assignment", [("reference", "all"), ("sequential", "first")])
+@pytest.mark.parametrize("order, assignment", [("independent", "all"), ("sequential", "first")])
 def test_refine_matches_composed_filters(world, order, assignment):
     ds, dets = world
     res = refine(dets, ds, order=order, assignment=assignment, chunk_size=7, workers=1, progress=False)
@@ -372,7 +375,7 @@ def test_refine_matches_composed_filters(world, order, assignment):
         assert len(x["final"]) == len(x["fbf"]) == len(x["pof"]) == len(d["score"])
         if x["frame_id"] in want:
             np.testing.assert_array_equal(x["final"], want[x["frame_id"]])
-            if order == "reference":
+            if order == "independent":
                 np.testing.assert_array_equal(x["final"], x["fbf"] & x["pof"])
         else:
             assert not x["final"].any()
@@ -432,13 +435,17 @@ def test_refine_takes_its_settings_as_options(world):
     assert pickle.dumps(list(by_opts)) == pickle.dumps(list(by_kw))
     assert by_opts.report.settings == by_kw.report.settings and by_opts.report.quality == by_kw.report.quality
     # Keyword arguments given with options replace its values.
-    both = refine(dets, ds, options=opts, order="reference", percentile=20, beta=0.333)
+    both = refine(dets, ds, options=opts, order="independent", percentile=20, beta=0.333)
     plain = refine(dets, ds, assignment="first", chunk_size=9, workers=1, progress=False)
     assert pickle.dumps(list(both)) == pickle.dumps(list(plain))
     # Checked once, when made; normalised.
     assert (opts.percentile, opts.beta, RefineOptions(fbf=0).fbf) == (30.0, 0.5, False)
-    with pytest.raises(ValueError, match="order must be one of 'reference', 'sequential', got 'x'"):
+    with pytest.raises(ValueError, match="order must be one of 'independent', 'sequential', got 'x'"):
         RefineOptions(order="x")
+    with pytest.warns(DeprecationWarning) as caught:
+        old = RefineOptions(order="reference", cap_rule="reference")
+    assert (old.order, old.cap_rule) == ("independent", "threshold")
+    assert sorted(str(w.message).split(" is ")[0] for w in caught) == ["cap_rule 'reference'", "order 'reference'"]
     with pytest.raises(ValueError, match="percentile must be in"):
         refine(dets, ds, options=opts, percentile=101)
     with pytest.raises(TypeError, match="unexpected keyword argument 'betta'"):

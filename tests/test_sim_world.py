@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from shapely.geometry import Polygon
 
-from rote.sim import PRESETS, World, get_preset
+from rote.sim import WORLD_PRESETS, World, get_preset
 from rote.sim import objects as obj
 from rote.sim.world import EGO_SIZE, STATIC, WRAP, _footprint, _overlap
 
@@ -16,14 +16,14 @@ def tiny(name="lyft-like", **kw):
 
 
 def test_presets_describe_the_domains():
-    k, ly, it = PRESETS["kitti-like"], PRESETS["lyft-like"], PRESETS["ithaca-like"]
+    k, ly, it = WORLD_PRESETS["kitti-like"], WORLD_PRESETS["lyft-like"], WORLD_PRESETS["ithaca-like"]
     assert (k.lidar.num_beams, ly.lidar.num_beams, it.lidar.num_beams) == (64, 40, 128)
     assert k.lidar.height == pytest.approx(1.73) and ly.lidar.height > k.lidar.height
     assert k.car.mean == pytest.approx((3.9, 1.6, 1.56))
     assert ly.car.mean == pytest.approx((4.7, 1.9, 1.7))
     assert ly.traffic.pedestrians_per_100m > k.traffic.pedestrians_per_100m
     assert ly.traffic.cyclists_per_km > k.traffic.cyclists_per_km
-    assert all(p.traversals == 5 for p in PRESETS.values())
+    assert all(p.traversals == 5 for p in WORLD_PRESETS.values())
     # Beam tables: HDL-64E spans +2..-24.9 degrees.
     assert max(k.lidar.elevations_deg) == pytest.approx(2.0) and min(k.lidar.elevations_deg) == pytest.approx(-24.9)
 
@@ -37,14 +37,14 @@ def test_get_preset_errors():
         get_preset("lyft-like", traversals=0)
     with pytest.raises(ValueError, match="route_length must be at least 20"):
         get_preset("lyft-like", route_length=5)
-    p = PRESETS["lyft-like"]
+    p = WORLD_PRESETS["lyft-like"]
     with pytest.raises(ValueError, match="dropout"):
         get_preset(p, lidar=dataclasses.replace(p.lidar, dropout=1.5))
     with pytest.raises(ValueError, match="ego_speed"):
         get_preset(p, ego_speed=(5.0, 2.0))
 
 
-@pytest.mark.parametrize("name", sorted(PRESETS))
+@pytest.mark.parametrize("name", sorted(WORLD_PRESETS))
 def test_route_is_a_smooth_staircase(name):
     w = World(tiny(name, route_length=400.0))
     r = w.route
@@ -159,3 +159,12 @@ def test_object_meshes_fill_their_boxes(maker):
     if maker == "car":
         top = v[v[:, 2] > 0.95 * box[2]]
         assert np.ptp(top[:, 1]) < 0.9 * box[1] and np.ptp(top[:, 0]) < 0.7 * box[0]  # a cabin, not a box
+
+
+def test_the_world_presets_under_their_old_name():
+    import rote.sim
+    import rote.sim.presets
+
+    for module in (rote.sim, rote.sim.presets):
+        with pytest.warns(DeprecationWarning, match="PRESETS is deprecated.*WORLD_PRESETS"):
+            assert module.PRESETS is WORLD_PRESETS

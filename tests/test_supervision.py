@@ -1,4 +1,4 @@
-"""FB-S targets (paper and reference presets) and the sigmoid focal loss."""
+"""FB-S targets (paper and authors presets) and the sigmoid focal loss."""
 
 import numpy as np
 import pytest
@@ -31,10 +31,10 @@ def test_paper_preset_hand_worked():
     assert t.dtype == np.float32 and w.dtype == np.float32
 
 
-def test_reference_preset_hand_worked():
+def test_authors_preset_hand_worked():
     labels = np.array([0, 1, 2, 0, -1, 1, 0])
     tau = np.array([0.1, 0.9, 0.5, 0.5, 0.95, 0.1, 0.8])
-    t, w = fbs_targets(labels, tau, 3, preset="reference")
+    t, w = fbs_targets(labels, tau, 3, preset="authors")
     want = np.array([[1, 1, 1], [0, 0, 0], [0, 1, 0], [0, 0, 0], [0, 0, 0], [1, 0, 0], [0, 0, 0]], np.float32)
     np.testing.assert_array_equal(t, want)
     # Band 0.2 <= tau < 0.8 (points 2, 3) out of the loss; tau == 0.8 is background
@@ -72,7 +72,7 @@ def _direct(labels, tau, c, lo, hi, preset):
     return t, w / max(pos, 1)
 
 
-@pytest.mark.parametrize("preset", ["paper", "reference"])
+@pytest.mark.parametrize("preset", ["paper", "authors"])
 def test_against_direct_formula(preset):
     rng = np.random.default_rng(0)
     for trial in range(20):
@@ -149,7 +149,7 @@ def test_focal_loss_stable_and_gradients():
 def test_fbs_with_focal_loss_end_to_end():
     labels = np.array([0, 1, 0, 2])
     tau = np.array([0.05, 0.1, 0.95, 0.5])
-    t, w = fbs_targets(labels, tau, 2, preset="reference")
+    t, w = fbs_targets(labels, tau, 2, preset="authors")
     loss = sigmoid_focal_loss(torch.zeros(4, 2), torch.from_numpy(t), torch.from_numpy(w))
     assert loss.item() == pytest.approx(
         _focal_direct(np.zeros((4, 2)), t.astype(float), w.astype(float), 0.25, 2.0).sum(), rel=1e-6
@@ -165,3 +165,24 @@ def test_focal_loss_bad_input():
         sigmoid_focal_loss(torch.zeros(3, 2), torch.zeros(3, 2), torch.ones(3), alpha=2)
     with pytest.raises(ValueError, match="torch.Tensor"):
         sigmoid_focal_loss(np.zeros((3, 2)), torch.zeros(3, 2), torch.ones(3))
+
+
+def test_the_authors_preset_under_its_old_name():
+    import rote.method.fbs as fbs
+    from rote.models import load_config
+
+    labels, tau = np.array([0, 1, 0, -1]), np.array([0.1, 0.5, 0.9, 0.1])
+    with pytest.warns(DeprecationWarning, match="FB-S preset 'reference' is deprecated.*'authors'"):
+        old = fbs_targets(labels, tau, 2, preset="reference")
+    new = fbs_targets(labels, tau, 2, preset="authors")
+    np.testing.assert_array_equal(old[0], new[0])
+    np.testing.assert_array_equal(old[1], new[1])
+    with pytest.warns(DeprecationWarning, match="fbs.PRESETS is deprecated"):
+        assert fbs.PRESETS == fbs.FBS_PRESETS == ("paper", "authors")
+    cfg = load_config("small")
+    cfg["model"]["point_head"]["fbs"]["preset"] = "reference"
+    with pytest.warns(DeprecationWarning, match="fbs.preset 'reference' is deprecated"):
+        assert load_config(cfg)["model"]["point_head"]["fbs"]["preset"] == "authors"
+    cfg["model"]["point_head"]["fbs"]["preset"] = "oracle"
+    with pytest.raises(ValueError, match="must be 'paper' or 'authors'"):
+        load_config(cfg)

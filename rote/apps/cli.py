@@ -7,6 +7,7 @@ import argparse
 import importlib
 import pkgutil
 import sys
+import warnings
 
 from rote.apps import commands
 
@@ -28,6 +29,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     from rote.utils.parallel import BatchError
+
+    # An old name (of a module, an option's value) says so on the command line too.
+    warnings.filterwarnings("default", category=DeprecationWarning, module=r"rote(\.|$)")
 
     try:
         return int(args.func(args) or 0)

@@ -14,7 +14,7 @@ the per-point classification targets of a point-classifying first stage
   background, the one-hot pseudo-label otherwise. Every non-ignored point
   has weight 1 / max(1, P), P = the points with a foreground target (the
   usual PointRCNN normaliser, counted after the change).
-* ``"reference"`` -- the authors' code: points with tau_L <= tau < tau_U
+* ``"authors"`` (old name ``"reference"``) -- the authors' code: points with tau_L <= tau < tau_U
   are left out of the loss (weight 0, whatever their label); non-ignored
   points with tau >= tau_U get background; the all-ones points (tau < tau_L,
   background pseudo-label) have their loss weighted by 0.1; the normaliser
@@ -28,10 +28,21 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["fbs_targets", "PRESETS", "REFERENCE_ONES_WEIGHT"]
+from rote.utils.deprecation import renamed_value, warn_renamed_attribute
 
-PRESETS = ("paper", "reference")
-REFERENCE_ONES_WEIGHT = 0.1  # the authors' MARGIN_WEIGHT
+__all__ = ["fbs_targets", "FBS_PRESETS", "OLD_FBS_PRESETS", "AUTHORS_ONES_WEIGHT"]
+
+FBS_PRESETS = ("paper", "authors")
+OLD_FBS_PRESETS = {"reference": "authors"}  # deprecated names
+AUTHORS_ONES_WEIGHT = 0.1  # the authors' MARGIN_WEIGHT
+_OLD_NAMES = {"PRESETS": "FBS_PRESETS", "REFERENCE_ONES_WEIGHT": "AUTHORS_ONES_WEIGHT"}
+
+
+def __getattr__(name):
+    if name in _OLD_NAMES:
+        warn_renamed_attribute(__name__, name, _OLD_NAMES[name])
+        return globals()[_OLD_NAMES[name]]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _unit(value, name) -> float:
@@ -52,8 +63,9 @@ def fbs_targets(point_labels, ppscore, num_classes, *, tau_l=0.2, tau_u=0.8, pre
     """
     if isinstance(num_classes, bool) or not isinstance(num_classes, (int, np.integer)) or num_classes < 1:
         raise ValueError(f"num_classes must be a positive integer, got {num_classes!r}")
-    if preset not in PRESETS:
-        raise ValueError(f"preset must be 'paper' or 'reference', got {preset!r}")
+    preset = renamed_value(preset, OLD_FBS_PRESETS, "FB-S preset")
+    if preset not in FBS_PRESETS:
+        raise ValueError(f"preset must be 'paper' or 'authors', got {preset!r}")
     lo, hi = _unit(tau_l, "tau_l"), _unit(tau_u, "tau_u")
     if lo > hi:
         raise ValueError(f"tau_l must not exceed tau_u, got tau_l={tau_l!r}, tau_u={tau_u!r}")
@@ -109,6 +121,6 @@ def fbs_targets(point_labels, ppscore, num_classes, *, tau_l=0.2, tau_u=0.8, pre
         targets[background] = 0.0
         targets[ones] = 1.0
         weights[band] = 0.0
-        weights[ones] *= REFERENCE_ONES_WEIGHT
+        weights[ones] *= AUTHORS_ONES_WEIGHT
         normaliser = max(1, int((valid & (tau < lo)).sum()))
     return targets, (weights / normaliser).astype(np.float32)

@@ -52,11 +52,12 @@ from rote.data.kitti import POINT_CLASS_IDS
 from rote.eval.auroc import auroc
 from rote.geometry import ppscore as pp
 from rote.utils.atomic import atomic_save_npy, atomic_write_text
+from rote.utils.deprecation import renamed_value
 from rote.utils.lockfile import folder_lock
 from rote.utils.parallel import Task, run_batch
 
 # "window" was called "reference" before the authors' own rule came in as
-# "authors"; "reference" is still accepted and means "window".
+# "authors"; "reference" is still accepted (deprecated) and means "window".
 MODES = ("map", "window", "reference", "authors")
 
 
@@ -349,7 +350,7 @@ def _checked_mode(mode: str, radius_rule: str | None, backend, backend_options) 
     rule it defaults to; refuses a backend the mode cannot run on."""
     if mode not in MODES:
         raise ValueError(f"unknown PP-score mode {mode!r}; choose one of {', '.join(MODES)}")
-    mode = "window" if mode == "reference" else mode
+    mode = renamed_value(mode, {"reference": "window"}, "PP-score mode")
     # The authors count neighbours within r (<= r), rote strictly inside (< r).
     radius_rule = radius_rule or ("le" if mode == "authors" else "lt")
     if mode == "authors" and (backend not in (None, "thread") or backend_options):

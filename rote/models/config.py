@@ -31,6 +31,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from rote.method.fbs import OLD_FBS_PRESETS
+from rote.utils.deprecation import renamed_value
+
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 BUILTIN = {"paper": "pointrcnn_paper.yaml", "small": "pointrcnn_small.yaml"}
 FREE_MAPPINGS = ("per_class", "min_points")  # keyed by class name: any subset of model.classes
@@ -247,8 +250,8 @@ def _check_values(cfg: dict) -> None:
     scaling = d["augment"]["object_scaling"]
     if len(scaling) != 2 or not 0 < scaling[0] <= scaling[1]:
         raise ValueError(f"config: data.augment.object_scaling must be [lo, hi] with 0 < lo <= hi, got {scaling}")
-    if m["point_head"]["fbs"]["preset"] not in ("paper", "reference"):
-        raise ValueError("config: model.point_head.fbs.preset must be 'paper' or 'reference'")
+    if m["point_head"]["fbs"]["preset"] not in ("paper", "authors"):
+        raise ValueError("config: model.point_head.fbs.preset must be 'paper' or 'authors'")
 
 
 def _check_roi_size_learning(roi: dict) -> None:
@@ -297,6 +300,7 @@ class ConfigSchema:
     builtin: dict  # short name -> file in CONFIG_DIR
     check_values: Callable[[dict], None]
     reference: str = "paper"  # the built-in that is the schema
+    renamed: Callable[[dict], None] | None = None  # puts values under their new names (with a warning)
 
     def path_of(self, name: str) -> Path:
         if name in self.builtin:
@@ -319,6 +323,8 @@ class ConfigSchema:
                 _named(where, _check, data, reference, "", True)
         cfg = merge_chain(chain)
         _named(source, _check, cfg, reference, "")
+        if self.renamed:
+            self.renamed(cfg)
         _named(source, self.check_values, cfg)
         return cfg
 
@@ -338,7 +344,13 @@ def load_validated(spec, builtin: dict, check_values) -> dict:
     return ConfigSchema(builtin, check_values).load(spec)
 
 
-POINTRCNN_SCHEMA = ConfigSchema(BUILTIN, _check_values)
+def _renamed_values(cfg: dict) -> None:
+    """Old names of PointRCNN config values: FB-S's preset ``reference`` is ``authors``."""
+    fbs = cfg["model"]["point_head"]["fbs"]
+    fbs["preset"] = renamed_value(fbs["preset"], OLD_FBS_PRESETS, "config: model.point_head.fbs.preset")
+
+
+POINTRCNN_SCHEMA = ConfigSchema(BUILTIN, _check_values, renamed=_renamed_values)
 
 
 def load_config(spec="small") -> dict:

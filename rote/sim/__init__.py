@@ -11,12 +11,12 @@
 * :mod:`rote.sim.writer` -- scans and labels written as a KITTI-layout dataset.
 """
 
-from rote.sim.presets import PRESETS, CameraSpec, LidarSpec, Preset, SizeDist, TownSpec, TrafficSpec, get_preset
+from rote.sim.presets import WORLD_PRESETS, CameraSpec, LidarSpec, Preset, SizeDist, TownSpec, TrafficSpec, get_preset
 from rote.sim.world import World
 from rote.sim.writer import ScanSimulator, SimulationResult, calibration, simulate
 
 __all__ = [
-    "PRESETS",
+    "WORLD_PRESETS",
     "CameraSpec",
     "LidarSpec",
     "Preset",
@@ -30,3 +30,11 @@ __all__ = [
     "get_preset",
     "simulate",
 ]
+
+
+def __getattr__(name):
+    if name == "PRESETS":  # the old name (deprecated)
+        from rote.sim import presets
+
+        return presets.PRESETS
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rote.utils.deprecation import warn_renamed_attribute
+
 
 @dataclass(frozen=True)
 class LidarSpec:
@@ -139,7 +141,7 @@ _B128 = tuple(
 
 _KITTI_CAMERA = CameraSpec(width=1242, height=375, fx=721.5377, fy=721.5377, cx=609.5593, cy=172.854)
 
-PRESETS: dict = {
+WORLD_PRESETS: dict = {
     "kitti-like": Preset(
         name="kitti-like",
         description="source domain: HDL-64E-like 64 beams at 1.73 m, European cars (3.9 x 1.6 x 1.56 m)",
@@ -273,9 +275,9 @@ def get_preset(name_or_preset, **overrides) -> Preset:
         preset = name_or_preset
     else:
         try:
-            preset = PRESETS[str(name_or_preset)]
+            preset = WORLD_PRESETS[str(name_or_preset)]
         except KeyError:
-            raise ValueError(f"unknown preset {name_or_preset!r}; known: {', '.join(PRESETS)}") from None
+            raise ValueError(f"unknown preset {name_or_preset!r}; known: {', '.join(WORLD_PRESETS)}") from None
     fields = {f.name for f in dataclasses.fields(Preset)}
     bad = sorted(set(overrides) - fields)
     if bad:
@@ -320,3 +322,10 @@ def validate_preset(p: Preset) -> None:
             raise ValueError(f"preset {p.name}: traffic.{name} must be in [0, 1]")
     if p.town.road_half_width < 5.5:
         raise ValueError(f"preset {p.name}: town.road_half_width must be at least 5.5 m (two lanes and parking)")
+
+
+def __getattr__(name):
+    if name == "PRESETS":  # the old name
+        warn_renamed_attribute(__name__, "PRESETS", "WORLD_PRESETS")
+        return WORLD_PRESETS
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

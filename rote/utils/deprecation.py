@@ -8,7 +8,7 @@ import importlib
 import sys
 import warnings
 
-__all__ = ["alias_module", "warn_moved"]
+__all__ = ["alias_module", "renamed_value", "warn_moved", "warn_renamed_attribute"]
 
 
 def warn_moved(old: str, new: str) -> None:
@@ -24,3 +24,25 @@ def alias_module(old: str, new: str) -> None:
     on one are seen through the other), with a DeprecationWarning."""
     warn_moved(old, new)
     sys.modules[old] = importlib.import_module(new)
+
+
+def renamed_value(value, renames: dict, option: str):
+    """`value`, or its new name where it is an old one (``"reference"`` of four
+    options before they got names of their own), with a DeprecationWarning."""
+    if isinstance(value, str) and value in renames:
+        warnings.warn(
+            f"{option} {value!r} is deprecated and will be removed in the next release: it is now {renames[value]!r}",
+            DeprecationWarning,
+            stacklevel=3,
+        )
+        return renames[value]
+    return value
+
+
+def warn_renamed_attribute(module: str, old: str, new: str) -> None:
+    """The DeprecationWarning of a module attribute read by its old name (a module's ``__getattr__``)."""
+    warnings.warn(
+        f"{module}.{old} is deprecated and will be removed in the next release: use {module}.{new}",
+        DeprecationWarning,
+        stacklevel=3,
+    )

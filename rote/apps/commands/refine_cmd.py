@@ -29,10 +29,10 @@ def register(subparsers) -> None:
     p.add_argument("--threshold", type=float, default=0.5, help="FB-F threshold gamma_FB (default 0.5)")
     p.add_argument(
         "--order",
-        choices=("reference", "sequential"),
-        default="reference",
-        help="reference: PO-F ranks all detections, keep boxes passing both (the authors' code, "
-        "default); sequential: PO-F ranks the boxes FB-F kept",
+        choices=("independent", "sequential", "reference"),
+        default="independent",
+        help="independent: PO-F ranks all detections, keep boxes passing both (the authors' code, "
+        "default; reference is its old name); sequential: PO-F ranks the boxes FB-F kept",
     )
     p.add_argument(
         "--assignment",
@@ -43,10 +43,10 @@ def register(subparsers) -> None:
     )
     p.add_argument(
         "--cap-rule",
-        choices=("top-k", "reference"),
+        choices=("top-k", "threshold", "reference"),
         default="top-k",
-        help="top-k: exactly k_c boxes, ties by scan order (default); reference: score above the "
-        "(k+1)-th score (the authors' code)",
+        help="top-k: exactly k_c boxes, ties by scan order (default); threshold: score above the "
+        "(k+1)-th score (the authors' code; reference is its old name)",
     )
     p.add_argument(
         "--source-stats",

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 
 def register(subparsers) -> None:
-    from rote.sim.presets import PRESETS
+    from rote.sim.presets import WORLD_PRESETS
 
     p = subparsers.add_parser(
         "simulate",
@@ -16,7 +16,7 @@ def register(subparsers) -> None:
     p.add_argument(
         "--preset",
         default="lyft-like",
-        choices=sorted(PRESETS),
+        choices=sorted(WORLD_PRESETS),
         help="domain: sensor, car sizes, town and traffic (default lyft-like)",
     )
     p.add_argument("--out", required=True, help="output folder")

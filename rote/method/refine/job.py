@@ -29,7 +29,7 @@ import numpy as np
 from rote.data.detections import check_detections, frame_key, select_boxes
 from rote.geometry.boxes import as_lidar_boxes
 from rote.method.refine.fbf import ASSIGNMENTS, as_percentile, as_threshold, fb_stats
-from rote.method.refine.pof import CAP_RULES, as_nonnegative_number, caps_lookup, class_caps, topk_mask
+from rote.method.refine.pof import CAP_RULES, OLD_CAP_RULES, as_nonnegative_number, caps_lookup, class_caps, topk_mask
 from rote.method.refine.report import (
     GroundTruth,
     PseudoLabels,
@@ -38,10 +38,12 @@ from rote.method.refine.report import (
     pseudo_label_quality,
 )
 from rote.utils.checks import as_choice
+from rote.utils.deprecation import renamed_value
 
 __all__ = ["ORDERS", "MISSING", "RefineOptions", "refine"]
 
-ORDERS = ("reference", "sequential")
+ORDERS = ("independent", "sequential")
+OLD_ORDERS = {"reference": "independent"}  # deprecated names
 MISSING = ("drop", "keep", "error")
 
 
@@ -60,7 +62,7 @@ class RefineOptions:
     beta: float = 0.333
     percentile: float = 20
     threshold: float = 0.5
-    order: str = "reference"
+    order: str = "independent"
     assignment: str = "all"
     caps: Mapping | None = None
     source_counts: Mapping | None = None
@@ -84,6 +86,8 @@ class RefineOptions:
 
         put("percentile", as_percentile(self.percentile))
         put("threshold", as_threshold(self.threshold))
+        put("order", renamed_value(self.order, OLD_ORDERS, "order"))
+        put("cap_rule", renamed_value(self.cap_rule, OLD_CAP_RULES, "cap_rule"))
         as_choice(self.order, ORDERS, "order")
         as_choice(self.assignment, ASSIGNMENTS, "assignment")
         as_choice(self.cap_rule, CAP_RULES, "cap_rule")
@@ -435,7 +439,7 @@ def _filters(bx: _Boxes, pct: np.ndarray, missing: np.ndarray, scan_out: np.ndar
     caps_by_cls = caps_lookup(caps_used)
     if opts.pof:
         po_alone = topk_mask(bx.all_scores, bx.lower, box_in, caps_by_cls, opts.cap_rule)
-        if opts.order == "reference":
+        if opts.order == "independent":
             po_keep = po_alone
         else:
             po_keep = topk_mask(bx.all_scores, bx.lower, fb_keep, caps_by_cls, opts.cap_rule)
@@ -500,8 +504,9 @@ def refine(detections, dataset, *, options: RefineOptions | None = None, **setti
       (:func:`class_caps`; KITTI's statistics by default; N_scenes^T = the
       scans that get pseudo-labels), or explicit `caps`; `cap_rule` as in
       :func:`po_filter`.
-    * `order`: ``"reference"`` (the authors' code) -- PO-F ranks all
-      detections, and a box is kept iff it passes both PO-F and FB-F;
+    * `order`: ``"independent"`` (the authors' code; ``"reference"`` is its
+      old name) -- PO-F ranks all detections, and a box is kept iff it
+      passes both PO-F and FB-F;
       ``"sequential"`` -- PO-F ranks only the boxes FB-F kept.
     * `missing_ppscore`: a scan without a PP-score file (e.g. one the
       PP-score job dropped for lack of traversals) is left out of the

@@ -20,14 +20,25 @@ import numpy as np
 
 from rote.data.detections import check_detections, num_boxes, select_boxes
 from rote.utils.checks import as_choice
+from rote.utils.deprecation import renamed_value
 
-__all__ = ["KITTI_COUNTS", "KITTI_SCENES", "CAP_RULES", "source_statistics", "class_caps", "po_masks", "po_filter"]
+__all__ = [
+    "KITTI_COUNTS",
+    "KITTI_SCENES",
+    "CAP_RULES",
+    "OLD_CAP_RULES",
+    "source_statistics",
+    "class_caps",
+    "po_masks",
+    "po_filter",
+]
 
 # KITTI train split (3,712 scans): ground-truth objects per class (the paper's N_c^S).
 KITTI_COUNTS = {"Car": 14357, "Pedestrian": 2207, "Cyclist": 734}
 KITTI_SCENES = 3712
 
-CAP_RULES = ("top-k", "reference")
+CAP_RULES = ("top-k", "threshold")
+OLD_CAP_RULES = {"reference": "threshold"}  # deprecated names
 
 
 # --------------------------------------------------------------------------- the caps
@@ -128,6 +139,7 @@ def po_masks(detections, caps, *, rule: str = "top-k", eligible=None) -> list:
     """PO-F as masks: one bool (N_i,) per scan. `eligible` (optional, one mask
     per scan) restricts which boxes compete for the caps."""
     dets = check_detections(detections)
+    rule = renamed_value(rule, OLD_CAP_RULES, "rule")
     as_choice(rule, CAP_RULES, "rule")
     caps_by_cls = caps_lookup(caps)
     counts = [num_boxes(d) for d in dets]
@@ -154,8 +166,8 @@ def po_filter(detections, caps, *, rule: str = "top-k") -> list:
 
     Class names match `caps` ignoring case; a class missing from `caps`
     keeps no box. `rule`: ``"top-k"`` keeps exactly min(k, n) boxes, ties in
-    score broken by scan order, then box order; ``"reference"`` is the
-    authors' threshold rule -- keep a box iff its score is strictly above
+    score broken by scan order, then box order; ``"threshold"`` (old name
+    ``"reference"``) is the authors' threshold rule -- keep a box iff its score is strictly above
     the (k+1)-th highest score of its class (so boxes tied at the cap are
     all dropped, and with k >= n the lowest-scoring box goes too).
     """
