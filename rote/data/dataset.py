@@ -101,9 +101,10 @@ class KittiDataset:
             "poses": ".txt",
             "image_2": ".png",
         }.get(kind, ".npy")
-        return self.data_dir / kind / f"{self._fid(frame_id)}{ext}"
+        return self.data_dir / kind / f"{self.frame_id_of(frame_id)}{ext}"
 
-    def _fid(self, frame_id) -> str:
+    def frame_id_of(self, frame_id) -> str:
+        """The frame id of a scan given by its id or by its index in the split."""
         if isinstance(frame_id, (int, np.integer)) and not isinstance(frame_id, bool):
             if not -len(self.frame_ids) <= frame_id < len(self.frame_ids):
                 raise IndexError(f"scan index {frame_id} out of range (the split has {len(self.frame_ids)})")
@@ -191,7 +192,7 @@ class KittiDataset:
         return self._traversals
 
     def __getitem__(self, key) -> Frame:
-        fid = self._fid(key)
+        fid = self.frame_id_of(key)
         if fid not in self._index:
             raise KeyError(f"scan {fid} is not in split {self.split!r} of {self.root}")
         points = self.points(fid)

@@ -78,7 +78,7 @@ class NoisyDetector:
     def detect(self, ds, frame_id) -> dict:
         """Detections for one scan of `ds` (a :class:`rote.data.KittiDataset`
         with ``label_2``, ``calib`` and ``point_labels``)."""
-        fid = ds._fid(frame_id)
+        fid = ds.frame_id_of(frame_id)
         rng = np.random.default_rng(np.random.SeedSequence([int(self.seed), zlib.crc32(fid.encode())]))
         scan = _read_scan(ds, fid, self.max_range)
         found = _Detections()
