@@ -84,7 +84,6 @@ def train(
     progress=True,
     frame_ids=None,
     transform=None,
-    gt_labels_for_db=True,
     detector=None,
     lr=None,
     trust_checkpoint=False,
