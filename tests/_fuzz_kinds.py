@@ -1126,6 +1126,38 @@ POINTRCNN_CONFIG = _config_kind("PointRCNN config .yaml", "pointrcnn_paper.yaml"
 PVRCNN_CONFIG = _config_kind("PV-RCNN config .yaml", "pvrcnn_paper.yaml", "rote.models.pvrcnn.load_pvrcnn_config")
 
 
+# The demo's complete preset (`full`; `small` names a base), read as `rote demo --preset FILE` reads it.
+def _demo_preset_setup(folder):
+    from rote.apps.demo.settings import DEMO_PRESETS, REFERENCE_PRESET
+    from rote.models.config import CONFIG_DIR
+
+    shipped = DEMO_PRESETS[REFERENCE_PRESET]
+    path = folder / "preset.yaml"
+    path.write_bytes((CONFIG_DIR / shipped).read_bytes())
+    SHIPPED.setdefault(shipped, _shipped(shipped))
+    return {"path": path, "shipped": shipped}
+
+
+def _read_demo_preset(ctx):
+    from rote.apps.demo import demo_settings
+
+    settings = demo_settings(ctx["path"])
+    settings.pop("preset")
+    return settings
+
+
+DEMO_PRESET = Kind(
+    "demo preset .yaml",
+    _demo_preset_setup,
+    _read_demo_preset,
+    config_reference,
+    lambda cfg, doc: cfg == doc and _numbers_like(cfg, SHIPPED["demo_full.yaml"]),
+    text=True,
+    mutators=[_yaml_edit] * 4,
+    cost=4,
+)
+
+
 # --------------------------------------------------------------------------- checkpoints
 
 
@@ -1289,5 +1321,6 @@ KINDS = [
     EVAL_RESULT,
     POINTRCNN_CONFIG,
     PVRCNN_CONFIG,
+    DEMO_PRESET,
     CHECKPOINT,
 ]

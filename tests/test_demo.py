@@ -368,6 +368,12 @@ def test_presets_are_yaml_files_and_a_file_of_ones_own_builds_on_them(tmp_path):
         ("base: medium\n", "is not a built-in config or a file"),
         ("base: small\nrounds: 0\n", "rounds must be a positive integer"),
         ("base: small\ntarget: {preset: waymo-like}\n", "waymo-like"),
+        ("base: small\ntarget: {route_length: 1000000000000000000000000000000}\n", "route_length must be at most"),
+        ("base: small\ntarget: {route_length: '500'}\n", "target.route_length must be a number"),
+        ("base: small\nruns: [rote-da, {a: 1}]\n", "runs must be a list of run names"),
+        ("base: small\nppscore: {mode: nearest}\n", "ppscore.mode must be"),
+        ("base: small\nconfig: nope.yaml\n", "config file not found"),
+        ("base: small\nconfig_overrides: {train: {lrr: 1}}\n", "unknown key train.lrr"),
         ("base: small\n[", "not valid YAML"),
     ],
 )
@@ -376,8 +382,7 @@ def test_a_bad_preset_file_names_itself_and_the_key(tmp_path, text, error):
     path.write_text(text)
     with pytest.raises((ValueError, FileNotFoundError), match=error) as exc:
         demo_settings(path)
-    if "must be a positive" not in error and "waymo" not in error:
-        assert "bad.yaml" in str(exc.value)
+    assert "bad.yaml" in str(exc.value)
 
 
 def test_the_old_presets_name_still_works_with_a_warning():

@@ -37,6 +37,9 @@ def test_get_preset_errors():
         get_preset("lyft-like", traversals=0)
     with pytest.raises(ValueError, match="route_length must be at least 20"):
         get_preset("lyft-like", route_length=5)
+    for bad in (2e6, 10**30, float("nan"), "500"):
+        with pytest.raises(ValueError, match="route_length must be"):
+            get_preset("lyft-like", route_length=bad)
     p = WORLD_PRESETS["lyft-like"]
     with pytest.raises(ValueError, match="dropout"):
         get_preset(p, lidar=dataclasses.replace(p.lidar, dropout=1.5))

@@ -287,16 +287,27 @@ def get_preset(name_or_preset, **overrides) -> Preset:
     return preset
 
 
+MAX_ROUTE_LENGTH = 1e6  # m: a longer route is a typo (and would take weeks to simulate)
+
+
 def validate_preset(p: Preset) -> None:
     def positive(name, value):
-        if not (np.isfinite(value) and value > 0):
-            raise ValueError(f"preset {p.name}: {name} must be positive, got {value!r}")
+        try:
+            ok = isinstance(value, (int, float, np.number)) and not isinstance(value, bool) and 0 < value < np.inf
+        except TypeError:  # e.g. a complex number
+            ok = False
+        if not ok:
+            raise ValueError(f"preset {p.name}: {name} must be a positive finite number, got {value!r}")
 
     if isinstance(p.traversals, bool) or int(p.traversals) != p.traversals or p.traversals < 1:
         raise ValueError(f"preset {p.name}: traversals must be a positive integer, got {p.traversals!r}")
     positive("route_length", p.route_length)
     if p.route_length < 20:
         raise ValueError(f"preset {p.name}: route_length must be at least 20 m, got {p.route_length}")
+    if p.route_length > MAX_ROUTE_LENGTH:
+        raise ValueError(
+            f"preset {p.name}: route_length must be at most {MAX_ROUTE_LENGTH / 1000:g} km, got {p.route_length}"
+        )
     positive("scan_interval", p.scan_interval)
     lo, hi = p.ego_speed
     if not (0 < lo <= hi):

@@ -119,6 +119,11 @@ def demo_settings(preset: str = "small", **overrides) -> dict:
     """The settings of a demo preset (a built-in name or a YAML file) with
     top-level fields replaced."""
     s = read_preset(preset)
+    if os.fspath(preset) not in DEMO_PRESETS:  # a file of one's own: its errors name it
+        try:
+            check_settings(s)
+        except (ValueError, FileNotFoundError) as exc:
+            raise type(exc)(f"{preset_path(preset)}: {exc}") from None
     bad = sorted(set(overrides) - set(s))
     if bad:
         raise ValueError(f"unknown demo setting(s) {', '.join(bad)}; settings: {', '.join(sorted(s))}")
@@ -140,39 +145,89 @@ def __getattr__(name):
 
 
 def check_settings(s: dict) -> None:
-    def positive_int(name, allow_none=False):
-        v = s[name]
-        if v is None and allow_none:
-            return
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ValueError(f"{name} must be a positive integer, got {v!r}")
+    """A ValueError naming the first setting that is not what the demo takes."""
+    _check_counts(s)
+    _check_runs(s)
+    _check_detectors(s)
+    for side in ("source", "target", "source_val"):
+        _check_world(s[side], side)
+    pp = s["ppscore"]
+    if not isinstance(pp, dict) or pp.get("mode") not in ("map", "window", "authors", "reference"):
+        raise ValueError(
+            f"ppscore.mode must be map, window or authors, got {pp.get('mode') if isinstance(pp, dict) else pp!r}"
+        )
+    as_positive_number(pp.get("radius"), "ppscore.radius")
 
-    if isinstance(s["seed"], bool) or not isinstance(s["seed"], int) or s["seed"] < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {s['seed']!r}")
-    positive_int("rounds")
-    positive_int("epochs_per_round")
-    positive_int("sn_epochs")
+
+def _whole(value, name: str, *, low: int = 1, allow_none: bool = False) -> None:
+    if value is None and allow_none:
+        return
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value < 2**31:
+        what = "a positive integer" if low == 1 else f"an integer from {low}"
+        raise ValueError(f"{name} must be {what} (below 2**31), got {value!r}")
+
+
+def _check_counts(s: dict) -> None:
+    _whole(s["seed"], "seed", low=0)
+    for name in ("rounds", "epochs_per_round", "sn_epochs"):
+        _whole(s[name], name)
+    for name in ("source_epochs", "in_domain_epochs", "max_source_scans", "max_target_scans", "pvrcnn_epochs"):
+        _whole(s[name], name, allow_none=True)
     if s["self_training_lr"] is not None:
         as_positive_number(s["self_training_lr"], "self_training_lr")
-    for name in ("source_epochs", "in_domain_epochs", "max_source_scans", "max_target_scans", "pvrcnn_epochs"):
-        positive_int(name, allow_none=True)
     if s["in_domain_init"] not in ("source", "scratch"):
         raise ValueError(f"in_domain_init must be 'source' or 'scratch', got {s['in_domain_init']!r}")
-    unknown = [r for r in s["runs"] if r not in ADAPT_RUNS]
+
+
+def _names(value, name: str) -> list:
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise ValueError(f"{name} must be a list of run names, got {value!r}")
+    return value
+
+
+def _check_runs(s: dict) -> None:
+    unknown = [r for r in _names(s["runs"], "runs") if r not in ADAPT_RUNS]
     if unknown:
         raise ValueError(f"unknown self-training run(s) {', '.join(unknown)}; known: {', '.join(ADAPT_RUNS)}")
     if "rote-da" not in s["runs"]:
         raise ValueError("the runs must include rote-da")
-    bad = [r for r in s["pvrcnn_runs"] if r not in PVRCNN_RUNS]
+    bad = [r for r in _names(s["pvrcnn_runs"], "pvrcnn_runs") if r not in PVRCNN_RUNS]
     if bad:
         raise ValueError(f"unknown PV-RCNN self-training run(s) {', '.join(bad)}; known: {', '.join(PVRCNN_RUNS)}")
     if s["pvrcnn_runs"] and "rote-da" not in s["pvrcnn_runs"]:
         raise ValueError("pvrcnn_runs must include rote-da (or be empty: no PV-RCNN rows)")
-    for side in ("source", "target", "source_val"):
-        from rote.sim import get_preset
 
-        w = s[side]
-        get_preset(w["preset"], **world_overrides(w))  # a clear error for a bad world now
+
+def _check_detectors(s: dict) -> None:
+    """The detector configs: each loads (with the overrides) and passes its own checks."""
+    for name in ("config", "pvrcnn_config"):
+        if not isinstance(s[name], (str, dict)) or not s[name]:
+            raise ValueError(f"{name} must name a detector config (paper, small or a YAML file), got {s[name]!r}")
+    if not isinstance(s["config_overrides"], dict):
+        raise ValueError(f"config_overrides must be a mapping of config keys, got {s['config_overrides']!r}")
+    model_config(s)
+    pvrcnn_config(s)
+
+
+def _check_world(w: dict, side: str) -> None:
+    from rote.sim import WORLD_PRESETS, get_preset
+
+    for key in ("preset", "traffic_of"):
+        v = w.get(key)
+        if (key == "preset" or v is not None) and (not isinstance(v, str) or v not in WORLD_PRESETS):
+            raise ValueError(f"{side}.{key} must be a world preset ({', '.join(WORLD_PRESETS)}), got {w.get(key)!r}")
+    for key in ("traversals", "azimuth_steps"):
+        _whole(w.get(key), f"{side}.{key}", allow_none=True)
+    for key in ("route_length", "val_fraction", "split_gap"):
+        v = w.get(key)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))):
+            raise ValueError(f"{side}.{key} must be a number, got {v!r}")
+    if w.get("split", "train") not in ("train", "trainval"):
+        raise ValueError(f"{side}.split must be train or trainval, got {w['split']!r}")
+    try:
+        get_preset(w["preset"], **world_overrides(w))  # the preset's own checks of the values
+    except ValueError as exc:
+        raise ValueError(f"{side}: {exc}") from None
 
 
 def world_overrides(w: dict) -> dict:
