@@ -56,6 +56,21 @@ def world_ppscores(root, mode="map"):
     return _CACHE[key]
 
 
+def kitti_world(root: Path, route_length: float = 100.0, traversals: int = 2) -> Path:
+    """The training tests' kitti-like world, seed 0, 500 firings per turn,
+    the last 30 % of each drive val after a 20 m gap (route 100 m, two
+    traversals: 22 train and 8 val scans)."""
+    import dataclasses
+
+    from rote.sim import get_preset, simulate
+
+    p = get_preset("kitti-like")
+    lidar = dataclasses.replace(p.lidar, azimuth_steps=500)
+    p = get_preset(p, route_length=route_length, traversals=traversals, lidar=lidar, val_fraction=0.3, split_gap=20.0)
+    simulate(root, p, seed=0, workers=1, progress=False)
+    return root
+
+
 def linked_copy(src: Path, dst: Path, ppscores: bool = False) -> Path:
     """`src`'s files and folders linked into the new folder `dst`, without its
     PP-score folders unless `ppscores` (a job writes its own). A new file or

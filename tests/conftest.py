@@ -70,21 +70,9 @@ def _read_only(root):
 def kitti_world(tmp_path_factory):
     """The training tests' source world: kitti-like, seed 0, two traversals of
     100 m (22 train, 8 val scans), 500 firings per turn, no PP-scores."""
-    import dataclasses
+    from _import_layouts import kitti_world as simulated
 
-    from rote.sim import get_preset, simulate
-
-    p = get_preset("kitti-like")
-    p = get_preset(
-        p,
-        route_length=100.0,
-        traversals=2,
-        lidar=dataclasses.replace(p.lidar, azimuth_steps=500),
-        val_fraction=0.3,
-        split_gap=20.0,
-    )
-    root = tmp_path_factory.mktemp("kitti_world") / "kitti"
-    simulate(root, p, seed=0, workers=1, progress=False)
+    root = simulated(tmp_path_factory.mktemp("kitti_world") / "kitti")
     yield from _read_only(root)
 
 

@@ -3,7 +3,6 @@ detector registry, the data pipeline without point sampling, `rote train
 --detector pvrcnn` (artefacts, resume), `rote predict` and `rote adapt`
 (rote-da = PO-F + FB-F, FB-S refused)."""
 
-import dataclasses
 import json
 import shutil
 
@@ -11,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from _import_layouts import kitti_world
 from test_pvrcnn import scene
 from test_pvrcnn import tiny_config as tiny_pvrcnn_config
 
@@ -20,7 +20,6 @@ from rote.data.detections import load_detections
 from rote.method.ppscore_job import run_ppscore_job
 from rote.models import PVRCNN, PointRCNN, get_detector, load_checkpoint, load_model, load_pvrcnn_config
 from rote.models.detectors import resolve_detector
-from rote.sim import get_preset, simulate
 from rote.training import DetectionDataset, collate, train
 from rote.training.data import PAD_COORDINATE, range_mask
 from rote.training.trainer import save_checkpoint
@@ -40,17 +39,7 @@ def world(tmp_path_factory):
     """test_train's tiny kitti-like world on a shorter route (19 train, 6 val
     scans: sparse convolutions are PV-RCNN's slow part on a CPU), with three
     traversals and PP-scores: the source and the target of the adaptation test."""
-    p = get_preset("kitti-like")
-    p = get_preset(
-        p,
-        route_length=60.0,
-        traversals=3,
-        lidar=dataclasses.replace(p.lidar, azimuth_steps=500),
-        val_fraction=0.3,
-        split_gap=20.0,
-    )
-    root = tmp_path_factory.mktemp("pvrcnn") / "kitti"
-    simulate(root, p, seed=0, workers=1, progress=False)
+    root = kitti_world(tmp_path_factory.mktemp("pvrcnn") / "kitti", route_length=60.0, traversals=3)
     run_ppscore_job(root, mode="map", progress=False, report=False)
     return root
 
