@@ -149,6 +149,20 @@ def _files(root: Path) -> dict:
     return out
 
 
+def _ppscore_on_ray(root, address: str, cwd):
+    """`rote ppscore ROOT --mode window --split some` on the Ray cluster at
+    `address`, from a driver process of its own (as on a cluster)."""
+    cmd = [sys.executable, "-m", "rote", "ppscore", str(root), "--mode", "window", "--split", "some"]
+    return subprocess.run(
+        [*cmd, "--backend", "ray", "--address", address, "--no-progress"],
+        cwd=cwd,
+        env=dict(os.environ, RAY_USAGE_STATS_ENABLED="0"),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+
+
 def test_ppscore_command_on_two_nodes_matches_this_process(cluster, world, tmp_path):
     from rote.method.ppscore_job import run_ppscore_job
 
@@ -163,29 +177,7 @@ def test_ppscore_command_on_two_nodes_matches_this_process(cluster, world, tmp_p
         roots["pool"], mode="window", split="some", workers=1, backend="serial", progress=False, report=False
     )
     # The command line, as on a cluster: a driver of its own joins through --address.
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "rote",
-            "ppscore",
-            str(roots["ray"]),
-            "--mode",
-            "window",
-            "--split",
-            "some",
-            "--backend",
-            "ray",
-            "--address",
-            cluster,
-            "--no-progress",
-        ],
-        cwd=tmp_path,
-        env=dict(os.environ, RAY_USAGE_STATS_ENABLED="0"),
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    r = _ppscore_on_ray(roots["ray"], cluster, tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     pool = {k: v for k, v in _files(roots["pool"] / "ppscore").items() if k != "report.json"}
     on_ray = {k: v for k, v in _files(roots["ray"] / "ppscore").items() if k != "report.json"}
@@ -203,29 +195,7 @@ def test_ppscore_through_ray_client(cluster, world, tmp_path):
     shutil.copytree(ds.root, root, ignore=shutil.ignore_patterns("ppscore*"))
     (root / "ImageSets" / "some.txt").write_text("".join(f"{f}\n" for f in some))
     address = f"ray://127.0.0.1:{CLUSTER['client_port']}"
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "rote",
-            "ppscore",
-            str(root),
-            "--mode",
-            "window",
-            "--split",
-            "some",
-            "--backend",
-            "ray",
-            "--address",
-            address,
-            "--no-progress",
-        ],
-        cwd=tmp_path,
-        env=dict(os.environ, RAY_USAGE_STATS_ENABLED="0"),
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    r = _ppscore_on_ray(root, address, tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "on Ray: 6 scan(s) computed on 2 node(s)" in r.stdout, r.stdout
     from rote.method.ppscore_job import run_ppscore_job
