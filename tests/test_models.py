@@ -460,3 +460,24 @@ def test_checkpoint_from_before_size_anchor_keeps_its_behaviour(tmp_path):
     with torch.no_grad():
         a, b = model({"points": pts})[0], again({"points": pts})[0]
     assert torch.equal(a["boxes"], b["boxes"])
+
+
+def test_rois_on_ignored_boxes_are_sampled_neither_foreground_nor_background():
+    head = PointRCNN(tiny_config()).roi_head
+    real = [10.0, 0.0, -1.0, 3.9, 1.6, 1.5, 0.0, 1.0]
+    ignored = [20.0, 5.0, -1.0, 3.9, 1.6, 1.5, 0.0, -1.0]  # a negative class: ST3D's uncertain box
+    gt = torch.tensor([real, ignored])
+    # RoIs on the real box, on the ignored box (shifted by 0-0.8 m) and far from both.
+    rois = [[10.0 + 0.1 * i, 0.0, -1.0, 3.9, 1.6, 1.5, 0.0] for i in range(4)]
+    rois += [[20.0 + 0.2 * i, 5.0, -1.0, 3.9, 1.6, 1.5, 0.0] for i in range(5)]
+    rois += [[40.0 + 2.0 * i, -10.0, -1.0, 3.9, 1.6, 1.5, 0.0] for i in range(6)]
+    rois = torch.tensor(rois)
+    labels = torch.ones(len(rois), dtype=torch.long)
+    chosen, _, _, iou, _ = head.sample(rois, labels, gt, generator=torch.Generator().manual_seed(0))
+    assert len(chosen) == head.cfg["sampler"]["roi_per_image"]
+    on_ignored = (chosen[:, 0] >= 19.9) & (chosen[:, 0] <= 21.0)
+    assert not on_ignored.any()
+    assert (iou > 0.5).any() and (iou == 0).any()  # foreground and background are still drawn
+    # Without the ignored box, the same RoIs are background candidates and get drawn.
+    chosen_all, *_ = head.sample(rois, labels, gt[:1], generator=torch.Generator().manual_seed(0))
+    assert ((chosen_all[:, 0] >= 19.9) & (chosen_all[:, 0] <= 21.0)).any()

@@ -219,9 +219,14 @@ class RoIHead(nn.Module):
             max_iou = rois.new_zeros(len(rois))
             assign = torch.zeros(len(rois), dtype=torch.int64, device=rois.device)
         fg_thresh = min(c["reg_fg_thresh"], c["cls_fg_thresh"])
+        # An RoI on an ignored box (ST3D's uncertain pseudo-labels) is
+        # neither foreground nor background: it is never sampled as either.
+        near_ignored = _near_boxes(rois, gt_boxes[gt_boxes[:, 7] < 0], c["cls_bg_thresh_lo"])
         fg = torch.nonzero(max_iou >= fg_thresh).flatten()
-        hard = torch.nonzero((max_iou < c["reg_fg_thresh"]) & (max_iou >= c["cls_bg_thresh_lo"])).flatten()
-        easy = torch.nonzero(max_iou < c["cls_bg_thresh_lo"]).flatten()
+        hard = torch.nonzero(
+            (max_iou < c["reg_fg_thresh"]) & (max_iou >= c["cls_bg_thresh_lo"]) & ~near_ignored
+        ).flatten()
+        easy = torch.nonzero((max_iou < c["cls_bg_thresh_lo"]) & ~near_ignored).flatten()
 
         def pick(idx, k):
             if k <= 0 or not len(idx):
@@ -289,6 +294,14 @@ class RoIHead(nn.Module):
 
     def decode(self, codes, rois, labels):
         return RoIResidualCoder.decode(codes, rois, self.size_anchors(rois, labels))
+
+
+def _near_boxes(rois, boxes, min_iou):
+    """(R,) bool: the RoIs whose 3D IoU with any of `boxes` (K, >= 7) is at least `min_iou`."""
+    if not len(boxes) or not len(rois):
+        return torch.zeros(len(rois), dtype=torch.bool, device=rois.device)
+    iou = iou_3d(rois.detach().cpu().double().numpy(), boxes[:, :7].detach().cpu().double().numpy())
+    return torch.from_numpy(iou.max(axis=1) >= min_iou).to(rois.device)
 
 
 def canonical_targets(matched, rois, scales=None):
