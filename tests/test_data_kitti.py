@@ -24,6 +24,7 @@ from rote.data import (
     write_traversals,
     write_velodyne,
 )
+from rote.data.kitti import MAX_POINT_DISTANCE
 
 CANONICAL = np.array([[0, -1, 0], [0, 0, -1], [1, 0, 0]], float)
 
@@ -291,3 +292,34 @@ def test_kitti_dataset_official_layout(tmp_path):
     frame = test[0]
     assert frame.labels is None and frame.boxes is None and frame.pose is None
     assert train.traversals is None
+
+
+def _velodyne_verdict_reference(pts):
+    """What read_velodyne must decide, row by row: None, or (the first bad row, why);
+    a NaN or inf anywhere is reported before a point too far."""
+    for i, row in enumerate(pts):
+        if not np.all(np.isfinite(row)):
+            return i, "NaN or inf"
+    for i, row in enumerate(pts):
+        if np.max(np.abs(row[:3])) > MAX_POINT_DISTANCE:
+            return i, "m from the sensor"
+    return None
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_velodyne_checks_match_a_row_by_row_reference(tmp_path, seed):
+    rng = np.random.default_rng(seed)
+    pts = rng.normal(scale=30.0, size=(int(rng.integers(0, 50)), 4)).astype(np.float32)
+    edge = np.float32(MAX_POINT_DISTANCE)
+    specials = [np.nan, np.inf, -np.inf, edge, -edge, np.nextafter(edge, np.float32(np.inf)), -2 * edge]
+    for _ in range(int(rng.integers(0, 3))):  # adversarial values at random places (intensity too)
+        if len(pts):
+            pts[rng.integers(len(pts)), rng.integers(4)] = specials[rng.integers(len(specials))]
+    path = tmp_path / "s.bin"
+    path.write_bytes(pts.astype("<f4").tobytes())
+    want = _velodyne_verdict_reference(pts)
+    if want is None:
+        np.testing.assert_array_equal(read_velodyne(path), pts)
+    else:
+        with pytest.raises(ValueError, match=rf"point {want[0]} .*{want[1]}"):
+            read_velodyne(path)
