@@ -17,9 +17,23 @@ endif()
 find_package(OpenMP REQUIRED COMPONENTS CXX)
 
 file(GLOB ROTE_CORE_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/cpp/src/*.cpp)
+# The AVX2 build of the radius-count loop (cpp/include/rote/band_count.hpp):
+# x86-64 only, chosen at run time by the CPU's features.
+set(ROTE_AVX2_SOURCE ${CMAKE_CURRENT_SOURCE_DIR}/cpp/src/band_count_avx2.cpp)
+list(REMOVE_ITEM ROTE_CORE_SOURCES ${ROTE_AVX2_SOURCE})
+include(CheckCXXCompilerFlag)
+check_cxx_compiler_flag("-mavx2 -mfma" ROTE_COMPILER_HAS_AVX2)
+if(ROTE_COMPILER_HAS_AVX2 AND CMAKE_SYSTEM_PROCESSOR MATCHES "^(x86_64|AMD64|amd64)$")
+  list(APPEND ROTE_CORE_SOURCES ${ROTE_AVX2_SOURCE})
+  set_source_files_properties(${ROTE_AVX2_SOURCE} PROPERTIES COMPILE_OPTIONS "-mavx2;-mfma")
+  set(ROTE_AVX2_KERNEL ON)
+endif()
 add_library(rote_core STATIC ${ROTE_CORE_SOURCES})
 target_include_directories(rote_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/cpp/include)
 target_link_libraries(rote_core PUBLIC OpenMP::OpenMP_CXX)
+if(ROTE_AVX2_KERNEL)
+  target_compile_definitions(rote_core PUBLIC ROTE_AVX2_KERNEL)
+endif()
 set_target_properties(rote_core PROPERTIES POSITION_INDEPENDENT_CODE ON)
 # No fused multiply-add contraction: distance tests must round exactly like
 # the brute-force references they are tested against (ties at the radius).

@@ -16,8 +16,9 @@ so that its peak memory is its own:
 
 and projects each to Lyft's 11,873 training scans (the authors' scored
 set; 101 drives, 12,725 scans in the train track list) by scaling the
-per-scan time with the number of scans (and, for map mode, the index
-memory with the number of scans in the index). Points per scan are
+per-scan time with the number of scans (and, for a set small enough for
+one map, the index memory with the number of scans; a larger one is scored
+tile by tile, its memory that of the densest tile). Points per scan are
 printed: the projection assumes Lyft's scans are about as large.
 """
 
@@ -144,6 +145,7 @@ def main() -> int:
     args = ap.parse_args()
 
     from rote.data import KittiDataset
+    from rote.method.ppscore_job import MAP_POINTS, MAP_TILE
     from rote.sim import get_preset, simulate
 
     tmp = tempfile.mkdtemp(prefix="rote-bench-import-")
@@ -205,11 +207,19 @@ def main() -> int:
             f"{'under' if map_idle < 30 else 'OVER'} the 30-minute target)"
         )
         grow = mp_["peak_rss_mb"] - mp_["base_rss_mb"]
-        print(
-            f"  its index holds every scan of the set: {grow:.0f} MB above the {mp_['base_rss_mb']:.0f} MB of the "
-            f"process at {n:,} scans -> ~{(grow * LYFT_TRAIN_TRACK_SCANS / n + mp_['base_rss_mb']) / 1024:.1f} GB "
-            f"peak for the {LYFT_TRAIN_TRACK_SCANS:,} scans of Lyft's train track list"
-        )
+        if n * pts <= MAP_POINTS:
+            print(
+                f"  its index holds every scan of the set: {grow:.0f} MB above the {mp_['base_rss_mb']:.0f} MB of the "
+                f"process at {n:,} scans -> ~{(grow * LYFT_TRAIN_TRACK_SCANS / n + mp_['base_rss_mb']) / 1024:.1f} "
+                f"GB peak for the {LYFT_TRAIN_TRACK_SCANS:,} scans of Lyft's train track list, were it not tiled"
+            )
+        else:
+            print(
+                f"  the set's {n * pts / 1e6:.0f} M points are over map mode's {MAP_POINTS / 1e6:.0f} M: "
+                f"it scores tile by tile ({MAP_TILE:.0f} m squares of scan positions), so its peak memory "
+                f"({grow:.0f} MB above the process's {mp_['base_rss_mb']:.0f} MB) follows the densest tile, not the "
+                "number of scans"
+            )
         if au is not None:
             print(
                 f"authors' rule, projected to {LYFT_TRAIN_SCANS:,} scans: "

@@ -4,7 +4,8 @@ Workload (fixed seed): 5 traversals of about 1.5 M points each over a
 160 m x 160 m street grid, a 120,000-point scan, r = 0.3 m. Times index
 build and query for
 
-* rote.compute_ppscore (voxel-hash grid, OpenMP),
+* rote.compute_ppscore (voxel-hash grid, OpenMP), with the AVX2 build of
+  its count loop where the CPU has it and with the baseline (SSE2) build,
 * scipy.spatial.cKDTree, one tree per traversal, query_ball_point with
   return_length=True (what the authors' code does), workers=1 and -1,
 * Open3D's open3d.core.nns.NearestNeighborSearch fixed-radius search,
@@ -139,7 +140,16 @@ def main() -> None:
     rc, tau, rb, rq, rs, rt, rcpu, mem = fastest(
         args.repeat, lambda: run_rote(travs, scan, args.radius, args.threads), lambda run: run[5]
     )
-    rows = [("rote (grid, OpenMP)", rb, rq, rt, rcpu)]
+    kernel = rote._core.band_count_kernel()
+    rows = [(f"rote (grid, OpenMP, {kernel})", rb, rq, rt, rcpu)]
+    if kernel != "baseline":  # the same index with the count loop's baseline (SSE2) build
+        rote._core.set_band_count_kernel("baseline")
+        try:
+            base = fastest(args.repeat, lambda: run_rote(travs, scan, args.radius, args.threads), lambda run: run[5])
+        finally:
+            rote._core.set_band_count_kernel(kernel)
+        assert np.array_equal(base[0], rc), "the count kernels disagree"
+        rows.append(("rote (grid, OpenMP, baseline)", base[2], base[3], base[5], base[6]))
     print(f"  rote: counts in {rq:.3f} s, counts + PP-score in {rs:.3f} s; compute_ppscore end to end {rt:.3f} s")
     print(
         f"  rote index memory: {mem / 1e6:.1f} MB = {mem / n_ref:.2f} bytes per reference point "
@@ -191,7 +201,7 @@ def main() -> None:
         "for every method.) "
         f"Peak RSS of this process: {peak_rss_mb():.0f} MB"
     )
-    scipy_total = rows[1][3]
+    scipy_total = next(t for name, _, _, t, _ in rows if name == "scipy cKDTree workers=1")
     print(
         f"A Lyft-sized target set (12,000 scans), each scored against a fresh index of this size: "
         f"rote {12000 * rt / 60:.0f} min, cKDTree (workers=1) {12000 * scipy_total / 3600:.1f} h."

@@ -1,4 +1,5 @@
 #include "binding_utils.hpp"
+#include "rote/band_count.hpp"
 #include "rote/kdtree.hpp"
 #include "rote/radius_grid.hpp"
 
@@ -11,6 +12,8 @@ py::tuple lists_to_numpy(NeighborLists&& lists) {
 }  // namespace
 
 void bind_neighbors(py::module_& m) {
+  m.def("band_count_kernel", &band_count_kernel_name);
+  m.def("set_band_count_kernel", [](const std::string& name) { set_band_count_kernel(name.c_str()); }, py::arg("name"));
   py::class_<RadiusGrid>(m, "RadiusGrid")
       .def(py::init([](const FloatArray& points, double radius, bool keep_indices, int num_threads) {
              const PointView view = point_view(points, "points");

@@ -42,16 +42,17 @@ void bind_ppscore(py::module_& m) {
       .def_property_readonly("num_points", &TraversalIndex::num_points)
       .def(
           "counts",
-          [](const TraversalIndex& index, const FloatArray& queries, int num_threads) {
+          [](const TraversalIndex& index, const FloatArray& queries, int num_threads,
+             std::optional<std::vector<int>> traversals) {
             const PointView q = point_view(queries, "points");
             py::array_t<std::int32_t> out(
                 {static_cast<py::ssize_t>(q.n), static_cast<py::ssize_t>(index.num_traversals())});
             std::int32_t* dst = out.mutable_data();
             py::gil_scoped_release release;
-            index.counts(q, dst, num_threads);
+            index.counts(q, dst, num_threads, traversals ? &*traversals : nullptr);
             return out;
           },
-          py::arg("points"), py::arg("num_threads") = 0)
+          py::arg("points"), py::arg("num_threads") = 0, py::arg("traversals") = py::none())
       .def(
           "ppscore",
           [](const TraversalIndex& index, const FloatArray& queries, int num_threads) {

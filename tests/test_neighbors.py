@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _kernels import band_count_kernel  # noqa: F401  (each test under each count kernel)
 from _references import ref_knn, ref_lists, ref_sq_dists, ref_within  # the brute-force reference
 
 import rote

@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 import pytest
+from _kernels import band_count_kernel  # noqa: F401  (each test under each count kernel)
 from _references import ref_counts, ref_entropy  # the brute-force reference
 
 import rote
@@ -508,3 +509,28 @@ def test_large_traversals_all_thread_counts():
         index = rote.TraversalIndex(travs, 0.3, num_threads=nt)
         np.testing.assert_array_equal(index.counts(q, num_threads=nt), want)
         np.testing.assert_allclose(index.ppscore(q, num_threads=nt), want_tau, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("wanted", [[0], [2, 1], [1, 1, 3], [], [0, 1, 2, 3]])
+def test_counts_of_some_traversals_only(wanted):
+    q, travs, r = scene_street(4, seed=5)
+    full = ref_counts(q, travs, r)
+    got = rote.TraversalIndex(travs, r).counts(q, traversals=wanted)
+    keep = np.zeros(len(travs), bool)
+    keep[wanted] = True
+    np.testing.assert_array_equal(got[:, keep], full[:, keep])
+    assert (got[:, ~keep] == 0).all()
+
+
+@pytest.mark.parametrize("bad", [[4], [-1], [[0, 1]], [0.5]])
+def test_counts_refuse_traversals_the_index_lacks(bad):
+    q, travs, r = scene_street(4, seed=5)
+    with pytest.raises(ValueError, match="traversal"):
+        rote.TraversalIndex(travs, r).counts(q, traversals=bad)
+
+
+def test_unknown_count_kernel_is_refused():
+    from rote import _core
+
+    with pytest.raises(ValueError, match="unknown count kernel"):
+        _core.set_band_count_kernel("avx512")

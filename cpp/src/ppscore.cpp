@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <array>
 #include <cmath>
+#include <string>
 
 namespace rote {
 
@@ -54,8 +55,15 @@ const std::vector<PointView>& TraversalIndex::checked(const std::vector<PointVie
 TraversalIndex::TraversalIndex(const std::vector<PointView>& traversals, double radius, int num_threads)
     : index_(checked(traversals), radius, /*keep_indices=*/false, num_threads) {}
 
+std::vector<int> TraversalIndex::all_traversals() const {
+  std::vector<int> all(static_cast<std::size_t>(num_traversals()));
+  for (int t = 0; t < num_traversals(); ++t) all[static_cast<std::size_t>(t)] = t;
+  return all;
+}
+
 template <typename Emit>
-void TraversalIndex::for_each_count(const PointView& queries, int num_threads, Emit&& emit) const {
+void TraversalIndex::for_each_count(const PointView& queries, const std::vector<int>& wanted, int num_threads,
+                                    Emit&& emit) const {
   const int T = num_traversals();
   index_.for_each_query(queries, num_threads,
                         [&](std::int64_t row, const float* q, const std::vector<FoundCell>& cells) {
@@ -69,23 +77,32 @@ void TraversalIndex::for_each_count(const PointView& queries, int num_threads, E
                           std::fill(c, c + T, 0);
                           for (const FoundCell& cell : cells) {
                             if (!index_.may_reach(q, cell.cell)) continue;
-                            for (int t = 0; t < T; ++t) c[t] += index_.count_in(q, cell.id, t);
+                            for (const int t : wanted) c[t] += index_.count_in(q, cell.id, t);
                           }
                           emit(row, c);
                         });
 }
 
-void TraversalIndex::counts(const PointView& queries, std::int32_t* out, int num_threads) const {
+void TraversalIndex::counts(const PointView& queries, std::int32_t* out, int num_threads,
+                            const std::vector<int>* traversals) const {
   const int T = num_traversals();
+  std::vector<int> wanted = traversals ? *traversals : all_traversals();
+  for (const int t : wanted) {
+    if (t < 0 || t >= T) {
+      throw InvalidArgument("traversal " + std::to_string(t) + " is not one of the index's " + std::to_string(T));
+    }
+  }
+  std::sort(wanted.begin(), wanted.end());
+  wanted.erase(std::unique(wanted.begin(), wanted.end()), wanted.end());
   std::fill(out, out + queries.n * T, 0);
-  for_each_count(queries, num_threads,
+  for_each_count(queries, wanted, num_threads,
                  [&](std::int64_t row, const std::int32_t* c) { std::copy(c, c + T, out + row * T); });
 }
 
 void TraversalIndex::ppscore(const PointView& queries, float* out, int num_threads) const {
   const int T = num_traversals();
   std::fill(out, out + queries.n, 0.0f);
-  for_each_count(queries, num_threads,
+  for_each_count(queries, all_traversals(), num_threads,
                  [&](std::int64_t row, const std::int32_t* c) { out[row] = entropy_score(c, T); });
 }
 

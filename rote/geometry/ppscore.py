@@ -47,8 +47,12 @@ class TraversalIndex:
         """Bytes held by the index (its float32 copy of the points included)."""
         return self._index.memory_bytes
 
-    def counts(self, points, *, num_threads: int | None = None) -> np.ndarray:
-        return self._index.counts(as_points(points), as_threads(num_threads))
+    def counts(self, points, *, traversals=None, num_threads: int | None = None) -> np.ndarray:
+        """(N, T) int32 counts; with `traversals` (indices), only those
+        columns are counted and the others are 0 (a scan's own traversal,
+        which its PP-score leaves out, then costs nothing)."""
+        wanted = None if traversals is None else _traversal_indices(traversals, self.num_traversals)
+        return self._index.counts(as_points(points), as_threads(num_threads), wanted)
 
     def ppscore(self, points, *, num_threads: int | None = None) -> np.ndarray:
         return self._index.ppscore(as_points(points), as_threads(num_threads))
@@ -75,6 +79,18 @@ def compute_ppscore(points, traversals, radius: float = 0.3, *, num_threads: int
     query = as_points(points)
     index = TraversalIndex(traversals, radius, num_threads=num_threads)
     return index.ppscore(query, num_threads=num_threads)
+
+
+def _traversal_indices(traversals, num_traversals: int) -> list:
+    idx = np.asarray(traversals)
+    if idx.ndim != 1 or (idx.size and not np.issubdtype(idx.dtype, np.integer)):
+        raise ValueError(f"traversals must be a 1-D sequence of integer indices, got {traversals!r}")
+    bad = idx[(idx < 0) | (idx >= num_traversals)]
+    if bad.size:
+        raise ValueError(
+            f"traversal {int(bad[0])} is not one of the index's {num_traversals} (0 to {num_traversals - 1})"
+        )
+    return [int(i) for i in idx]
 
 
 def entropy_score(counts) -> np.ndarray:

@@ -453,7 +453,7 @@ def _run_map(
 
         def score(plan: ScanPlan, index=index) -> int:
             q = _to_world(ctx.ds.points(plan.frame_id), ctx.poses[plan.frame_id])
-            counts = index.counts(q, num_threads=per_scan)
+            counts = index.counts(q, traversals=plan.others, num_threads=per_scan)
             # The scan's own traversal (and any that never comes near) is
             # left out of the entropy (docs/method.md §1).
             tau = pp.entropy_score(np.ascontiguousarray(counts[:, plan.others]))
@@ -498,9 +498,17 @@ def _map_tiles(ctx: _Context, plans: list, radius: float) -> list:
 
 
 def _world_bounds(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """(xmin, ymin, xmax, ymax) of a scan's points in world coordinates (its position for an empty scan)."""
-    xy = _to_world(points, pose)[:, :2] if len(points) else pose[None, :2, 3]
-    return np.concatenate([xy.min(0), xy.max(0)]).astype(np.float64)
+    """(xmin, ymin, xmax, ymax) of a scan's points in world coordinates (its
+    position for an empty scan). x and y only, column by column in float64
+    (3x faster than a matmul of the whole cloud); without _to_world's float32
+    rounding the bounds may differ from the scored points' by a float32
+    step, far inside the tiles' margin of 2r."""
+    if not len(points):
+        return np.concatenate([pose[:2, 3], pose[:2, 3]]).astype(np.float64)
+    cols = np.ascontiguousarray(points[:, :3].T, dtype=np.float64)
+    x = pose[0, 0] * cols[0] + pose[0, 1] * cols[1] + pose[0, 2] * cols[2]
+    y = pose[1, 0] * cols[0] + pose[1, 1] * cols[1] + pose[1, 2] * cols[2]
+    return np.array([x.min(), y.min(), x.max(), y.max()]) + np.tile(pose[:2, 3], 2)
 
 
 def _build_map(ctx: _Context, radius: float, num_threads, progress: bool, region=None) -> pp.TraversalIndex:

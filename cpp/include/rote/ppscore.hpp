@@ -29,15 +29,20 @@ class TraversalIndex {
   std::int64_t num_points() const { return index_.num_points(); }
 
   // Row-major (n, T): neighbours of each query strictly within the radius.
-  void counts(const PointView& queries, std::int32_t* out, int num_threads = 0) const;
+  // With `traversals`, only those columns are counted (the others are 0):
+  // a scan's own traversal, whose column the PP-score leaves out, costs nothing.
+  void counts(const PointView& queries, std::int32_t* out, int num_threads = 0,
+              const std::vector<int>* traversals = nullptr) const;
   // (n,): the PP-score of each query.
   void ppscore(const PointView& queries, float* out, int num_threads = 0) const;
 
  private:
   static const std::vector<PointView>& checked(const std::vector<PointView>& traversals);
-  // Calls emit(row, counts) with the T counts of every query in the lattice.
+  // Calls emit(row, counts) with the T counts of every query in the lattice
+  // (only the `wanted` traversals counted, the others 0).
   template <typename Emit>
-  void for_each_count(const PointView& queries, int num_threads, Emit&& emit) const;
+  void for_each_count(const PointView& queries, const std::vector<int>& wanted, int num_threads, Emit&& emit) const;
+  std::vector<int> all_traversals() const;
 
   CellIndex index_;
 };

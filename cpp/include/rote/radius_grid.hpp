@@ -24,6 +24,7 @@
 #include <utility>
 #include <vector>
 
+#include "rote/band_count.hpp"
 #include "rote/common.hpp"
 
 namespace rote {
@@ -231,22 +232,13 @@ class CellIndex {
 
  private:
   std::int32_t count_range(const float* q, std::int32_t begin, std::int32_t end) const {
-    // A float32 pass (4 lanes; coordinates stored per axis so it vectorises)
+    // A float32 pass (band_count.hpp: 4 lanes, 8 with AVX2; coordinates stored per axis)
     // decides every point except those within a relative 1e-5 of the
     // radius, whose float rounding could go either way; if any point falls
     // in that band, the range is recounted exactly in double precision.
-    const float qx = q[0], qy = q[1], qz = q[2];
-    const float* x = x_.data();
-    const float* y = y_.data();
-    const float* z = z_.data();
-    std::int32_t sure = 0, maybe = 0;
-    for (std::int32_t j = begin; j < end; ++j) {
-      const float dx = x[j] - qx, dy = y[j] - qy, dz = z[j] - qz;
-      const float d2 = dx * dx + dy * dy + dz * dz;
-      sure += d2 < r2_inner_;
-      maybe += d2 < r2_outer_;
-    }
-    return sure == maybe ? sure : count_range_exact(q, begin, end);
+    const BandCounts c = band_count_(x_.data() + begin, y_.data() + begin, z_.data() + begin, end - begin, q[0], q[1],
+                                     q[2], r2_inner_, r2_outer_);
+    return c.sure == c.maybe ? c.sure : count_range_exact(q, begin, end);
   }
   std::int32_t count_range_exact(const float* q, std::int32_t begin, std::int32_t end) const {
     const double qx = q[0], qy = q[1], qz = q[2];
@@ -264,8 +256,9 @@ class CellIndex {
 
   double radius_ = 0.0;
   double r2_ = 0.0;
-  float r2_inner_ = 0.0f;  // r^2 (1 - 1e-5) and r^2 (1 + 1e-5): the float32
-  float r2_outer_ = 0.0f;  // pass is only trusted outside this band
+  float r2_inner_ = 0.0f;                         // r^2 (1 - 1e-5) and r^2 (1 + 1e-5): the float32
+  float r2_outer_ = 0.0f;                         // pass is only trusted outside this band
+  BandCountFn band_count_ = band_count_kernel();  // the CPU's build of the float32 pass
   int num_sets_ = 0;
   GridFrame frame_;                             // cells of edge 2r (1 + margin)
   GridFrame groups_;                            // half cells: the query groups

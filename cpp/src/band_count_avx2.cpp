@@ -1,0 +1,26 @@
+// Compiled with -mavx2 -mfma (CMakeLists.txt): only this loop, on raw pointers,
+// with no header that defines inline functions (see band_count.hpp).
+#include <cstdint>
+
+namespace rote {
+
+struct BandCounts {
+  std::int32_t sure;
+  std::int32_t maybe;
+};
+
+BandCounts band_count_avx2(const float* x, const float* y, const float* z, std::int32_t n, float qx, float qy, float qz,
+                           float inner, float outer) {
+  std::int32_t sure = 0, maybe = 0;
+  for (std::int32_t j = 0; j < n; ++j) {
+    const float dx = x[j] - qx, dy = y[j] - qy, dz = z[j] - qz;
+    // Fused multiply-adds round d^2 more closely than the baseline, well
+    // inside the band, so the counts are the same.
+    const float d2 = __builtin_fmaf(dx, dx, __builtin_fmaf(dy, dy, dz * dz));
+    sure += d2 < inner;
+    maybe += d2 < outer;
+  }
+  return {sure, maybe};
+}
+
+}  // namespace rote
