@@ -30,6 +30,41 @@ def test_map_mode_in_tiles_gives_the_bytes_of_one_map(world, monkeypatch):
         assert (world / "tiled" / f"{fid}.npy").read_bytes() == (world / "whole" / f"{fid}.npy").read_bytes(), fid
 
 
+def test_map_mode_batches_of_scans_give_the_bytes_of_one_scan_a_call(world, monkeypatch):
+    """Consecutive scans counted in one call (MAP_BATCH) against one call per
+    scan, tile by tile too, and resumed after scans deleted inside a batch."""
+    monkeypatch.setattr(job, "MAP_BATCH", 1)
+    single = job.run_ppscore_job(world, mode="map", output="single", progress=False, report=False)
+    monkeypatch.setattr(job, "MAP_BATCH", 5)
+    for name, tile_points in (("batched", None), ("batched_tiles", 0)):
+        if tile_points is not None:
+            monkeypatch.setattr(job, "MAP_POINTS", tile_points)
+            monkeypatch.setattr(job, "MAP_TILE", 15.0)
+        batched = job.run_ppscore_job(world, mode="map", output=name, progress=False, report=False)
+        assert sorted(batched.computed) == sorted(single.computed)
+        for fid in single.scored:
+            assert (world / name / f"{fid}.npy").read_bytes() == (world / "single" / f"{fid}.npy").read_bytes(), fid
+    gone = single.scored[3:9] + single.scored[-2:]
+    for fid in gone:
+        (world / "batched" / f"{fid}.npy").unlink()
+    again = job.run_ppscore_job(world, mode="map", output="batched", progress=False, report=False)
+    assert sorted(again.computed) == sorted(gone)
+    for fid in gone:
+        assert (world / "batched" / f"{fid}.npy").read_bytes() == (world / "single" / f"{fid}.npy").read_bytes(), fid
+
+
+def test_scan_batches_keep_to_one_traversal_in_driving_order():
+    from rote.utils.parallel import Task
+
+    plans = [job.ScanPlan(f"{t}{i:02d}", t, [], {}) for t in (0, 1) for i in range(11)]
+    tasks = [Task(p.frame_id, (p,), [f"{p.frame_id}.npy"]) for p in plans]
+    batches = job._scan_batches(tasks)
+    assert [len(b.args[0]) for b in batches] == [8, 3, 8, 3]
+    assert [p.frame_id for b in batches for p in b.args[0]] == [p.frame_id for p in plans]
+    assert all(len({p.traversal for p in b.args[0]}) == 1 for b in batches)
+    assert batches[1].key == "008" and batches[1].outputs == ["008.npy", "009.npy", "010.npy"]
+
+
 def test_the_report_samples_as_if_all_scores_were_joined(world):
     job.run_ppscore_job(world, mode="map", output="whole", progress=False, report=False)
     ds = KittiDataset(world)

@@ -12,7 +12,7 @@ BandCounts band_count_baseline(const float* x, const float* y, const float* z, s
                                float qz, float inner, float outer) {
   std::int32_t sure = 0, maybe = 0;
   for (std::int32_t j = 0; j < n; ++j) {
-    const float dx = x[j] - qx, dy = y[j] - qy, dz = z[j] - qz;
+    const float dx = qx - x[j], dy = qy - y[j], dz = qz - z[j];  // as band_count_avx2
     const float d2 = dx * dx + dy * dy + dz * dz;
     sure += d2 < inner;
     maybe += d2 < outer;

@@ -420,6 +420,10 @@ def _to_world(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
 # the scores are the same.
 MAP_POINTS = 60_000_000
 MAP_TILE = 250.0  # metres: the side of a square tile of scan positions
+# Consecutive scans of a drive see nearly the same cells of the map: counted
+# in one call, their queries share each cell's trip from memory (measured
+# ~10 % faster on 2 cores, docs/experiments/2026-12-22-map-mode-batches.md).
+MAP_BATCH = 8
 
 
 def _run_map(
@@ -451,29 +455,50 @@ def _run_map(
         index = _build_map(ctx, radius, num_threads, progress and len(tiles) < 2, region)
         timings["build_s"] += time.perf_counter() - tb
 
-        def score(plan: ScanPlan, index=index) -> int:
-            q = _to_world(ctx.ds.points(plan.frame_id), ctx.poses[plan.frame_id])
-            counts = index.counts(q, traversals=plan.others, num_threads=per_scan)
-            # The scan's own traversal (and any that never comes near) is
-            # left out of the entropy (docs/method.md §1).
-            tau = pp.entropy_score(np.ascontiguousarray(counts[:, plan.others]))
-            atomic_save_npy(out / f"{plan.frame_id}.npy", tau.astype(np.float32))
-            return len(tau)
+        def score(batch: list, index=index) -> dict:
+            queries = [_to_world(ctx.ds.points(p.frame_id), ctx.poses[p.frame_id]) for p in batch]
+            wanted = sorted(set().union(*(p.others for p in batch)))
+            counts = index.counts(np.concatenate(queries), traversals=wanted, num_threads=per_scan)
+            done, start = {}, 0
+            for plan, q in zip(batch, queries):
+                # The scan's own traversal (and any that never comes near) is
+                # left out of the entropy (docs/method.md §1).
+                tau = pp.entropy_score(np.ascontiguousarray(counts[start : start + len(q), plan.others]))
+                atomic_save_npy(out / f"{plan.frame_id}.npy", tau.astype(np.float32))
+                done[plan.frame_id] = len(tau)
+                start += len(q)
+            return done
 
         mine = {p.frame_id for p in plans}
         tq = time.perf_counter()
         part = run_batch(
             score,
-            [t for t in tasks if t.key in mine] if region is not None else tasks,
+            _scan_batches(sorted((t for t in todo if t.key in mine), key=lambda t: ctx.travs.locate(t.key))),
             workers=workers,
             backend="thread",
             desc="ppscore (map)",
             progress=progress and region is None,
         )
         timings["query_s"] += time.perf_counter() - tq
-        res.results.update(part.results)
+        for done in part.results.values():
+            res.results.update(done)
         del index
     return res
+
+
+def _scan_batches(tasks: list) -> list:
+    """`tasks` (sorted by traversal and driving order) in runs of up to
+    MAP_BATCH scans of one traversal, each run a Task whose argument is the
+    list of their plans."""
+    batches = []
+    for t in tasks:
+        plan = t.args[0]
+        last = batches[-1] if batches else None
+        if last is None or len(last) == MAP_BATCH or last[-1].args[0].traversal != plan.traversal:
+            batches.append([t])
+        else:
+            last.append(t)
+    return [Task(b[0].key, ([t.args[0] for t in b],), [o for t in b for o in t.outputs]) for b in batches]
 
 
 def _map_tiles(ctx: _Context, plans: list, radius: float) -> list:
