@@ -9,7 +9,9 @@ PP-scores, source model, No Adaptation) into the new folder's cache and
 runs the named self-training runs again with every fine-tune's detector
 config changed by ``--set KEY=VALUE`` (dotted keys, YAML values). Run
 ``truth`` fine-tunes on the target train split's true labels instead of
-pseudo-labels (the ceiling of what a round can reach). ``--train-seed K``
+pseudo-labels (the ceiling of what a round can reach). ``--caps target``
+sets PO-F's caps from the target's own detections instead of the source's
+class rates (see _target_counts). ``--train-seed K``
 reuses a folder of benchmarks/probe_training_seed.py. Prints AP_BEV strict
 0-80 m per round.
 """
@@ -17,13 +19,15 @@ reuses a folder of benchmarks/probe_training_seed.py. Prints AP_BEV strict
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
 
 import yaml
 
-REUSED = ("source", "target", "ppscore", "source_model", "no_adaptation")
+REUSED = ("source", "target", "ppscore", "source_model", "no_adaptation", "source_val")
+CLASSES = ("Car", "Pedestrian", "Cyclist")
 
 
 def main() -> None:
@@ -37,6 +41,12 @@ def main() -> None:
         choices=("background", "ignore"),
         default="background",
         help="Rote-DA's detections that FB-F keeps and PO-F's cap drops: background (the method) or ignored boxes",
+    )
+    p.add_argument(
+        "--caps",
+        choices=("source", "target"),
+        default="source",
+        help="PO-F's caps: the source's class rates (the method) or estimated from the target's detections",
     )
     p.add_argument("--rounds", type=int, default=None, help="self-training rounds (default: the preset's)")
     p.add_argument("--train-seed", type=int, default=None, help="the source model's train.seed of the reused run")
@@ -76,6 +86,10 @@ def main() -> None:
     def truth_or_made(loop, rnd, dets):
         if "adapt-truth" in str(loop.run.folder):
             return _true_labels(loop.train_set, [d["frame_id"] for d in dets]), ""
+        if loop.method == "rote-da" and args.caps == "target":
+            counts = _target_counts(dets, args.out)
+            print(f"round {rnd.number}: target-estimated objects {counts}")
+            loop = dataclasses.replace(loop, source_counts=counts, source_scenes=len(dets))
         pseudo, report = make(loop, rnd, dets)
         if loop.method == "rote-da" and args.pof_dropped == "ignore":
             pseudo = _with_dropped_ignored(pseudo, dets, rote.adapt.load_decisions(rnd.filters))
@@ -154,6 +168,30 @@ def _with_dropped_ignored(pseudo, dets, decisions) -> list:
         }
         out.append(merged)
     return out
+
+
+def _target_counts(dets, out: Path, min_score: float = 0.5) -> dict:
+    """Objects per class in the target's pseudo-labelled scans, estimated
+    from the detections: the source model's detections scoring >= min_score
+    on the held-out source-domain world (the demo's source_val stage),
+    divided by that world's true boxes, give its detections per true object
+    in each class; the target's detections over that ratio estimate the
+    target's objects. (Caps = beta x this estimate.)"""
+    import numpy as np
+
+    from rote.data import KittiDataset
+    from rote.data.detections import load_detections
+
+    folder = sorted((out / "cache").glob("source_val-*"))[0]
+    home = KittiDataset(folder / "data", "trainval")
+    home_dets = load_detections(folder / "val_result.pkl")
+    counts = {}
+    for c in CLASSES:
+        truth = sum(int(np.count_nonzero(home.labels(str(d["frame_id"])).names == c)) for d in home_dets)
+        found = sum(int(np.count_nonzero((d["name"] == c) & (d["score"] >= min_score))) for d in home_dets)
+        target = sum(int(np.count_nonzero((d["name"] == c) & (d["score"] >= min_score))) for d in dets)
+        counts[c] = round(target * truth / max(found, 1), 1)
+    return counts
 
 
 def _true_labels(dataset, frame_ids) -> list:

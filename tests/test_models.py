@@ -352,6 +352,38 @@ def test_pointrcnn_train_and_eval_outputs():
         model({"points": batch["points"][..., :2]})
 
 
+def test_refine_passes_run_the_head_again_on_its_own_boxes():
+    """refine_passes k: the boxes of the head's k-th pass over its own
+    output, the scores of the first; against the passes written out."""
+    torch.manual_seed(3)
+    model = PointRCNN(tiny_config()).eval()
+    pts = scene(batch=2)["points"]
+    with torch.no_grad():
+        xyz, feats, cls_logits, box_codes = model._stage_one(pts)
+        point_scores = torch.sigmoid(cls_logits).amax(dim=2)
+        rois, labels, _, index = model.proposals(xyz, cls_logits, box_codes)
+        cls, codes = model.roi_head(xyz, feats, point_scores, rois, index)
+        boxes = [model.roi_head.decode(codes, rois, labels)]
+        for _ in range(2):
+            _, codes = model.roi_head(xyz, feats, point_scores, boxes[-1], index)
+            boxes.append(model.roi_head.decode(codes, boxes[-1], labels))
+        outputs = {}
+        for passes in (1, 2, 3):
+            model.config["model"]["roi_head"]["refine_passes"] = passes
+            got = model({"points": pts})
+            want = model._postprocess(boxes[passes - 1], torch.sigmoid(cls), labels, index, 2)
+            for g, w in zip(got, want):
+                assert torch.equal(g["boxes"], w["boxes"]) and torch.equal(g["scores"], w["scores"])
+            outputs[passes] = torch.cat([g["boxes"] for g in got])
+    assert not torch.equal(outputs[1], outputs[2])
+    assert load_config("small")["model"]["roi_head"]["refine_passes"] == 2
+    for bad in (0, 1.5):
+        cfg = tiny_config()
+        cfg["model"]["roi_head"]["refine_passes"] = bad
+        with pytest.raises(ValueError, match="refine_passes must be a whole number"):
+            load_config(cfg)
+
+
 def test_losses_decrease_on_a_fixed_batch():
     torch.manual_seed(0)
     model = PointRCNN(tiny_config())
@@ -447,12 +479,15 @@ def test_checkpoint_from_before_size_anchor_keeps_its_behaviour(tmp_path):
     cfg = tiny_config()
     cfg["model"]["roi_head"]["size_anchor"] = "roi"
     cfg["data"]["augment"]["object_scaling"] = [1.0, 1.0]
+    cfg["model"]["roi_head"]["refine_passes"] = 1
     torch.manual_seed(2)
     model = PointRCNN(cfg).eval()
     old = model.checkpoint()
     del old["config"]["model"]["roi_head"]["size_anchor"], old["config"]["data"]["augment"]["object_scaling"]
+    del old["config"]["model"]["roi_head"]["refine_passes"]
     again = load_model(save_checkpoint(tmp_path / "old.pt", old)).eval()
     assert again.config["model"]["roi_head"]["size_anchor"] == "roi"
+    assert again.config["model"]["roi_head"]["refine_passes"] == 1
     assert again.config["data"]["augment"]["object_scaling"] == [1.0, 1.0]
     rois = random_boxes(4, 7)
     assert torch.allclose(again.roi_head.decode(torch.zeros(4, 7), rois, torch.ones(4))[:, 3:6], rois[:, 3:6])

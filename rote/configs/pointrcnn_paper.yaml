@@ -38,6 +38,10 @@ model:
     # axes ([lo, hi, bins] in metres each; [] = off).
     size_augment: [[0.8, 1.25], [0.9, 1.11], [0.9, 1.11]]
     extent_bins: [[-4.0, 4.0, 32], [-2.0, 2.0, 16], [-2.0, 2.0, 8]]
+    # At test time the head refines the proposals, then (passes >= 2) its own refined boxes again: a box
+    # closer to the object pools its points better (docs/experiments/2026-12-22-refine-passes.md). The
+    # scores stay those of the first pass. Training is one pass either way.
+    refine_passes: 2
     use_bn: false
     xyz_up: [128, 128]
     sa:

@@ -247,6 +247,9 @@ def _check_values(cfg: dict) -> None:
     if m["roi_head"]["size_anchor"] not in SIZE_ANCHORS:
         raise ValueError(f"config: model.roi_head.size_anchor must be one of {', '.join(SIZE_ANCHORS)}")
     _check_roi_size_learning(m["roi_head"])
+    passes = m["roi_head"]["refine_passes"]
+    if passes != int(passes) or passes < 1:
+        raise ValueError(f"config: model.roi_head.refine_passes must be a whole number >= 1, got {passes}")
     scaling = d["augment"]["object_scaling"]
     if len(scaling) != 2 or not 0 < scaling[0] <= scaling[1]:
         raise ValueError(f"config: data.augment.object_scaling must be [lo, hi] with 0 < lo <= hi, got {scaling}")

@@ -159,6 +159,10 @@ class PointRCNN(Checkpointed, nn.Module):
         rois, roi_labels, roi_scores, index = self.proposals(xyz, cls_logits, box_codes)
         cls, codes = self.roi_head(xyz, point_features, point_scores, rois, index)
         boxes = self.roi_head.decode(codes, rois, roi_labels)
+        for _ in range(int(self.config["model"]["roi_head"]["refine_passes"]) - 1):
+            # The refined boxes as RoIs once more; the first pass's scores are kept.
+            _, codes = self.roi_head(xyz, point_features, point_scores, boxes, index)
+            boxes = self.roi_head.decode(codes, boxes, roi_labels)
         return self._postprocess(boxes, torch.sigmoid(cls), roi_labels, index, xyz.shape[0])
 
     def _losses(self, batch, xyz, point_features, point_scores, cls_logits, box_codes, rois, roi_labels, index):
@@ -243,9 +247,10 @@ def read_checkpoint(path, map_location="cpu", trust=False) -> dict:
 
 def _with_keys_added_since(ckpt: dict) -> dict:
     """A PointRCNN checkpoint written before ``roi_head.size_anchor``,
-    ``size_augment``, ``extent_bins`` and ``augment.object_scaling`` existed
-    gets the settings it was trained with (sizes relative to the RoI, no
-    RoI scaling, no extent histogram, no object scaling)."""
+    ``size_augment``, ``extent_bins``, ``refine_passes`` and
+    ``augment.object_scaling`` existed gets the settings it was trained and
+    evaluated with (sizes relative to the RoI, no RoI scaling, no extent
+    histogram, one refinement pass, no object scaling)."""
     cfg = ckpt.get("config")
     if ckpt.get("format") == FORMAT and isinstance(cfg, dict):
         model, data = cfg.get("model", {}), cfg.get("data", {})
@@ -253,6 +258,7 @@ def _with_keys_added_since(ckpt: dict) -> dict:
             model["roi_head"].setdefault("size_anchor", "roi")
             model["roi_head"].setdefault("size_augment", [])
             model["roi_head"].setdefault("extent_bins", [])
+            model["roi_head"].setdefault("refine_passes", 1)
         if isinstance(data.get("augment"), dict):
             data["augment"].setdefault("object_scaling", [1.0, 1.0])
     return ckpt
