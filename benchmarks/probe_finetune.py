@@ -51,6 +51,7 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=None, help="self-training rounds (default: the preset's)")
     p.add_argument("--train-seed", type=int, default=None, help="the source model's train.seed of the reused run")
     p.add_argument("--preset", default="small", help="the demo preset of the reused run (default small)")
+    p.add_argument("--seed", type=int, default=0, help="the `rote demo --seed` of the reused run (default 0)")
     args = p.parse_args()
     changes = [_parse_change(text) for text in args.set]
 
@@ -98,7 +99,7 @@ def main() -> None:
     rote.adapt._make_pseudo_labels = truth_or_made
     settings_mod.ADAPT_RUNS["truth"] = {"method": "vanilla"}
 
-    s = demo_settings(args.preset)
+    s = demo_settings(args.preset, seed=args.seed)
     if args.rounds is not None:
         s["rounds"] = args.rounds
     s["runs"] = ["rote-da"] + [r for r in args.runs if r != "rote-da"]
